@@ -1,0 +1,1 @@
+"""Data sets: anny shapes, mocap poses (DeepMimic clips, BVH), and their previews."""

@@ -1,0 +1,154 @@
+"""The Anny rig without anny: canonical pose joints, forward kinematics, skinning, joint regressor.
+
+Bone frames are world-aligned at rest (Z-up, the body facing -Y, its left at +X): a bone's pose
+rotation is expressed in its parent's frame with the world axes of the rest pose, as in SMPL. A
+pose is the rotation of each canonical joint (every other bone keeps its rest orientation relative
+to its parent) plus the root's tilt; it carries no heading and no translation, and a posed body is
+placed with its lowest point on the ground plane (z = 0).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from model.rotations import quat_to_matrix
+
+ROOT = "root"
+CANONICAL_JOINTS = [
+    ROOT,  # the root's tilt: its orientation with the heading removed
+    "spine05", "spine03", "spine01", "neck01", "head",
+    "clavicle.L", "upperarm01.L", "lowerarm01.L", "wrist.L",
+    "clavicle.R", "upperarm01.R", "lowerarm01.R", "wrist.R",
+    "upperleg01.L", "lowerleg01.L", "foot.L",
+    "upperleg01.R", "lowerleg01.R", "foot.R",
+]
+
+
+def mirror_name(name: str) -> str:
+    if name.endswith(".L"):
+        return name[:-2] + ".R"
+    if name.endswith(".R"):
+        return name[:-2] + ".L"
+    return name
+
+
+def mirror_poses(quats: torch.Tensor, joints: list[str] = CANONICAL_JOINTS) -> torch.Tensor:
+    """Left/right mirror of (..., J, 4) poses through the X = 0 plane: swap sides, and conjugate
+    each rotation by the reflection, which for (w, x, y, z) negates y and z."""
+    swap = [joints.index(mirror_name(name)) for name in joints]
+    return quats[..., swap, :] * quats.new_tensor([1.0, 1.0, -1.0, -1.0])
+
+
+@dataclass
+class Rig:
+    """Template skeleton and skin: everything posing a body needs, in torch."""
+
+    bone_names: list[str]
+    parents: torch.Tensor  # (J,) long, -1 for the root
+    skin_weights: torch.Tensor  # (V, J) dense, rows sum to one
+
+    def __post_init__(self):
+        self.canonical_bones = torch.tensor([self.bone_names.index(n) for n in CANONICAL_JOINTS])
+        depth = np.zeros(len(self.bone_names), dtype=int)
+        for j, p in enumerate(self.parents.tolist()):
+            if p >= 0:
+                if p >= j:
+                    raise ValueError("bones must be ordered parents first")
+                depth[j] = depth[p] + 1
+        self.levels = [torch.from_numpy(np.flatnonzero(depth == d)) for d in range(1, depth.max() + 1)]
+
+    @classmethod
+    def from_sparse_weights(cls, bone_names, parents, indices, weights, vertex_count=None):
+        """Build from per-vertex (V, K) bone indices and weights."""
+        indices = torch.as_tensor(np.asarray(indices), dtype=torch.long)
+        weights = torch.as_tensor(np.asarray(weights), dtype=torch.float32)
+        dense = torch.zeros(indices.shape[0], len(bone_names))
+        dense.scatter_add_(1, indices, weights)
+        dense = dense / dense.sum(1, keepdim=True).clamp_min(1e-12)
+        return cls(list(bone_names), torch.as_tensor(np.asarray(parents), dtype=torch.long), dense)
+
+    def to(self, device) -> "Rig":
+        return Rig(self.bone_names, self.parents.to(device), self.skin_weights.to(device))
+
+    def bone_rotations(self, quats: torch.Tensor) -> torch.Tensor:
+        """(B, C, 4) canonical-joint quaternions -> (B, J, 3, 3) local rotations of every bone."""
+        batch = quats.shape[0]
+        eye = torch.eye(3, dtype=quats.dtype, device=quats.device)
+        rotations = eye.expand(batch, len(self.bone_names), 3, 3).clone()
+        rotations[:, self.canonical_bones.to(quats.device)] = quat_to_matrix(quats)
+        return rotations
+
+    def forward_kinematics(self, rest_heads: torch.Tensor, rotations: torch.Tensor):
+        """World rotations (B, J, 3, 3) and posed head positions (B, J, 3), root left in place."""
+        parents = self.parents.to(rest_heads.device)
+        offsets = rest_heads - rest_heads[:, parents.clamp_min(0)]
+        world_rot = rotations.clone()
+        heads = rest_heads.clone()
+        for level in self.levels:
+            level = level.to(rest_heads.device)
+            p = parents[level]
+            world_rot[:, level] = world_rot[:, p] @ rotations[:, level]
+            heads[:, level] = heads[:, p] + (world_rot[:, p] @ offsets[:, level, :, None])[..., 0]
+        return world_rot, heads
+
+    def skinning_transforms(self, rest_heads: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3, 4) affine transforms taking rest-pose points to the posed body."""
+        world_rot, heads = self.forward_kinematics(rest_heads, self.bone_rotations(quats))
+        translation = heads - (world_rot @ rest_heads[..., None])[..., 0]
+        return torch.cat([world_rot, translation[..., None]], dim=-1)
+
+    def skin(self, rest_vertices: torch.Tensor, rest_heads: torch.Tensor, quats: torch.Tensor,
+             on_ground: bool = True) -> torch.Tensor:
+        """Linear blend skinning of (B, V, 3) rest bodies with (B, C, 4) poses.
+
+        The per-vertex transform is a dense (V, J) weight matrix times the bones' transforms, which
+        is far cheaper than gathering a 4x4 matrix per influence.
+        """
+        transforms = self.skinning_transforms(rest_heads, quats)
+        blended = torch.einsum("vj,bjk->bvk", self.skin_weights.to(transforms),
+                               transforms.flatten(2)).unflatten(-1, (3, 4))
+        posed = (blended[..., :3] @ rest_vertices[..., None])[..., 0] + blended[..., 3]
+        return place_on_ground(posed) if on_ground else posed
+
+
+def place_on_ground(vertices: torch.Tensor) -> torch.Tensor:
+    """Shift (B, V, 3) bodies vertically so that each one's lowest point is at z = 0."""
+    lowest = vertices[..., 2].amin(dim=-1)
+    return vertices - torch.stack([torch.zeros_like(lowest)] * 2 + [lowest], dim=-1)[:, None]
+
+
+def fit_joint_regressor(vertices: np.ndarray, heads: np.ndarray, skin_weights: np.ndarray,
+                        parents: np.ndarray, support_size: int = 512,
+                        ridge: float = 1e-6, seed: int = 0) -> np.ndarray:
+    """Least-squares (J, V) regressor from rest vertices to rest bone heads.
+
+    Each bone head is an affine combination (weights summing to one, so it moves with the body) of
+    up to `support_size` vertices drawn at random among those skinned to the bone, its parent or
+    its children, as in SMPL's joint regressor. Drawn spread over the region, not the most
+    weighted ones: those crowd into one band and leave the head's position underdetermined.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    heads = np.asarray(heads, dtype=np.float64)
+    bone_count = heads.shape[1]
+    rng = np.random.default_rng(seed)
+    regressor = np.zeros((bone_count, vertices.shape[1]), dtype=np.float32)
+    for j in range(bone_count):
+        related = [j] + ([parents[j]] if parents[j] >= 0 else [])
+        related += list(np.flatnonzero(parents == j))
+        candidates = np.flatnonzero(skin_weights[:, related].sum(1) > 0.05)
+        support = rng.choice(candidates, size=min(support_size, len(candidates)), replace=False)
+        if len(support) < 4:  # no skinned vertices near: fall back to the nearest vertices
+            mean_head = heads[:, j].mean(0)
+            support = np.argsort(np.linalg.norm(vertices.mean(0) - mean_head, axis=1))[:16]
+        anchor = support[-1]
+        # h - v_anchor = sum_k a_k (v_k - v_anchor), k over the other support vertices.
+        design = (vertices[:, support[:-1]] - vertices[:, anchor, None]).transpose(0, 2, 1)
+        design = design.reshape(-1, len(support) - 1)
+        target = (heads[:, j] - vertices[:, anchor]).reshape(-1)
+        gram = design.T @ design
+        gram += ridge * np.trace(gram) / len(gram) * np.eye(len(gram))
+        coefficients = np.linalg.solve(gram, design.T @ target)
+        regressor[j, support[:-1]] = coefficients
+        regressor[j, anchor] = 1.0 - coefficients.sum()
+    return regressor

@@ -1,0 +1,1 @@
+"""The DSPP humans HTTP service (FastAPI)."""
