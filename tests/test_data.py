@@ -164,8 +164,12 @@ def test_deepmimic_rest_frame_hangs_the_arms_down(tiny_shapes):
     # A pose whose source quaternions are all identity: DeepMimic's rest, arms straight down.
     rest_quats = torch.zeros(1, 13, 4)
     rest_quats[..., 0] = 1.0
-    from model.data.poses import DEEPMIMIC_FORWARD, DEEPMIMIC_MAPPING, DEEPMIMIC_UP
-    from model.data.poses import deepmimic_skeleton
+    from model.data.poses import (
+        DEEPMIMIC_FORWARD,
+        DEEPMIMIC_MAPPING,
+        DEEPMIMIC_UP,
+        deepmimic_skeleton,
+    )
     from model.data.retarget import Retargeter, axes_matrix
 
     template = tiny_shapes.template

@@ -58,14 +58,14 @@ def run(args) -> int:
         from model.data.poses import build_poses
         from model.data.shapes import ShapeData, load_anny, template_assets
 
+        if args.bvh is not None and args.mapping is None:
+            raise ValueError("--bvh needs --mapping (see model/data/mappings/cmu.toml)")
         template = (ShapeData(args.shapes).template if (args.shapes / "meta.json").exists()
                     else template_assets(load_anny()))
         clips = None
         if args.bvh is not None:
             from model.data.bvh import bvh_clips
 
-            if args.mapping is None:
-                raise ValueError("--bvh needs --mapping (see model/data/mappings/cmu.toml)")
             clips = bvh_clips(args.bvh, args.mapping, template)
         meta = build_poses(args.out, template, seed=args.seed, clips=clips,
                            mirror=not args.no_mirror)

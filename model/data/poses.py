@@ -89,8 +89,8 @@ def read_deepmimic(path: Path) -> torch.Tensor:
 def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1)) -> dict[str, str]:
     """Assign whole clips to train/val/test by seed (a clip's mirror goes with it)."""
     order = [clips[i] for i in np.random.default_rng(seed).permutation(len(clips))]
-    n_test = max(1, int(round(fractions[2] * len(clips)))) if len(clips) >= 3 else 0
-    n_val = max(1, int(round(fractions[1] * len(clips)))) if len(clips) >= 3 else 0
+    n_test = max(1, round(fractions[2] * len(clips))) if len(clips) >= 3 else 0
+    n_val = max(1, round(fractions[1] * len(clips))) if len(clips) >= 3 else 0
     split = {clip: "test" for clip in order[:n_test]}
     split.update({clip: "val" for clip in order[n_test:n_test + n_val]})
     split.update({clip: "train" for clip in order[n_test + n_val:]})
@@ -127,11 +127,11 @@ def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bo
                  mirrored=np.concatenate(mirrored), **splits)
         meta = {
             "kind": "poses",
-            "count": int(len(quats)),
+            "count": len(quats),
             "seed": seed,
             "joints": CANONICAL_JOINTS,
             "clips": {name: split_of[name] for name, _ in clips},
-            "splits": {name: int(len(index)) for name, index in splits.items()},
+            "splits": {name: len(index) for name, index in splits.items()},
             "mirrored": mirror,
             "fingerprint": fingerprint(quats),
             "seconds": round(time.time() - started, 1),

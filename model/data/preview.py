@@ -9,14 +9,14 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.collections import PolyCollection
 
-from model.data.poses import PoseData  # noqa: E402
-from model.data.shapes import ShapeData  # noqa: E402
-from model.rig import Rig, place_on_ground  # noqa: E402
+from model.data.poses import PoseData
+from model.data.shapes import ShapeData
+from model.rig import Rig, place_on_ground
 
 LIGHT = np.array([0.3, -1.0, 0.6]) / np.linalg.norm([0.3, -1.0, 0.6])
 SKIN = np.array([0.85, 0.68, 0.58])

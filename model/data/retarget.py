@@ -14,8 +14,13 @@ import numpy as np
 import torch
 
 from model.rig import CANONICAL_JOINTS, ROOT
-from model.rotations import matrix_to_quat, quat_power, quat_to_matrix, remove_heading
-from model.rotations import rotation_between
+from model.rotations import (
+    matrix_to_quat,
+    quat_power,
+    quat_to_matrix,
+    remove_heading,
+    rotation_between,
+)
 
 # The next canonical joint (or anny bone) along each canonical bone, for its rest direction.
 CANONICAL_CHILD = {

@@ -141,7 +141,7 @@ def build_shapes(count: int, seed: int, out: Path, children: bool = False,
             "vertex_count": vertex_count,
             "face_count": int(assets["faces"].shape[0]),
             "bone_count": bone_count,
-            "splits": {name: int(len(index)) for name, index in splits.items()},
+            "splits": {name: len(index) for name, index in splits.items()},
             "fingerprint": fingerprint(vertices_file[: min(count, 64)], params["phenotypes"]),
             "anny_version": _anny_version(),
             "bodies_per_second": round(count / generation_seconds, 1),
@@ -181,7 +181,7 @@ class ShapeData:
         root = Path(root)
         if not (root / "meta.json").exists():
             raise FileNotFoundError(f"{root}: not a shape data set (no meta.json); build it with "
-                                    "`python -m model.data shapes --out {root}`")
+                                    f"`python -m model.data shapes --out {root}`")
         self.root = root
         self.meta = json.loads((root / "meta.json").read_text())
         self.vertices = np.load(root / "vertices.npy", mmap_mode="r")

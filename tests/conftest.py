@@ -1,0 +1,46 @@
+"""Shared fixtures."""
+
+import numpy as np
+import pytest
+
+A_POSE = np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0)  # left arm direction, 45 degrees down
+
+
+def _fake_template() -> dict[str, np.ndarray]:
+    """An Anny-like rest skeleton without anny: Z-up, facing -Y, left at +X, arms 45 degrees down,
+    legs slightly apart at the feet; every canonical joint plus the bones giving their rest
+    directions (finger3-1, toe3-1) and two in-between spine bones, as in the Anny rig."""
+    heads = {
+        "root": (0, 0, 1.0), "spine05": (0, 0, 1.0), "spine04": (0, 0, 1.1),
+        "spine03": (0, 0, 1.2), "spine02": (0, 0, 1.3), "spine01": (0, 0, 1.4),
+        "neck01": (0, 0, 1.55), "head": (0, 0, 1.65),
+    }
+    parents = {"root": None, "spine05": "root", "spine04": "spine05", "spine03": "spine04",
+               "spine02": "spine03", "spine01": "spine02", "neck01": "spine01", "head": "neck01"}
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        mirror = np.array([sign, 1.0, 1.0])
+        shoulder = np.array([0.18, 0.0, 1.5])
+        arm = {"clavicle": np.array([0.02, 0.0, 1.5]), "upperarm01": shoulder,
+               "lowerarm01": shoulder + 0.28 * A_POSE,
+               "wrist": shoulder + 0.53 * A_POSE, "finger3-1": shoulder + 0.63 * A_POSE}
+        leg = {"upperleg01": (0.10, 0, 0.95), "lowerleg01": (0.14, 0, 0.52),
+               "foot": (0.17, 0, 0.08), "toe3-1": (0.18, -0.14, 0.02)}
+        for chain, first_parent in ((arm, "spine01"), (leg, "root")):
+            parent = first_parent
+            for bone, head in chain.items():
+                name = f"{bone}.{side}"
+                heads[name] = tuple(np.asarray(head, dtype=float) * mirror)
+                parents[name] = parent
+                parent = name
+    names = list(heads)
+    return {
+        "bone_names": np.array(names),
+        "bone_parents": np.array([names.index(parents[n]) if parents[n] else -1 for n in names],
+                                 dtype=np.int32),
+        "template_bone_heads": np.array([heads[n] for n in names], dtype=np.float32),
+    }
+
+
+@pytest.fixture
+def fake_template() -> dict[str, np.ndarray]:
+    return _fake_template()
