@@ -44,3 +44,22 @@ def _fake_template() -> dict[str, np.ndarray]:
 @pytest.fixture
 def fake_template() -> dict[str, np.ndarray]:
     return _fake_template()
+
+
+@pytest.fixture(scope="session")
+def anny_model():
+    from model.data.shapes import load_anny
+
+    return load_anny()
+
+
+@pytest.fixture(scope="session")
+def tiny_data(anny_model, tmp_path_factory):
+    """Tiny shape (48 bodies) and pose (the DeepMimic clips) data sets, built once."""
+    from model.data.poses import build_poses
+    from model.data.shapes import ShapeData, build_shapes
+
+    root = tmp_path_factory.mktemp("tiny-data")
+    build_shapes(48, seed=3, out=root / "shapes", model=anny_model)
+    build_poses(root / "poses", ShapeData(root / "shapes").template, seed=0)
+    return root

@@ -5,34 +5,25 @@ import pytest
 import torch
 
 from model.data.__main__ import main as data_cli
-from model.data.poses import build_poses, deepmimic_clips
-from model.data.shapes import ShapeData, build_shapes, load_anny, template_assets
+from model.data.poses import deepmimic_clips
+from model.data.shapes import ShapeData, build_shapes, template_assets
 from model.measure import measurements
 from model.rig import CANONICAL_JOINTS, Rig, mirror_poses
 from model.rotations import quat_to_matrix
 
-TINY = 24
+TINY = 48
 
 
 @pytest.fixture(scope="module")
-def anny_model():
-    return load_anny()
+def tiny_shapes(tiny_data):
+    return ShapeData(tiny_data / "shapes")
 
 
 @pytest.fixture(scope="module")
-def tiny_shapes(anny_model, tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "shapes"
-    build_shapes(TINY, seed=3, out=out, model=anny_model)
-    return ShapeData(out)
-
-
-@pytest.fixture(scope="module")
-def tiny_poses(tiny_shapes, tmp_path_factory):
+def tiny_poses(tiny_data):
     from model.data.poses import PoseData
 
-    out = tmp_path_factory.mktemp("data") / "poses"
-    build_poses(out, tiny_shapes.template, seed=0)
-    return PoseData(out)
+    return PoseData(tiny_data / "poses")
 
 
 def rig_of(template) -> Rig:

@@ -1,0 +1,182 @@
+"""The DSPP networks: an auto-encoder, a generator and a discriminator per domain.
+
+Auto-encoders and generators use PReLU; discriminators ReLU with spectral normalisation on every
+linear layer, and return logits (psi = sigmoid(logit)). Shapes are (B, V, 3) vertices in metres,
+poses (B, J, 3, 3) rotation matrices; codes and noise are (B, size).
+"""
+
+import itertools
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn.utils.parametrizations import spectral_norm
+
+from model.rig import CANONICAL_JOINTS
+from model.rotations import matrix_to_6d, sixd_to_matrix
+
+
+@dataclass
+class ModelConfig:
+    vertex_count: int = 13718
+    joint_count: int = len(CANONICAL_JOINTS)
+    shape_basis: int = 128  # PCA basis: the shape encoder's first and decoder's last layer
+    shape_latent: int = 32
+    shape_noise: int = 32
+    pose_latent: int = 16
+    pose_noise: int = 16
+    hidden: int = 256
+    discriminator: str = "code"  # "code" (DSPP) or "geometry" (the paper's baseline)
+    geometry_points: int = 2048  # vertices per step seen by the PointNet discriminator
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def mlp(sizes: list[int], spectral: bool = False) -> nn.Sequential:
+    """Linear layers with PReLU between them, or ReLU and spectral norm for discriminators."""
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+        linear = nn.Linear(n_in, n_out)
+        layers.append(spectral_norm(linear) if spectral else linear)
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU() if spectral else nn.PReLU(n_out))
+    return nn.Sequential(*layers)
+
+
+class ShapeAutoEncoder(nn.Module):
+    """f_shape and h_shape. The mesh enters through a fixed PCA basis of the training bodies
+    (whitened coefficients) and leaves through it, with non-linear layers in between."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        size, k = config.vertex_count * 3, config.shape_basis
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("basis", torch.zeros(k, size))  # orthonormal rows
+        self.register_buffer("coeff_std", torch.ones(k))
+        self.encoder = mlp([k, config.hidden, config.hidden, config.shape_latent])
+        self.decoder = mlp([config.shape_latent, config.hidden, config.hidden, k])
+
+    def set_basis(self, mean: torch.Tensor, basis: torch.Tensor, coeff_std: torch.Tensor):
+        self.mean.copy_(mean)
+        self.basis.copy_(basis)
+        self.coeff_std.copy_(coeff_std)
+
+    def project(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3) -> (B, K) whitened basis coefficients."""
+        return ((vertices.flatten(1) - self.mean) @ self.basis.T) / self.coeff_std
+
+    def unproject(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """(B, K) whitened coefficients -> (B, V, 3) vertices."""
+        return ((coeffs * self.coeff_std) @ self.basis + self.mean).unflatten(1, (-1, 3))
+
+    def unproject_points(self, coeffs: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """Only the vertices `index` of `unproject(coeffs)`: (B, P, 3)."""
+        basis = self.basis.unflatten(1, (-1, 3))[:, index].flatten(1)
+        mean = self.mean.unflatten(0, (-1, 3))[index].flatten()
+        return ((coeffs * self.coeff_std) @ basis + mean).unflatten(1, (-1, 3))
+
+    def encode(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.encoder(self.project(vertices))
+
+    def decode(self, code: torch.Tensor) -> torch.Tensor:
+        return self.unproject(self.decoder(code))
+
+
+class PoseAutoEncoder(nn.Module):
+    """f_pose and h_pose over joint rotations in the continuous 6D representation; decoded
+    poses are orthonormalised, so every joint gets a valid rotation."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        size = config.joint_count * 6
+        self.encoder = mlp([size, config.hidden, config.hidden, config.pose_latent])
+        self.decoder = mlp([config.pose_latent, config.hidden, config.hidden, size])
+
+    def encode(self, rotations: torch.Tensor) -> torch.Tensor:
+        return self.encoder(matrix_to_6d(rotations).flatten(1))
+
+    def decode(self, code: torch.Tensor) -> torch.Tensor:
+        return sixd_to_matrix(self.decoder(code).unflatten(1, (-1, 6)))
+
+
+class Generator(nn.Module):
+    """phi: noise z ~ N(0, I) -> a code of the auto-encoder's latent space."""
+
+    def __init__(self, noise: int, code: int, hidden: int):
+        super().__init__()
+        self.net = mlp([noise, hidden, hidden, code])
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
+class CodeDiscriminator(nn.Module):
+    """psi over codes: real (encoded data) against generated."""
+
+    def __init__(self, code: int, hidden: int):
+        super().__init__()
+        self.net = mlp([code, hidden, hidden, 1], spectral=True)
+
+    def forward(self, code: torch.Tensor) -> torch.Tensor:
+        return self.net(code)[:, 0]
+
+
+class PointDiscriminator(nn.Module):
+    """Geometry-space baseline for shapes: per-point features max-pooled over the points
+    (PointNet), then an MLP."""
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.points = mlp([3, 64, 128, hidden], spectral=True)
+        self.head = mlp([hidden, hidden, 1], spectral=True)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        features = torch.relu(self.points(points)).amax(dim=1)
+        return self.head(features)[:, 0]
+
+
+class RotationDiscriminator(nn.Module):
+    """Geometry-space baseline for poses: an MLP over the joints' rotation matrices."""
+
+    def __init__(self, joint_count: int, hidden: int):
+        super().__init__()
+        self.net = mlp([joint_count * 9, hidden, hidden, 1], spectral=True)
+
+    def forward(self, rotations: torch.Tensor) -> torch.Tensor:
+        return self.net(rotations.flatten(1))[:, 0]
+
+
+class DSPP(nn.Module):
+    """All six networks. Sampling is z -> generator -> decoder."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.shape_ae = ShapeAutoEncoder(c)
+        self.pose_ae = PoseAutoEncoder(c)
+        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden)
+        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden)
+        if c.discriminator == "code":
+            self.shape_disc = CodeDiscriminator(c.shape_latent, c.hidden)
+            self.pose_disc = CodeDiscriminator(c.pose_latent, c.hidden)
+        elif c.discriminator == "geometry":
+            self.shape_disc = PointDiscriminator(c.hidden)
+            self.pose_disc = RotationDiscriminator(c.joint_count, c.hidden)
+        else:
+            raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
+
+    def sample_shape_codes(self, z: torch.Tensor) -> torch.Tensor:
+        return self.shape_gen(z)
+
+    def sample_pose_codes(self, z: torch.Tensor) -> torch.Tensor:
+        return self.pose_gen(z)
+
+    def sample_shapes(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, shape_noise) -> (B, V, 3) rest-pose vertices in metres."""
+        return self.shape_ae.decode(self.shape_gen(z))
+
+    def sample_poses(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, pose_noise) -> (B, J, 3, 3) joint rotations."""
+        return self.pose_ae.decode(self.pose_gen(z))

@@ -1,0 +1,222 @@
+"""Training, the bundle format and its validation."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+import model.bundle as bundle_module
+from model.bundle import ASSETS, WEIGHTS, BundleError, load_bundle
+from model.train import main as train_cli
+
+TINY_CONFIG = """
+seed = 1
+[data]
+shapes = "{shapes}"
+poses = "{poses}"
+[model]
+shape_basis = 16
+shape_latent = 8
+shape_noise = 8
+pose_latent = 6
+pose_noise = 6
+hidden = 32
+geometry_points = 256
+[train]
+steps = {steps}
+batch_size = 16
+save_every = 20
+log_every = 5
+pca_bodies = 32
+eval_shapes = 8
+"""
+
+
+def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses",
+                                       steps=steps))
+    return path
+
+
+def run(tmp_path, config, name, *extra):
+    out, run_dir = tmp_path / name, tmp_path / "runs" / name
+    assert train_cli(["--config", str(config), "--out", str(out), "--run-dir", str(run_dir),
+                      "--device", "cpu", *extra]) == 0
+    return out, run_dir
+
+
+def log_rows(run_dir):
+    return list(csv.DictReader((run_dir / "train_log.csv").open()))
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_data, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    config = write_config(tmp, tiny_data, steps=60)
+    out, run_dir = run(tmp, config, "tiny")
+    return tmp, config, out, run_dir
+
+
+def test_a_short_run_lowers_both_reconstruction_losses(trained):
+    rows = log_rows(trained[3])
+    assert [int(r["step"]) for r in rows] == list(range(5, 61, 5))
+    first, last = rows[0], rows[-1]
+    assert float(last["shape_rec_mm"]) < 0.7 * float(first["shape_rec_mm"])
+    assert float(last["pose_rec"]) < 0.7 * float(first["pose_rec"])
+
+
+def test_bundle_records_training_and_held_out_errors(trained):
+    _, _, out, _ = trained
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["training"]["steps"] == 60
+    assert manifest["counts"] == {"vertices": 13718, "faces": 27420, "bones": 104}
+    test = manifest["metrics"]["reconstruction"]["test"]
+    assert test["shape_mean_mm"] > 0 and test["pose_mean_deg"] > 0
+    assert set(manifest["data"]) == {"shapes", "poses"}
+    for name in ("loss_shape.png", "loss_pose.png", "train_log.csv"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_loaded_bundle_gives_identical_samples(trained):
+    _, _, out, run_dir = trained
+    bundle = load_bundle(out)
+    state = torch.load(run_dir / "state.pt", weights_only=False)
+    from model.networks import DSPP
+
+    original = DSPP(bundle.model.config)
+    original.load_state_dict(state["model"])
+    original.eval()
+    z_shape = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
+    z_pose = torch.randn(4, 6, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        assert torch.equal(bundle.model.sample_shapes(z_shape), original.sample_shapes(z_shape))
+        poses = bundle.model.sample_poses(z_pose)
+        assert torch.equal(poses, original.sample_poses(z_pose))
+    # decoded poses are valid rotations
+    eye = torch.eye(3).expand_as(poses)
+    torch.testing.assert_close(poses @ poses.transpose(-1, -2), eye, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(poses), torch.ones(poses.shape[:2]), atol=1e-5,
+                               rtol=0)
+
+
+def test_regressed_skeleton_of_a_decoded_body_is_close_to_the_data(trained, tiny_data):
+    from model.data.shapes import ShapeData
+
+    bundle = load_bundle(trained[2])
+    shapes = ShapeData(tiny_data / "shapes")
+    vertices = torch.from_numpy(shapes.vertices[:4].copy())
+    heads = bundle.regress_bone_heads(vertices)
+    error_mm = (heads - torch.from_numpy(shapes.bone_heads[:4])).norm(dim=-1) * 1000
+    assert error_mm.mean() < 10.0
+
+
+def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path):
+    straight, _ = run(tmp_path, write_config(tmp_path, tiny_data, 40), "straight")
+    half_config = write_config(tmp_path, tiny_data, 20, "half.toml")
+    resumed, run_dir = run(tmp_path, half_config, "resumed")
+    assert torch.load(run_dir / "state.pt", weights_only=False)["step"] == 20
+    run(tmp_path, write_config(tmp_path, tiny_data, 40, "full.toml"), "resumed", "--resume")
+    assert [int(r["step"]) for r in log_rows(run_dir)] == list(range(5, 41, 5))
+    a, b = load_file(straight / WEIGHTS), load_file(resumed / WEIGHTS)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a), "resumed run differs from a straight run"
+
+
+def test_resume_without_state_is_a_clear_error(tiny_data, tmp_path, capsys):
+    config = write_config(tmp_path, tiny_data, 10)
+    assert train_cli(["--config", str(config), "--out", str(tmp_path / "b"), "--run-dir",
+                      str(tmp_path / "nothing"), "--resume"]) == 2
+    assert "no run state" in capsys.readouterr().err
+
+
+def copy_bundle(src, dst):
+    dst.mkdir()
+    for path in src.iterdir():
+        (dst / path.name).write_bytes(path.read_bytes())
+    return dst
+
+
+def test_missing_tensor_is_named(trained, tmp_path):
+    bundle = copy_bundle(trained[2], tmp_path / "b")
+    tensors = load_file(bundle / WEIGHTS)
+    tensors.pop("pose_gen.net.0.weight")
+    save_file(tensors, bundle / WEIGHTS)
+    with pytest.raises(BundleError, match=r"weights.safetensors: missing tensor "
+                                          r"'pose_gen.net.0.weight'"):
+        load_bundle(bundle)
+
+
+def test_wrong_shape_is_named(trained, tmp_path):
+    bundle = copy_bundle(trained[2], tmp_path / "b")
+    tensors = load_file(bundle / ASSETS)
+    tensors["faces"] = tensors["faces"][:-1].contiguous()
+    save_file(tensors, bundle / ASSETS)
+    with pytest.raises(BundleError, match=r"assets.safetensors: tensor 'faces' has shape "
+                                          r"\[27419, 3\], the manifest says \[27420, 3\]"):
+        load_bundle(bundle)
+
+
+def test_truncated_file_is_named(trained, tmp_path):
+    bundle = copy_bundle(trained[2], tmp_path / "b")
+    data = (bundle / WEIGHTS).read_bytes()
+    (bundle / WEIGHTS).write_bytes(data[: len(data) // 2])
+    with pytest.raises(BundleError) as error:
+        load_bundle(bundle)
+    message = str(error.value)
+    assert "weights.safetensors" in message and "truncated" in message
+    assert "\n" not in message
+
+
+def test_missing_file_is_named(trained, tmp_path):
+    bundle = copy_bundle(trained[2], tmp_path / "b")
+    (bundle / ASSETS).unlink()
+    with pytest.raises(BundleError, match="assets.safetensors: file missing"):
+        load_bundle(bundle)
+
+
+def test_interrupted_save_keeps_the_previous_bundle(trained, tmp_path, monkeypatch):
+    target = copy_bundle(trained[2], tmp_path / "bundle")
+    before = load_bundle(target).bundle_id
+    real_save = bundle_module.save_file
+    calls = []
+
+    def dying_save(tensors, path):
+        calls.append(path)
+        if len(calls) == 2:  # the weights are written, then the process dies
+            raise KeyboardInterrupt
+        real_save(tensors, path)
+
+    monkeypatch.setattr(bundle_module, "save_file", dying_save)
+    b = load_bundle(target)
+    with pytest.raises(KeyboardInterrupt):
+        bundle_module.save_bundle(target, b.model, b.assets, b.manifest["bone_names"],
+                                  {"note": "never lands"})
+    assert load_bundle(target).bundle_id == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"]  # no debris left
+
+
+def test_geometry_discriminator_baseline_trains(tiny_data, tmp_path):
+    out, _ = run(tmp_path, write_config(tmp_path, tiny_data, 10), "geometry",
+                 "--discriminator", "geometry")
+    bundle = load_bundle(out)
+    assert bundle.manifest["model"]["discriminator"] == "geometry"
+    assert type(bundle.model.shape_disc).__name__ == "PointDiscriminator"
+
+
+def test_data_parallel_with_two_gloo_processes(tiny_data, tmp_path):
+    config = write_config(tmp_path, tiny_data, 10)
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+         "--master_port", "29517", "-m", "model.train", "--config", str(config), "--out",
+         str(out), "--run-dir", str(tmp_path / "runs" / "ddp"), "--device", "cpu"],
+        capture_output=True, text=True, timeout=300, env=env, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert load_bundle(out).manifest["training"]["steps"] == 10
