@@ -112,14 +112,35 @@ class Generator(nn.Module):
 
 
 class CodeDiscriminator(nn.Module):
-    """psi over codes: real (encoded data) against generated."""
+    """psi over codes: real (encoded data) against generated.
 
-    def __init__(self, code: int, hidden: int):
+    Codes are standardised by running statistics of the real codes first: the auto-encoder's
+    latent scale is arbitrary (often a few hundredths), and a spectrally normalised (1-Lipschitz)
+    network over so small a range cannot tell anything apart, which lets the generator collapse.
+    """
+
+    def __init__(self, code: int, hidden: int, momentum: float = 0.01):
         super().__init__()
         self.net = mlp([code, hidden, hidden, 1], spectral=True)
+        self.momentum = momentum
+        self.register_buffer("code_mean", torch.zeros(code))
+        self.register_buffer("code_std", torch.ones(code))
+        self.register_buffer("observed", torch.zeros((), dtype=torch.long))
+
+    @torch.no_grad()
+    def observe(self, real_codes: torch.Tensor) -> None:
+        """Update the running mean and standard deviation with a batch of real codes."""
+        mean, std = real_codes.mean(0), real_codes.std(0).clamp_min(1e-6)
+        if self.observed == 0:
+            self.code_mean.copy_(mean)
+            self.code_std.copy_(std)
+        else:
+            self.code_mean.lerp_(mean, self.momentum)
+            self.code_std.lerp_(std, self.momentum)
+        self.observed += 1
 
     def forward(self, code: torch.Tensor) -> torch.Tensor:
-        return self.net(code)[:, 0]
+        return self.net((code - self.code_mean) / self.code_std)[:, 0]
 
 
 class PointDiscriminator(nn.Module):

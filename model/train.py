@@ -190,6 +190,9 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     with torch.no_grad():
         (real_s, fake_s), (real_p, fake_p) = discriminator_inputs(
             model, coeffs, rotations, z_shape, z_pose, points)
+        for disc, real in ((model.shape_disc, real_s), (model.pose_disc, real_p)):
+            if hasattr(disc, "observe"):
+                disc.observe(real)
     # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit)
     d_shape = F.softplus(-model.shape_disc(real_s)).mean() + F.softplus(model.shape_disc(fake_s)).mean()
     d_pose = F.softplus(-model.pose_disc(real_p)).mean() + F.softplus(model.pose_disc(fake_p)).mean()

@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     preview.add_argument("--poses", type=Path, default=DEFAULT_ROOT / "poses")
     preview.add_argument("--out", type=Path, default=Path("docs/images"))
     preview.add_argument("--seed", type=int, default=0)
+    preview.add_argument("--bundle", type=Path, help="render this bundle's samples instead")
 
     args = parser.parse_args(argv)
     try:
@@ -71,9 +72,11 @@ def run(args) -> int:
                            mirror=not args.no_mirror)
         print(f"{meta['count']} poses in {args.out}, splits {meta['splits']}")
     elif args.command == "preview":
-        from model.data.preview import preview
+        from model.data.preview import preview, preview_bundle
 
-        for path in preview(args.shapes, args.poses, args.out, seed=args.seed):
+        paths = (preview_bundle(args.bundle, args.out, seed=args.seed) if args.bundle
+                 else preview(args.shapes, args.poses, args.out, seed=args.seed))
+        for path in paths:
             print(f"wrote {path}")
     return 0
 

@@ -21,8 +21,10 @@ def atomic_directory(out: Path):
     try:
         yield tmp
         for path in tmp.iterdir():
+            path.chmod(0o644)
             with open(path, "rb") as handle:
                 os.fsync(handle.fileno())
+        tmp.chmod(0o755)
         old = None
         if out.exists():
             old = out.with_name(f".{out.name}.old")

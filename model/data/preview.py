@@ -103,3 +103,26 @@ def _spread_over_clips(poses: PoseData, index: np.ndarray, count: int, rng) -> n
         candidates = index[poses.clip[index] == clip]
         picked.append(rng.choice(candidates))
     return np.array(picked)
+
+
+def preview_bundle(bundle_dir: Path, out: Path, count: int = 24, seed: int = 0) -> list[Path]:
+    """Contact sheets of a bundle's samples: rest shapes, and humans (shape + pose)."""
+    from model.bundle import load_bundle
+    from model.humans import HumanModel
+
+    humans = HumanModel(load_bundle(bundle_dir))
+    seeds = list(range(seed, seed + count))
+    shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds))
+    poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds))
+    faces = humans.faces.numpy()
+    m = shapes.measurements
+    titles = [f"seed {s}: {h:.2f} m, {w:.0f} kg" for s, h, w in
+              zip(seeds, m["height_m"].tolist(), m["mass_kg"].tolist(), strict=True)]
+    rest = place_on_ground(shapes.rest_vertices).numpy()
+    contact_sheet(rest, faces, titles, out / "samples_shapes.png",
+                  title=f"{count} sampled shapes (z -> generator -> decoder), bundle "
+                        f"{humans.bundle.bundle_id}")
+    posed = humans.pose_vertices(shapes, poses).numpy()
+    contact_sheet(posed, faces, [f"seed {s}" for s in seeds], out / "samples_humans.png",
+                  title=f"{count} sampled humans (sampled shape skinned with a sampled pose)")
+    return [out / "samples_shapes.png", out / "samples_humans.png"]

@@ -1,0 +1,154 @@
+"""Humans from a bundle: sample, decode, encode, interpolate and pose. No HTTP here.
+
+Noise is drawn on the CPU from a generator seeded per sample (sample i of a request with seed s
+uses seed s + i), so a seed gives the same human alone or in a batch (to float rounding: batched
+matrix products may differ in the last bit), on any device.
+"""
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from model.bundle import Bundle
+from model.measure import measurements
+from model.rig import CANONICAL_JOINTS
+from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
+
+Timer = Callable[[str, str], contextlib.AbstractContextManager]
+
+
+def no_timer(network: str, op: str) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext()
+
+
+@dataclass
+class Shapes:
+    codes: torch.Tensor  # (B, shape_latent)
+    rest_vertices: torch.Tensor  # (B, V, 3), metres, Anny axes
+    bone_heads: torch.Tensor  # (B, J, 3)
+    measurements: dict[str, torch.Tensor]  # height_m, waist_m, mass_kg: (B,)
+
+
+@dataclass
+class Poses:
+    codes: torch.Tensor  # (B, pose_latent)
+    quats: torch.Tensor  # (B, C, 4) unit quaternions (w, x, y, z), w >= 0
+
+
+class HumanModel:
+    def __init__(self, bundle: Bundle, device: str | torch.device = "cpu", timer: Timer = no_timer):
+        self.bundle = bundle
+        self.device = torch.device(device)
+        self.net = bundle.model.to(self.device).eval()
+        self.config = self.net.config
+        self.rig = bundle.rig().to(self.device)
+        self.faces = bundle.assets["faces"].long().to(self.device)
+        self.waist_loop = bundle.assets["waist_loop"].long().to(self.device)
+        self.timer = timer
+        self.joints = list(CANONICAL_JOINTS)
+
+    # --- noise and codes -------------------------------------------------------------------
+
+    def noise(self, seeds: list[int], size: int, truncation: float, offset: int = 0):
+        """(B, size) z ~ N(0, I) * truncation, one CPU generator per seed."""
+        rows = []
+        for seed in seeds:
+            generator = torch.Generator().manual_seed(seed)
+            if offset:
+                torch.randn(offset, generator=generator)
+            rows.append(torch.randn(size, generator=generator))
+        return (torch.stack(rows) * truncation).to(self.device)
+
+    @torch.no_grad()
+    def shape_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0) -> torch.Tensor:
+        z = self.noise(seeds, self.config.shape_noise, truncation)
+        with self.timer("shape", "sample"):
+            return self.net.shape_gen(z)
+
+    @torch.no_grad()
+    def pose_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0) -> torch.Tensor:
+        # The pose noise follows the shape noise in each seed's stream.
+        z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
+        with self.timer("pose", "sample"):
+            return self.net.pose_gen(z)
+
+    # --- decoding --------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def decode_shapes(self, codes: torch.Tensor) -> Shapes:
+        codes = codes.to(self.device, torch.float32)
+        with self.timer("shape", "decode"):
+            vertices = self.net.shape_ae.decode(codes)
+            heads = self.bundle.regress_bone_heads(vertices)
+        return Shapes(codes, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+
+    @torch.no_grad()
+    def decode_poses(self, codes: torch.Tensor) -> Poses:
+        codes = codes.to(self.device, torch.float32)
+        with self.timer("pose", "decode"):
+            quats = matrix_to_quat(self.net.pose_ae.decode(codes))
+        return Poses(codes, quats)
+
+    def mean_shape(self) -> Shapes:
+        """The mean training body (the centre of the shape basis), as a batch of one."""
+        vertices = self.net.shape_ae.mean.unflatten(0, (-1, 3))[None]
+        with torch.no_grad():
+            code = self.net.shape_ae.encode(vertices)
+        heads = self.bundle.regress_bone_heads(vertices)
+        return Shapes(code, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+
+    @torch.no_grad()
+    def pose_vertices(self, shapes: Shapes, poses: Poses) -> torch.Tensor:
+        """(B, V, 3) posed bodies standing on z = 0 (linear blend skinning)."""
+        rest, heads = shapes.rest_vertices, shapes.bone_heads
+        if len(rest) == 1 and len(poses.quats) > 1:
+            rest = rest.expand(len(poses.quats), -1, -1)
+            heads = heads.expand(len(poses.quats), -1, -1)
+        with self.timer("shape", "skin"):
+            return self.rig.skin(rest, heads, poses.quats)
+
+    # --- encoding (reconstruction) -----------------------------------------------------------
+
+    @torch.no_grad()
+    def reconstruct_shapes(self, vertices: torch.Tensor) -> tuple[Shapes, dict[str, torch.Tensor]]:
+        """Encode and decode (B, V, 3) rest bodies; per-body vertex errors in mm."""
+        vertices = vertices.to(self.device, torch.float32)
+        with self.timer("shape", "encode"):
+            codes = self.net.shape_ae.encode(vertices)
+        shapes = self.decode_shapes(codes)
+        error_mm = (shapes.rest_vertices - vertices).norm(dim=-1) * 1000.0
+        return shapes, {"mean_mm": error_mm.mean(-1), "max_mm": error_mm.amax(-1)}
+
+    @torch.no_grad()
+    def reconstruct_poses(self, quats: torch.Tensor) -> tuple[Poses, torch.Tensor]:
+        """Encode and decode (B, C, 4) poses; per-joint geodesic errors (B, C) in degrees."""
+        rotations = quat_to_matrix(quats.to(self.device, torch.float32))
+        with self.timer("pose", "encode"):
+            codes = self.net.pose_ae.encode(rotations)
+        poses = self.decode_poses(codes)
+        return poses, geodesic_deg(quat_to_matrix(poses.quats), rotations)
+
+
+def interpolate_codes(start: torch.Tensor, end: torch.Tensor, steps: int,
+                      method: str = "linear") -> torch.Tensor:
+    """(steps, L) codes from `start` to `end` (both included). `slerp` turns the direction along
+    the great circle and moves the norm linearly, which keeps codes off the low-density centre."""
+    t = torch.linspace(0.0, 1.0, steps, dtype=start.dtype, device=start.device)[:, None]
+    if method == "linear":
+        return start + t * (end - start)
+    if method != "slerp":
+        raise ValueError(f"method must be 'linear' or 'slerp', got {method!r}")
+    n0, n1 = start.norm(), end.norm()
+    if n0 < 1e-8 or n1 < 1e-8:
+        return start + t * (end - start)
+    u0, u1 = start / n0, end / n1
+    omega = torch.arccos((u0 @ u1).clamp(-1.0, 1.0))
+    if omega < 1e-6:
+        direction = u0 + t * (u1 - u0)
+    else:
+        direction = (torch.sin((1 - t) * omega) * u0 + torch.sin(t * omega) * u1) / torch.sin(omega)
+    result = direction * (n0 + t * (n1 - n0))
+    result[0], result[-1] = start, end  # exact end points
+    return result
