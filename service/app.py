@@ -1,28 +1,52 @@
-"""The ASGI app, `service.app:app`.
+"""The ASGI app, `service.app:app`: routers, error handlers, middleware, and a lifespan that
+loads the bundle in the background."""
 
-Until the model routes land this serves liveness and readiness only: ready once a bundle exists.
-"""
+import logging
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from fastapi.responses import JSONResponse
 
+from service.errors import install_error_handlers
+from service.middleware import RequestMetrics, UploadLimit
+from service.routes import health, interpolate, reconstruct, sample
 from service.settings import Settings
+from service.state import ServiceState
 
-settings = Settings()
-app = FastAPI(title="DSPP humans", version="0.1.0")
-
-
-@app.get("/healthz")
-def healthz() -> dict:
-    return {"status": "ok"}
+DESCRIPTION = """Random 3D humans, shapes and poses from DSPP deep priors (Hu, Shum, Mucherino,
+MIG 2019), as engine-ready glTF (GLB) or JSON. Errors are `{"error": {"code", "message"}}`."""
 
 
-@app.get("/readyz")
-def readyz():
-    manifest = settings.bundle / "manifest.json"
-    if not manifest.exists():
-        return JSONResponse(status_code=503, content={"error": {
-            "code": "bundle_missing",
-            "message": f"No checkpoint bundle at {settings.bundle}; train one with "
-                       "`./dev.sh train` or set DSPP_BUNDLE."}})
-    return {"status": "ready"}
+def create_app(settings: Settings | None = None, load: bool = True) -> FastAPI:
+    settings = settings or Settings()
+    state = ServiceState(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if load:
+            state.start_loading()
+        yield
+
+    app = FastAPI(title="DSPP humans", version="1.0.0", description=DESCRIPTION,
+                  lifespan=lifespan)
+    app.state.service = state
+    install_error_handlers(app)
+    for module in (health, sample, reconstruct, interpolate):
+        app.include_router(module.router)
+    app.add_middleware(UploadLimit, max_mb=settings.max_upload_mb)
+    app.add_middleware(RequestMetrics)
+    return app
+
+
+def configure_logging() -> None:
+    """Our loggers print their message alone (the access log is already JSON)."""
+    logger = logging.getLogger("dspp")
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+
+
+configure_logging()
+app = create_app()

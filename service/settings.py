@@ -3,6 +3,7 @@
 from pathlib import Path
 from typing import Literal
 
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -12,5 +13,14 @@ class Settings(BaseSettings):
     bundle: Path = Path("checkpoints/default")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     host: str = "127.0.0.1"
-    port: int = 8000
-    max_upload_mb: float = 20.0
+    port: int = Field(8000, ge=1, le=65535)
+    max_upload_mb: float = Field(20.0, gt=0)
+    torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
+    log_level: str = "info"
+
+    def resolved_device(self) -> str:
+        if self.device == "auto":
+            import torch
+
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        return self.device

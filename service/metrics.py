@@ -1,0 +1,42 @@
+"""Prometheus metrics, names fixed in DESIGN.md."""
+
+import time
+from contextlib import contextmanager
+
+from prometheus_client import Gauge, Histogram
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0,
+                   2.5, 5.0, 10.0)
+
+REQUEST_DURATION = Histogram("dspp_http_request_duration_seconds", "HTTP request latency",
+                             ["route", "method", "status"], buckets=LATENCY_BUCKETS)
+INFERENCE = Histogram("dspp_inference_seconds", "Time in the networks and skinning",
+                      ["network", "op", "device"], buckets=LATENCY_BUCKETS)
+ENCODE = Histogram("dspp_encode_seconds", "GLB/JSON encoding time", ["format"],
+                   buckets=LATENCY_BUCKETS)
+BATCH_SIZE = Histogram("dspp_batch_size", "Humans, shapes or poses per request",
+                       buckets=(1, 2, 4, 8, 16, 32, 64))
+MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"])
+
+
+def inference_timer(device: str):
+    """A timer for model.humans.HumanModel that observes dspp_inference_seconds."""
+
+    @contextmanager
+    def timer(network: str, op: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            INFERENCE.labels(network, op, device).observe(time.perf_counter() - start)
+
+    return timer
+
+
+@contextmanager
+def encode_timer(fmt: str):
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        ENCODE.labels(fmt).observe(time.perf_counter() - start)

@@ -1,0 +1,116 @@
+"""POST /v1/sample: random humans, shapes or poses."""
+
+import secrets
+
+from fastapi import APIRouter, Request, Response
+
+from model.humans import Poses, Shapes
+from service.encode import (
+    GLB_TYPE,
+    JSON_TYPE,
+    choose_format,
+    measurement_dicts,
+    pose_dicts,
+    samples_document,
+)
+from service.errors import ApiError
+from service.gltf import HumanGeometry, encode_humans, encode_shapes
+from service.metrics import BATCH_SIZE, encode_timer
+from service.schemas import ErrorResponse, SampleRequest, SampleResponse
+from service.state import ReadyState, ServiceState
+
+router = APIRouter(tags=["generate"])
+
+RESPONSES = {
+    200: {"content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}},
+                      JSON_TYPE: {"schema": SampleResponse.model_json_schema()}},
+          "description": "GLB (one scene, humans side by side) or JSON samples"},
+    406: {"model": ErrorResponse, "description": "Accept admits neither GLB nor JSON"},
+    422: {"model": ErrorResponse, "description": "unknown field or out-of-range value"},
+    503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
+}
+
+
+def glb_response(body: bytes, name: str) -> Response:
+    return Response(body, media_type=GLB_TYPE,
+                    headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
+
+
+def json_response(body: bytes) -> Response:
+    return Response(body, media_type=JSON_TYPE)
+
+
+def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGeometry]:
+    measurements = measurement_dicts(shapes.measurements)
+    count = len(seeds)
+    rest = shapes.rest_vertices.expand(count, -1, -1).cpu().numpy()
+    heads = shapes.bone_heads.expand(count, -1, -1).cpu().numpy()
+    quats = None if poses is None else poses.quats.cpu().numpy()
+    return [HumanGeometry(rest[i], heads[i], None if quats is None else quats[i],
+                          {"seed": seed, "measurements": measurements[min(i, len(measurements) - 1)]})
+            for i, seed in enumerate(seeds)]
+
+
+def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
+    humans = state.humans
+    seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
+    seeds = [seed + i for i in range(body.count)]
+    BATCH_SIZE.observe(body.count)
+    shapes = poses = None
+    if body.what in ("human", "shape"):
+        shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds, body.truncation))
+    if body.what in ("human", "pose"):
+        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, body.truncation))
+    with_body = body.what == "pose" and (body.with_body or fmt == "glb")
+    if with_body:
+        shapes = humans.mean_shape()
+    name = f"{body.what}-{seed}" + (f"-x{body.count}" if body.count > 1 else "")
+
+    if fmt == "glb":
+        with encode_timer("glb"):
+            if body.what == "shape":
+                data = encode_shapes(state.glb, human_geometries(shapes, None, seeds))
+            else:
+                data = encode_humans(state.glb, human_geometries(shapes, poses, seeds))
+        return glb_response(data, name)
+
+    with encode_timer("json"):
+        latents = {}
+        if body.what in ("human", "shape"):
+            latents["shape"] = shapes.codes
+        if poses is not None:
+            latents["pose"] = poses.codes
+        vertices = None
+        if body.what == "shape":
+            vertices = shapes.rest_vertices
+        elif body.what == "human" or with_body:
+            vertices = humans.pose_vertices(shapes, poses)
+        document = samples_document(
+            state.bundle.bundle_id, seeds, latents, vertices=vertices,
+            poses=None if poses is None else pose_dicts(poses.quats, humans.joints),
+            measurements=None if shapes is None or with_body else
+            measurement_dicts(shapes.measurements))
+    return json_response(document)
+
+
+@router.post("/v1/sample", responses=RESPONSES, response_class=Response)
+def sample(body: SampleRequest, request: Request,
+           state: ReadyState) -> Response:
+    """Random humans (a sampled shape skinned with a sampled pose), shapes (rest pose) or poses.
+
+    Same seed, same bundle, same device: the same bytes. Sample i of a request uses seed + i.
+    GLB humans are skinned meshes whose skeleton nodes carry the pose; JSON vertices are in
+    Anny axes (Z-up, metres): posed and standing on z = 0 for humans, rest pose for shapes.
+    """
+    default = "json" if body.what == "pose" else "glb"
+    fmt = choose_format(body.format, request.headers.get("accept"), default)
+    if fmt is None:
+        raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
+    return run_sample(state, body, fmt)
+
+
+def warm_up(state: ServiceState) -> None:
+    """One request of each kind, so the first real one does not pay for lazy initialisation."""
+    for what in ("human", "shape", "pose"):
+        for fmt in ("glb", "json"):
+            run_sample(state, SampleRequest(what=what, seed=0, format=fmt), fmt)

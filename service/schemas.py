@@ -1,0 +1,103 @@
+"""Request and response models. Unknown fields, out-of-range numbers and NaN/Inf are 422s."""
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Seed = Annotated[int, Field(ge=0, le=2**63 - 1, description="non-negative integer")]
+Format = Literal["glb", "json"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class SampleRequest(Strict):
+    what: Literal["human", "shape", "pose"] = Field("human", description="what to sample")
+    count: int = Field(1, ge=1, le=64)
+    seed: Seed | None = Field(None, description="sample i uses seed + i; random when absent")
+    truncation: float = Field(1.0, gt=0.0, le=4.0, description="scale of z ~ N(0, I)")
+    format: Format | None = Field(None, description="default: glb, or json for poses; "
+                                  "without it the Accept header decides")
+    with_body: bool = Field(False, description="pose only: also return the mean body in the "
+                            "sampled pose")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"}]})
+
+
+class ShapeInput(Strict):
+    what: Literal["shape"]
+    vertices: list[Annotated[list[Finite], Field(min_length=3, max_length=3)]] = Field(
+        description="rest-pose vertices in the template order, metres, Anny axes (Z-up)")
+
+
+class PoseInput(Strict):
+    what: Literal["pose"]
+    rotations: dict[str, Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
+        description="unit quaternion (w, x, y, z) per canonical joint; absent joints: identity")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"what": "pose", "rotations": {"lowerarm01.L": [0.92388, 0.0, 0.38268, 0.0]}}]})
+
+
+ReconstructJson = Annotated[ShapeInput | PoseInput, Field(discriminator="what")]
+
+
+class Endpoint(Strict):
+    seed: Seed | None = None
+    latent: list[Finite] | None = Field(None, min_length=1, max_length=1024)
+
+    @model_validator(mode="after")
+    def one_of(self):
+        if (self.seed is None) == (self.latent is None):
+            raise ValueError("give exactly one of seed or latent")
+        return self
+
+
+class InterpolateRequest(Strict):
+    what: Literal["shape", "pose", "human"] = "shape"
+    start: Endpoint
+    end: Endpoint
+    steps: int = Field(8, ge=2, le=64)
+    method: Literal["linear", "slerp"] = "linear"
+    truncation: float = Field(1.0, gt=0.0, le=4.0)
+    format: Format = "json"
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "steps": 8,
+                      "method": "slerp", "format": "json"}]})
+
+
+class JointRotation(BaseModel):
+    quat: list[float] = Field(description="(w, x, y, z)")
+    euler_xyz_deg: list[float] = Field(description="intrinsic XYZ Euler angles, degrees")
+
+
+class Measurements(BaseModel):
+    height_m: float
+    waist_m: float
+    mass_kg: float
+
+
+class Sample(BaseModel):
+    seed: int | None
+    latent: dict[str, list[float]]
+    vertices: list[list[float]] | None = None
+    pose: dict[str, JointRotation] | None = None
+    measurements: Measurements | None = None
+
+
+class SampleResponse(BaseModel):
+    model: str
+    samples: list[Sample]
+
+
+class ErrorBody(BaseModel):
+    code: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorBody

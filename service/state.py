@@ -1,0 +1,72 @@
+"""The loaded model, shared by the routes; loaded in the background so /healthz answers at once
+and /readyz says 503 until the bundle is loaded and warmed up."""
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Annotated
+
+import torch
+from fastapi import Depends, Request
+
+from model.bundle import Bundle, BundleError, load_bundle
+from model.humans import HumanModel
+from service.errors import ApiError
+from service.gltf import GlbTemplate
+from service.metrics import MODEL_INFO, inference_timer
+from service.settings import Settings
+
+log = logging.getLogger("dspp.service")
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    humans: HumanModel | None = None
+    glb: GlbTemplate | None = None
+    error: str | None = None
+    topology: tuple[bytes, str] | None = None  # the /v1/topology body and ETag, built once
+    ready: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def bundle(self) -> Bundle:
+        return self.humans.bundle
+
+    def load(self) -> None:
+        """Load the bundle, pre-encode the template and warm the networks up."""
+        try:
+            torch.set_num_threads(self.settings.torch_threads)
+            device = self.settings.resolved_device()
+            bundle = load_bundle(self.settings.bundle, device)
+            self.humans = HumanModel(bundle, device, timer=inference_timer(device))
+            self.glb = GlbTemplate.from_bundle(bundle)
+            from service.routes.sample import warm_up
+
+            warm_up(self)
+            MODEL_INFO.labels(bundle.bundle_id, device).set(1)
+            self.ready.set()
+            log.info("ready: bundle %s on %s", bundle.bundle_id, device)
+        except (BundleError, OSError, RuntimeError, ValueError) as error:
+            self.error = str(error)
+            log.error("cannot load the bundle: %s", error)
+
+    def start_loading(self) -> threading.Thread:
+        thread = threading.Thread(target=self.load, name="load-bundle", daemon=True)
+        thread.start()
+        return thread
+
+
+def get_state(request: Request) -> ServiceState:
+    return request.app.state.service
+
+
+def ready_state(request: Request) -> ServiceState:
+    """Dependency of the model routes: 503 until the bundle is loaded."""
+    state = get_state(request)
+    if not state.ready.is_set():
+        reason = state.error or "the bundle is still loading"
+        raise ApiError(503, "not_ready", f"The model is not ready: {reason}.")
+    return state
+
+
+ReadyState = Annotated[ServiceState, Depends(ready_state)]

@@ -1,0 +1,432 @@
+"""GLB encoding: container layout, axes, skinning as an engine computes it, morph sequences, and
+the Khronos glTF validator."""
+
+import json
+import struct
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
+
+from model.data.poses import PoseData
+from model.data.shapes import ShapeData
+from model.rig import Rig
+from service.gltf import (
+    ANNY_TO_GLTF,
+    SPACING_M,
+    GlbTemplate,
+    HumanGeometry,
+    encode_humans,
+    encode_morph_sequence,
+    encode_shapes,
+    posed_lowest_y,
+    quat_matrices,
+    quats_to_gltf,
+    to_gltf_axes,
+    truncate_influences,
+    truncation_error_mm,
+    vertex_normals,
+)
+
+VERTICES, FACES, BONES = 13718, 27420, 104
+COMPONENTS = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+WIDTHS = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+# ---- a tiny GLB reader ----------------------------------------------------------------------
+
+def read_glb(data: bytes) -> tuple[dict, bytes]:
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    assert (magic, version, length) == (0x46546C67, 2, len(data))
+    json_length, json_type = struct.unpack_from("<II", data, 12)
+    assert json_type == 0x4E4F534A and json_length % 4 == 0
+    text = data[20:20 + json_length]
+    bin_length, bin_type = struct.unpack_from("<II", data, 20 + json_length)
+    assert bin_type == 0x004E4942 and bin_length % 4 == 0
+    assert 28 + json_length + bin_length == len(data)
+    return json.loads(text), data[28 + json_length:]
+
+
+def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    accessor = gltf["accessors"][index]
+    view = gltf["bufferViews"][accessor["bufferView"]]
+    assert "byteStride" not in view
+    dtype, width = COMPONENTS[accessor["componentType"]], WIDTHS[accessor["type"]]
+    start = view["byteOffset"] + accessor.get("byteOffset", 0)
+    array = np.frombuffer(binary, dtype, accessor["count"] * width, start)
+    return array.reshape(accessor["count"], width) if width > 1 else array
+
+
+def node_matrix(node: dict) -> np.ndarray:
+    """The local matrix T R S of a glTF node (column vectors)."""
+    matrix = np.eye(4)
+    x, y, z, w = node.get("rotation", [0.0, 0.0, 0.0, 1.0])
+    matrix[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    matrix[:3, :3] *= node.get("scale", [1.0, 1.0, 1.0])
+    matrix[:3, 3] = node.get("translation", [0.0, 0.0, 0.0])
+    return matrix
+
+
+def global_matrices(gltf: dict) -> dict[int, np.ndarray]:
+    matrices = {}
+
+    def visit(index, parent):
+        matrices[index] = parent @ node_matrix(gltf["nodes"][index])
+        for child in gltf["nodes"][index].get("children", []):
+            visit(child, matrices[index])
+
+    for root in gltf["scenes"][gltf.get("scene", 0)]["nodes"]:
+        visit(root, np.eye(4))
+    return matrices
+
+
+def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+    """Posed vertices (V, 3) as the glTF spec says an engine computes them: per influence, the
+    joint's global matrix times its inverse bind matrix, blended by the weights."""
+    node = gltf["nodes"][mesh_node]
+    skin = gltf["skins"][node["skin"]]
+    attributes = gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
+    matrices = global_matrices(gltf)
+    inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
+    joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
+                               for joint, ibm in zip(skin["joints"], inverse_bind)])
+    positions = accessor_array(gltf, binary, attributes["POSITION"]).astype(np.float64)
+    points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
+    posed = np.zeros_like(positions)
+    for k in range(2):
+        joints = accessor_array(gltf, binary, attributes[f"JOINTS_{k}"]).astype(np.int64)
+        weights = accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"]).astype(np.float64)
+        for slot in range(4):
+            moved = np.einsum("vij,vj->vi", joint_matrices[joints[:, slot]], points)[:, :3]
+            posed += weights[:, slot, None] * moved
+    return posed
+
+
+def human_mesh_nodes(gltf: dict) -> list[int]:
+    return [i for i, node in enumerate(gltf["nodes"]) if "skin" in node]
+
+
+# ---- fixtures -------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def shapes(tiny_data):
+    return ShapeData(tiny_data / "shapes")
+
+
+@pytest.fixture(scope="module")
+def poses(tiny_data):
+    return PoseData(tiny_data / "poses")
+
+
+@pytest.fixture(scope="module")
+def template(shapes):
+    return GlbTemplate.from_assets(shapes.template, shapes.template["bone_names"])
+
+
+@pytest.fixture(scope="module")
+def bodies(shapes, poses):
+    """Three bodies in three training poses from different clips, with numpy extras."""
+    train = poses.split("train")
+    picks = train[np.linspace(0, len(train) - 1, 3).astype(int)]
+    return [HumanGeometry(np.array(shapes.vertices[i]), shapes.bone_heads[i], poses.quats[p],
+                          {"height_m": shapes.params["height_m"][i], "index": np.int64(i)})
+            for i, p in zip(range(3), picks)]
+
+
+@pytest.fixture(scope="module")
+def rig_truncated(template):
+    return template.rigs()[1]
+
+
+def rig_posed(rig: Rig, body: HumanGeometry) -> np.ndarray:
+    """The body posed by model.rig (root left in place), converted to glTF axes."""
+    with torch.no_grad():
+        posed = rig.skin(torch.as_tensor(body.rest_vertices[None]),
+                         torch.as_tensor(body.bone_heads[None]),
+                         torch.as_tensor(body.pose_quats[None]), on_ground=False)[0]
+    return to_gltf_axes(posed.numpy()).astype(np.float64)
+
+
+# ---- container and template -----------------------------------------------------------------
+
+def test_axes_matrix_is_a_proper_rotation():
+    assert np.allclose(ANNY_TO_GLTF @ ANNY_TO_GLTF.T, np.eye(3))
+    assert np.isclose(np.linalg.det(ANNY_TO_GLTF), 1.0)
+    up, forward, left = to_gltf_axes(np.array([[0, 0, 1.0], [0, -1.0, 0], [1.0, 0, 0]]))
+    assert up.tolist() == [0, 1, 0] and forward.tolist() == [0, 0, 1] and left.tolist() == [1, 0, 0]
+    # A quarter turn about Anny's up axis is a quarter turn about glTF's up axis.
+    half = np.sqrt(0.5)
+    assert np.allclose(quats_to_gltf(np.array([half, 0, 0, half])), [0, half, 0, half])
+
+
+def test_container_layout(template, bodies):
+    gltf, binary = read_glb(encode_humans(template, bodies[:2]))
+    assert gltf["asset"] == {"version": "2.0", "generator": "dspp-humans"}
+    assert gltf["buffers"] == [{"byteLength": len(binary)}]
+    for view in gltf["bufferViews"]:
+        assert view["byteOffset"] % 4 == 0 and "byteStride" not in view
+        assert view["byteOffset"] + view["byteLength"] <= len(binary)
+    targets = {}
+    for mesh in gltf["meshes"]:
+        primitive = mesh["primitives"][0]
+        targets[primitive["indices"]] = 34963
+        targets.update({a: 34962 for a in primitive["attributes"].values()})
+    for skin in gltf["skins"]:
+        targets[skin["inverseBindMatrices"]] = None
+    for accessor, target in targets.items():
+        assert gltf["bufferViews"][gltf["accessors"][accessor]["bufferView"]].get("target") == target
+    # The template-constant arrays are stored once for both humans.
+    first, second = (m["primitives"][0] for m in gltf["meshes"])
+    assert first["indices"] == second["indices"]
+    for name in ("JOINTS_0", "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1"):
+        assert first["attributes"][name] == second["attributes"][name]
+    assert first["attributes"]["POSITION"] != second["attributes"]["POSITION"]
+
+
+def test_human_accessors_and_skin(template, bodies):
+    body = bodies[0]
+    gltf, binary = read_glb(encode_humans(template, [body]))
+    (mesh_node,) = human_mesh_nodes(gltf)
+    primitive = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]
+    attributes = primitive["attributes"]
+    assert set(attributes) == {"POSITION", "NORMAL", "JOINTS_0", "JOINTS_1", "WEIGHTS_0",
+                               "WEIGHTS_1"}
+    for name in attributes:
+        assert gltf["accessors"][attributes[name]]["count"] == VERTICES
+    indices = accessor_array(gltf, binary, primitive["indices"])
+    assert indices.dtype == np.uint16 and len(indices) == FACES * 3
+    assert np.array_equal(indices.reshape(-1, 3), template.indices.reshape(-1, 3))
+
+    weights = np.concatenate([accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"])
+                              for k in range(2)], axis=1)
+    assert weights.dtype == np.float32 and weights.min() >= 0
+    assert np.abs(weights.sum(1, dtype=np.float64) - 1.0).max() < 1e-6
+    joints = np.concatenate([accessor_array(gltf, binary, attributes[f"JOINTS_{k}"])
+                             for k in range(2)], axis=1)
+    assert joints.dtype == np.uint8 and joints.max() < BONES
+    assert (joints[weights == 0] == 0).all()
+
+    skin = gltf["skins"][gltf["nodes"][mesh_node]["skin"]]
+    assert len(skin["joints"]) == BONES
+    assert [gltf["nodes"][j]["name"] for j in skin["joints"]] == template.bone_names
+    inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
+    assert inverse_bind.shape == (BONES, 16)
+    heads = to_gltf_axes(body.bone_heads)
+    expected = np.tile(np.eye(4), (BONES, 1, 1))
+    expected[:, 3, :3] = -heads  # column-major storage: the translation is the last column
+    assert np.allclose(inverse_bind.reshape(-1, 4, 4), expected, atol=1e-6)
+
+    extras = gltf["nodes"][mesh_node]["extras"]
+    assert extras == {"height_m": pytest.approx(float(body.extras["height_m"])),
+                      "index": int(body.extras["index"])}
+
+
+def test_positions_round_trip_in_gltf_axes(template, bodies):
+    body = bodies[0]
+    gltf, binary = read_glb(encode_humans(template, [body]))
+    (mesh_node,) = human_mesh_nodes(gltf)
+    attributes = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]["attributes"]
+    positions = accessor_array(gltf, binary, attributes["POSITION"])
+    rest = np.asarray(body.rest_vertices)
+    assert np.abs(positions - rest @ ANNY_TO_GLTF.T).max() < 1e-6
+    accessor = gltf["accessors"][attributes["POSITION"]]
+    assert accessor["min"] == positions.min(0).tolist()
+    assert accessor["max"] == positions.max(0).tolist()
+    # Y up, facing +Z, the body's left at +X.
+    names = template.bone_names
+    heads = to_gltf_axes(body.bone_heads)
+    top = positions[positions[:, 1].argmax()]
+    assert top[1] > heads[names.index("head")][1] > heads[names.index("root")][1]
+    assert heads[names.index("eye.L")][2] > heads[names.index("head")][2]
+    assert heads[names.index("toe3-1.L")][2] > heads[names.index("foot.L")][2]
+    assert heads[names.index("wrist.L")][0] > 0 > heads[names.index("wrist.R")][0]
+    # The normal at the top of the head points up.
+    normals = accessor_array(gltf, binary, attributes["NORMAL"])
+    assert normals[positions[:, 1].argmax()][1] > 0.5
+
+
+def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
+    """Skinning the GLB as the glTF spec says gives model.rig's posed bodies, each moved side by
+    side along +X and up so that its lowest point is on y = 0."""
+    gltf, binary = read_glb(encode_humans(template, bodies))
+    mesh_nodes = human_mesh_nodes(gltf)
+    assert len(mesh_nodes) == 3
+    for body, mesh_node, x_offset in zip(bodies, mesh_nodes, (-SPACING_M, 0.0, SPACING_M)):
+        node = gltf["nodes"][mesh_node]
+        assert not {"translation", "rotation", "scale", "matrix"} & set(node)
+        engine = engine_skinning(gltf, binary, mesh_node)
+        reference = rig_posed(rig_truncated, body)
+        assert abs(engine[:, 1].min()) < 1e-5
+        shift = engine - reference
+        assert np.allclose(shift[:, 0], x_offset, atol=1e-5)
+        assert np.allclose(shift[:, 1], -reference[:, 1].min(), atol=1e-5)
+        assert np.allclose(shift[:, 2], 0.0, atol=1e-5)
+        # The pose is really applied: the posed body differs from the rest body.
+        rest = to_gltf_axes(body.rest_vertices)
+        assert np.abs(reference - rest).max() > 0.05
+
+
+def test_rest_pose_human(template, bodies):
+    body = HumanGeometry(bodies[0].rest_vertices, bodies[0].bone_heads)
+    gltf, binary = read_glb(encode_humans(template, [body]))
+    (mesh_node,) = human_mesh_nodes(gltf)
+    assert not any("rotation" in node for node in gltf["nodes"])
+    engine = engine_skinning(gltf, binary, mesh_node)
+    rest = to_gltf_axes(body.rest_vertices)
+    assert np.allclose(engine, rest - [0, rest[:, 1].min(), 0], atol=1e-5)
+
+
+def test_posed_lowest_point_matches_the_rig(template, bodies, rig_truncated):
+    for body in bodies:
+        quats = np.tile([0.0, 0.0, 0.0, 1.0], (BONES, 1))
+        quats[template.canonical_bones] = quats_to_gltf(body.pose_quats)
+        rotations = quat_matrices(quats)
+        lowest = posed_lowest_y(template, to_gltf_axes(body.rest_vertices),
+                                to_gltf_axes(body.bone_heads).astype(np.float64), rotations)
+        assert lowest == pytest.approx(rig_posed(rig_truncated, body)[:, 1].min(), abs=1e-5)
+
+
+# ---- weights and normals --------------------------------------------------------------------
+
+def test_truncate_influences_keeps_the_largest_and_sums_to_one():
+    rng = np.random.default_rng(0)
+    indices = np.stack([rng.permutation(20)[:9] for _ in range(500)])
+    weights = rng.random((500, 9)) ** 3
+    weights[:100, 5:] = 0.0  # fewer influences than slots
+    weights /= weights.sum(1, keepdims=True)
+    joints, kept = truncate_influences(indices, weights, 20)
+    assert joints.shape == kept.shape == (500, 8) and kept.dtype == np.float32
+    assert np.abs(kept.sum(1, dtype=np.float64) - 1.0).max() < 1e-6
+    assert (joints[kept == 0] == 0).all()
+    dropped = np.take_along_axis(weights, np.argsort(weights, axis=1)[:, :1], axis=1)[:, 0]
+    largest = np.take_along_axis(indices, np.argsort(-weights, axis=1)[:, :8], axis=1)
+    assert np.array_equal(np.sort(joints[100:], 1), np.sort(largest[100:], 1))
+    assert np.allclose(kept[100:], np.sort(weights[100:], 1)[:, ::-1][:, :8]
+                       / (1 - dropped[100:, None]), atol=1e-6)
+
+
+def test_truncation_error_is_small(template, bodies):
+    error = truncation_error_mm(template, np.stack([b.rest_vertices for b in bodies]),
+                                np.stack([b.bone_heads for b in bodies]),
+                                np.stack([b.pose_quats for b in bodies]))
+    assert 0.0 <= error["mean_mm"] <= error["max_mm"] < 5.0
+
+
+def test_vertex_normals_are_unit_and_degenerate_vertices_point_up():
+    """Two triangles of a horizontal square seen from above, and a vertex in no face."""
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 0, -1], [0, 0, -1], [5, 5, 5]], np.float32)
+    topology = SimpleNamespace(corners=np.ascontiguousarray(faces.T), vertex_count=5)
+    normals = vertex_normals(square, topology)
+    assert normals.dtype == np.float32
+    assert np.allclose(normals[:4], [0, 1, 0]) and normals[4].tolist() == [0, 1, 0]
+
+
+def test_body_normals_are_unit(template, bodies):
+    normals = vertex_normals(to_gltf_axes(bodies[1].rest_vertices), template)
+    assert normals.shape == (VERTICES, 3) and np.isfinite(normals).all()
+    assert np.abs(np.linalg.norm(normals.astype(np.float64), axis=1) - 1.0).max() < 1e-6
+
+
+# ---- shapes and sequences -------------------------------------------------------------------
+
+def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
+    gltf, binary = read_glb(encode_shapes(template, bodies))
+    assert "skins" not in gltf and len(gltf["meshes"]) == 3
+    matrices = global_matrices(gltf)
+    for index, body, x_offset in zip(range(3), bodies, (-SPACING_M, 0.0, SPACING_M)):
+        node = gltf["nodes"][index]
+        assert node["extras"]["index"] == int(body.extras["index"])
+        primitive = gltf["meshes"][node["mesh"]]["primitives"][0]
+        assert set(primitive["attributes"]) == {"POSITION", "NORMAL"}
+        positions = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
+        assert np.abs(positions - to_gltf_axes(body.rest_vertices)).max() < 1e-6
+        placed = positions @ matrices[index][:3, :3].T + matrices[index][:3, 3]
+        assert abs(placed[:, 1].min()) < 1e-6
+        assert placed[:, 0].mean() == pytest.approx(x_offset + positions[:, 0].mean())
+
+
+def test_morph_sequence(template, shapes):
+    frames = np.array(shapes.vertices[:4])
+    frames[2, :, 2] += 0.3  # lifted: put back on the ground
+    gltf, binary = read_glb(encode_morph_sequence(template, frames, {"steps": 4}))
+    mesh = gltf["meshes"][0]
+    primitive = mesh["primitives"][0]
+    targets = primitive["targets"]
+    assert len(targets) == 3 and mesh["weights"] == [0.0] * 3
+    assert mesh["extras"]["targetNames"] == ["frame_1", "frame_2", "frame_3"]
+    assert gltf["nodes"][0]["extras"]["steps"] == 4
+    base = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
+    for k, target in enumerate(targets, start=1):
+        accessor = gltf["accessors"][target["POSITION"]]
+        assert "min" in accessor and "max" in accessor
+        frame = base + accessor_array(gltf, binary, target["POSITION"])
+        expected = to_gltf_axes(frames[k])
+        expected[:, 1] -= expected[:, 1].min()
+        assert np.abs(frame - expected).max() < 1e-5
+    (animation,) = gltf["animations"]
+    (sampler,) = animation["samplers"]
+    assert animation["channels"] == [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]
+    times = accessor_array(gltf, binary, sampler["input"])
+    assert len(times) == 4 and (np.diff(times) > 0).all() and times[0] == 0.0
+    weights = accessor_array(gltf, binary, sampler["output"])
+    assert len(weights) == 4 * 3
+    assert np.array_equal(weights.reshape(4, 3), np.eye(4, 3, k=-1))
+
+
+# ---- errors ---------------------------------------------------------------------------------
+
+def test_vertex_count_mismatch_is_a_clear_error(template, bodies):
+    wrong = HumanGeometry(bodies[0].rest_vertices[:-10], bodies[0].bone_heads,
+                          bodies[0].pose_quats)
+    for encode in (encode_humans, encode_shapes):
+        with pytest.raises(ValueError, match=f"{VERTICES} vertices, got {VERTICES - 10}"):
+            encode(template, [wrong])
+    with pytest.raises(ValueError, match=f"{VERTICES} vertices, got {VERTICES - 10}"):
+        encode_morph_sequence(template, np.stack([wrong.rest_vertices] * 2), {})
+    with pytest.raises(ValueError, match="no bodies"):
+        encode_humans(template, [])
+    with pytest.raises(ValueError, match="pose_quats"):
+        encode_humans(template, [HumanGeometry(bodies[0].rest_vertices, bodies[0].bone_heads,
+                                               bodies[0].pose_quats[:-1])])
+    with pytest.raises(ValueError, match="NaN"):
+        encode_shapes(template, [HumanGeometry(np.full((VERTICES, 3), np.nan))])
+
+
+# ---- the Khronos validator ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def encodings(template, bodies, shapes):
+    return {
+        "human": encode_humans(template, bodies[:1]),
+        "humans3": encode_humans(template, bodies),
+        "shapes": encode_shapes(template, bodies[:2]),
+        "sequence": encode_morph_sequence(template, np.array(shapes.vertices[:3]), {"steps": 3}),
+    }
+
+
+@pytest.mark.parametrize("kind", ["human", "humans3", "shapes", "sequence"])
+def test_khronos_validator_accepts(kind, encodings):
+    report = validate_glb(encodings[kind])
+    issues = report["issues"]
+    print(f"{kind}: {issues['numWarnings']} warnings, {issues['numInfos']} infos\n"
+          f"{summary(report)}")
+    assert issues["numErrors"] == 0, summary(report)
+    assert report["info"]["totalVertexCount"] > 0
+
+
+def test_khronos_validator_sees_broken_data(template, bodies):
+    """The validator reads the binary data: non-unit normals are an error."""
+    data = bytearray(encode_humans(template, bodies[:1]))
+    gltf, _ = read_glb(bytes(data))
+    normal = gltf["meshes"][0]["primitives"][0]["attributes"]["NORMAL"]
+    start = 28 + struct.unpack_from("<I", data, 12)[0]
+    start += gltf["bufferViews"][gltf["accessors"][normal]["bufferView"]]["byteOffset"]
+    data[start:start + 12] = np.array([2.0, 0.0, 0.0], np.float32).tobytes()
+    report = validate_glb(bytes(data))
+    assert report["issues"]["numErrors"] > 0
+    assert "ACCESSOR_VECTOR3_NON_UNIT" in summary(report)
