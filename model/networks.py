@@ -1,7 +1,7 @@
 """The DSPP networks: an auto-encoder, a generator and a discriminator per domain.
 
-Auto-encoders and generators use PReLU; discriminators ReLU with spectral normalisation on every
-linear layer, and return logits (psi = sigmoid(logit)). Shapes are (B, V, 3) vertices in metres,
+Auto-encoders and generators use PReLU; discriminators leaky ReLU (see `mlp`) with spectral
+normalisation on every linear layer, and return logits (psi = sigmoid(logit)). Shapes are (B, V, 3) vertices in metres,
 poses (B, J, 3, 3) rotation matrices; codes and noise are (B, size).
 """
 
@@ -34,13 +34,16 @@ class ModelConfig:
 
 
 def mlp(sizes: list[int], spectral: bool = False) -> nn.Sequential:
-    """Linear layers with PReLU between them, or ReLU and spectral norm for discriminators."""
+    """Linear layers with PReLU between them, or, for discriminators, spectral norm and leaky
+    ReLU. The paper's plain ReLU let the code discriminators die here: after 20k steps 91% of
+    the second layer's units never fired, the logits were constant (std 2e-4) and the generators,
+    left without a gradient, collapsed to a fifth of the real codes' spread."""
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
         linear = nn.Linear(n_in, n_out)
         layers.append(spectral_norm(linear) if spectral else linear)
         if i < len(sizes) - 2:
-            layers.append(nn.ReLU() if spectral else nn.PReLU(n_out))
+            layers.append(nn.LeakyReLU(0.2) if spectral else nn.PReLU(n_out))
     return nn.Sequential(*layers)
 
 

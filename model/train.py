@@ -44,6 +44,8 @@ class TrainConfig:
     lr: float = 1e-3
     beta1: float = 0.9
     beta2: float = 0.999
+    gan_lr: float = 1e-3  # generators and discriminators
+    gan_beta1: float = 0.9
     pose_loss_weight: float = 1.0
     save_every: int = 2000
     log_every: int = 50
@@ -150,14 +152,13 @@ def average_gradients(parameters) -> None:
 
 class Optimisers:
     def __init__(self, model: DSPP, config: TrainConfig):
-        def adam(*modules):
+        def adam(modules, lr, beta1):
             params = [p for m in modules for p in m.parameters()]
-            return torch.optim.Adam(params, lr=config.lr, betas=(config.beta1, config.beta2),
-                                    foreach=True)
+            return torch.optim.Adam(params, lr=lr, betas=(beta1, config.beta2), foreach=True)
 
-        self.ae = adam(model.shape_ae, model.pose_ae)
-        self.d = adam(model.shape_disc, model.pose_disc)
-        self.g = adam(model.shape_gen, model.pose_gen)
+        self.ae = adam([model.shape_ae, model.pose_ae], config.lr, config.beta1)
+        self.d = adam([model.shape_disc, model.pose_disc], config.gan_lr, config.gan_beta1)
+        self.g = adam([model.shape_gen, model.pose_gen], config.gan_lr, config.gan_beta1)
 
     def state_dict(self) -> dict:
         return {"ae": self.ae.state_dict(), "d": self.d.state_dict(), "g": self.g.state_dict()}
@@ -232,8 +233,31 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
     if len(poses):
         degrees = geodesic_deg(model.pose_ae.decode(model.pose_ae.encode(poses)), poses)
         result["pose_mean_deg"] = degrees.mean().item()
+        if len(index) > 1 and len(poses) > 1:
+            result.update(sample_spread(model, held_out_shape_codes(model, data, index, device),
+                                        poses))
     model.train()
     return {k: round(v, 4) for k, v in result.items()}
+
+
+def held_out_shape_codes(model: DSPP, data: TrainingData, index, device) -> torch.Tensor:
+    vertices = torch.from_numpy(np.array(data.shapes.vertices[index[:512]])).to(device)
+    return model.shape_ae.encode(vertices)
+
+
+def sample_spread(model: DSPP, shape_codes: torch.Tensor, rotations: torch.Tensor,
+                  count: int = 1000) -> dict[str, float]:
+    """Spread of generated codes over that of real held-out codes (mean of per-dimension
+    standard deviation ratios): near 1 when the generator covers the data, far below 1 when it
+    collapses onto a few modes."""
+    generator = torch.Generator().manual_seed(0)
+    z_shape = torch.randn(count, model.config.shape_noise, generator=generator)
+    z_pose = torch.randn(count, model.config.pose_noise, generator=generator)
+    fake_shape = model.shape_gen(z_shape.to(shape_codes.device))
+    fake_pose = model.pose_gen(z_pose.to(shape_codes.device))
+    real_pose = model.pose_ae.encode(rotations)
+    return {"shape_sample_spread": (fake_shape.std(0) / shape_codes.std(0)).mean().item(),
+            "pose_sample_spread": (fake_pose.std(0) / real_pose.std(0)).mean().item()}
 
 
 # --- logging, saving, resuming ---------------------------------------------------------------

@@ -93,6 +93,14 @@ class SampleResponse(BaseModel):
     model: str
     samples: list[Sample]
 
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "model": "dspp-e7278f9d8922",
+        "samples": [{"seed": 7, "latent": {"shape": [0.12, -0.05], "pose": [0.3, 0.01]},
+                     "vertices": [[0.01, -0.02, 1.62], [0.02, -0.03, 1.61]],
+                     "pose": {"lowerarm01.L": {"quat": [0.98, 0.0, 0.17, 0.0],
+                                               "euler_xyz_deg": [0.0, 20.0, 0.0]}},
+                     "measurements": {"height_m": 1.71, "waist_m": 0.84, "mass_kg": 68.2}}]}]})
+
 
 class ErrorBody(BaseModel):
     code: str
@@ -101,3 +109,8 @@ class ErrorBody(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorBody
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"error": {
+        "code": "vertex_count_mismatch",
+        "message": "The mesh has 8 vertices; the template has 13718 (vertices must be in the "
+                   "template's order)."}}]})

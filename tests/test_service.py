@@ -380,3 +380,16 @@ def test_glb_from_every_endpoint_passes_the_khronos_validator(client):
     for name, data in glbs.items():
         report = validate_glb(data)
         assert report["issues"]["numErrors"] == 0, (name, report["issues"]["messages"][:5])
+
+
+def test_embedded_gltf_is_y_up_and_reconstructs(client):
+    from service.gltf import to_gltf_axes
+
+    shape = sample_json(client, what="shape", seed=14)["samples"][0]
+    faces = np.array(client.get("/v1/topology").json()["faces"])
+    mesh = trimesh.Trimesh(to_gltf_axes(np.array(shape["vertices"])), faces, process=False)
+    files = trimesh.exchange.gltf.export_gltf(trimesh.Scene(mesh), embed_buffers=True)
+    data = next(v for k, v in files.items() if k.endswith(".gltf"))
+    response = client.post("/v1/reconstruct", files={"file": ("body.gltf", data)})
+    assert response.status_code == 200, response.text
+    assert response.json()["error"]["mean_mm"] < 5.0
