@@ -64,7 +64,7 @@ def post(url: str, body: bytes) -> bytes:
 def wrk(url: str, body_file: Path, concurrency: int, duration: float) -> dict:
     threads = 1 if concurrency == 1 else 2
     result = subprocess.run(
-        ["wrk", f"-t{threads}", f"-c{concurrency}", f"-d{duration}s", "--timeout", "30s",
+        ["wrk", f"-t{threads}", f"-c{concurrency}", f"-d{int(duration)}s", "--timeout", "30s",
          "-s", str(ROOT / "bench" / "wrk_report.lua"), url],
         env={**os.environ, "BODY_FILE": str(body_file)}, capture_output=True, text=True,
         check=True, timeout=duration + 60)
@@ -114,7 +114,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=ROOT / "checkpoints" / "default")
-    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--duration", type=int, default=10, help="seconds per wrk run")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--no-anny", action="store_true")

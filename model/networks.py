@@ -133,6 +133,8 @@ class CodeDiscriminator(nn.Module):
     @torch.no_grad()
     def observe(self, real_codes: torch.Tensor) -> None:
         """Update the running mean and standard deviation with a batch of real codes."""
+        if len(real_codes) < 2:  # no spread to measure
+            return
         mean, std = real_codes.mean(0), real_codes.std(0).clamp_min(1e-6)
         if self.observed == 0:
             self.code_mean.copy_(mean)
