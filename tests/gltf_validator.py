@@ -17,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / ".cache" / "gltf-validator"
-PACKAGE = "gltf-validator@2"
+PACKAGE = "gltf-validator@2.0.0-dev.3.10"  # the latest release is a dev pre-release
 SCRIPT = """
 const fs = require("fs");
 const validator = require(process.argv[2]);
