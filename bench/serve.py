@@ -28,11 +28,14 @@ SCENARIOS = [  # name, path, body, concurrency
 ]
 
 
-def start_server(app: str, port: int, env: dict, workers: int) -> subprocess.Popen:
+def start_server(app: str, port: int, env: dict, workers: int, log: Path) -> subprocess.Popen:
+    """uvicorn in the background; its output goes to a file (an unread pipe would fill up with
+    the service's access lines and block it)."""
     command = [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
                "--no-access-log", "--log-level", "warning", "--workers", str(workers)]
-    return subprocess.Popen(command, cwd=ROOT, env={**os.environ, **env},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    with open(log, "ab") as output:
+        return subprocess.Popen(command, cwd=ROOT, env={**os.environ, **env}, stdout=output,
+                                stderr=subprocess.STDOUT)
 
 
 def wait_for(url: str, seconds: float = 180.0) -> None:
@@ -127,7 +130,8 @@ def main() -> int:
     rows, sizes = [], {}
 
     server = start_server("service.app:app", args.port,
-                          {"DSPP_BUNDLE": str(args.bundle), "DSPP_DEVICE": "cpu"}, args.workers)
+                          {"DSPP_BUNDLE": str(args.bundle), "DSPP_DEVICE": "cpu"}, args.workers,
+                          tmp / "service.log")
     try:
         wait_for(base + "/readyz")
         shape = json.loads(post(base + "/v1/sample", json.dumps(
@@ -147,7 +151,8 @@ def main() -> int:
 
     for i, (name, _, _, concurrency) in enumerate(SCENARIOS):
         static = start_server("bench.static_app:app", args.port,
-                              {"DSPP_STATIC_BYTES": str(sizes[i])}, args.workers)
+                              {"DSPP_STATIC_BYTES": str(sizes[i])}, args.workers,
+                              tmp / "static.log")
         try:
             wait_for(base + "/")
             rows[i].append(wrk(base + "/", bodies[i], concurrency, args.duration))
