@@ -307,7 +307,6 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers, generato
     atomic_torch_save({"step": step, "model": model.state_dict(),
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
                        "wall_seconds": wall_seconds}, run_dir / "state.pt")
-    model.shape_ae.to("cpu")
     metrics = {"test": held_out_errors(model, data, "test", train_config.eval_shapes, device),
                "val": held_out_errors(model, data, "val", train_config.eval_shapes, device)}
     plots = plot_losses(run_dir / "train_log.csv", run_dir)
@@ -386,7 +385,6 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
         if rank == 0 and (step % config.save_every == 0 or step == config.steps):
             manifest = save(out, run_dir, model, optimisers, generator, step, data,
                             (model_config, config), time.time() - started, last, device)
-            model.shape_ae.to(device)
     bar.close()
     if log_handle is not None:
         log_handle.close()

@@ -3,6 +3,7 @@
 from typing import Annotated, Literal
 
 import numpy as np
+import orjson
 import torch
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -96,8 +97,6 @@ def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Re
             geometry = human_geometries(shapes, None, [None])
             geometry[0].extras["reconstruction_error"] = error
             return glb_response(encode_shapes(state.glb, geometry), "reconstruction")
-    import orjson
-
     with encode_timer("json"):
         return json_response(orjson.dumps({
             "model": state.bundle.bundle_id, "what": "shape",
@@ -108,8 +107,6 @@ def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Re
 
 
 def reconstruct_pose(state: ServiceState, quats: np.ndarray) -> Response:
-    import orjson
-
     humans = state.humans
     poses, degrees = humans.reconstruct_poses(torch.from_numpy(quats)[None])
     degrees = degrees[0].cpu().numpy()
