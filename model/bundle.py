@@ -10,6 +10,7 @@ import json
 import subprocess
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -115,11 +116,19 @@ class Bundle:
         return Rig.from_sparse_weights(self.manifest["bone_names"], self.assets["bone_parents"],
                                        self.assets["skin_indices"], self.assets["skin_weights"])
 
-    def regress_bone_heads(self, vertices: torch.Tensor) -> torch.Tensor:
-        """(B, V, 3) rest vertices -> (B, J, 3) rest bone heads, through the sparse regressor."""
+    @cached_property
+    def regressor(self) -> torch.Tensor:
+        """The (J, V) vertex -> bone-head regressor, dense: stored sparse, but one matrix
+        product is twice as fast as gathering its (J, 512) support per body."""
         index = self.assets["regressor_indices"].long()
-        weights = self.assets["regressor_weights"].to(vertices)
-        return torch.einsum("js,bjsc->bjc", weights, vertices[:, index])
+        weights = self.assets["regressor_weights"]
+        dense = torch.zeros(index.shape[0], self.manifest["counts"]["vertices"],
+                            dtype=weights.dtype, device=weights.device)
+        return dense.scatter_add_(1, index, weights)
+
+    def regress_bone_heads(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3) rest vertices -> (B, J, 3) rest bone heads."""
+        return self.regressor.to(vertices) @ vertices
 
 
 def _read_tensors(path: Path, expected: dict, device) -> dict[str, torch.Tensor]:
