@@ -113,8 +113,7 @@ class Bundle:
         return self.manifest["bundle_id"]
 
     def rig(self) -> Rig:
-        return Rig.from_sparse_weights(self.manifest["bone_names"], self.assets["bone_parents"],
-                                       self.assets["skin_indices"], self.assets["skin_weights"])
+        return Rig.from_assets(self.assets, self.manifest["bone_names"])
 
     @cached_property
     def regressor(self) -> torch.Tensor:

@@ -8,6 +8,7 @@ matrix products may differ in the last bit), on any device.
 import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
@@ -91,8 +92,10 @@ class HumanModel:
             quats = matrix_to_quat(self.net.pose_ae.decode(codes))
         return Poses(codes, quats)
 
+    @cached_property
     def mean_shape(self) -> Shapes:
-        """The mean training body (the centre of the shape basis), as a batch of one."""
+        """The mean training body (the centre of the shape basis), as a batch of one; built
+        once, as pose samples and interpolations are shown on it."""
         vertices = self.net.shape_ae.mean.unflatten(0, (-1, 3))[None]
         with torch.no_grad():
             code = self.net.shape_ae.encode(vertices)

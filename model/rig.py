@@ -68,6 +68,12 @@ class Rig:
         dense = dense / dense.sum(1, keepdim=True).clamp_min(1e-12)
         return cls(list(bone_names), torch.as_tensor(np.asarray(parents), dtype=torch.long), dense)
 
+    @classmethod
+    def from_assets(cls, assets: dict, bone_names) -> "Rig":
+        """From a shape data set's template or a bundle's assets (same keys) and bone names."""
+        return cls.from_sparse_weights(bone_names, assets["bone_parents"], assets["skin_indices"],
+                                       assets["skin_weights"])
+
     def to(self, device) -> "Rig":
         return Rig(self.bone_names, self.parents.to(device), self.skin_weights.to(device))
 

@@ -218,10 +218,11 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
     """Reconstruction errors on full meshes: per-vertex mm (mean, p95) and per-joint degrees."""
     model.eval()
     index = data.shapes.split(split)[:max_shapes]
-    errors = []
+    errors, codes = [], []
     for i in range(0, len(index), 256):
         vertices = torch.from_numpy(np.array(data.shapes.vertices[index[i:i + 256]])).to(device)
-        decoded = model.shape_ae.decode(model.shape_ae.encode(vertices))
+        codes.append(model.shape_ae.encode(vertices))
+        decoded = model.shape_ae.decode(codes[-1])
         errors.append((decoded - vertices).norm(dim=-1).flatten().cpu() * 1000.0)
     poses = quat_to_matrix(torch.from_numpy(data.poses.quats[data.poses.split(split)])).to(device)
     result = {}
@@ -231,21 +232,16 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
                       shape_p95_mm=errors[torch.randperm(len(errors))[:1_000_000]]
                       .quantile(0.95).item())
     if len(poses):
-        degrees = geodesic_deg(model.pose_ae.decode(model.pose_ae.encode(poses)), poses)
+        pose_codes = model.pose_ae.encode(poses)
+        degrees = geodesic_deg(model.pose_ae.decode(pose_codes), poses)
         result["pose_mean_deg"] = degrees.mean().item()
         if len(index) > 1 and len(poses) > 1:
-            result.update(sample_spread(model, held_out_shape_codes(model, data, index, device),
-                                        poses))
+            result.update(sample_spread(model, torch.cat(codes)[:512], pose_codes))
     model.train()
     return {k: round(v, 4) for k, v in result.items()}
 
 
-def held_out_shape_codes(model: DSPP, data: TrainingData, index, device) -> torch.Tensor:
-    vertices = torch.from_numpy(np.array(data.shapes.vertices[index[:512]])).to(device)
-    return model.shape_ae.encode(vertices)
-
-
-def sample_spread(model: DSPP, shape_codes: torch.Tensor, rotations: torch.Tensor,
+def sample_spread(model: DSPP, shape_codes: torch.Tensor, pose_codes: torch.Tensor,
                   count: int = 1000) -> dict[str, float]:
     """Spread of generated codes over that of real held-out codes (mean of per-dimension
     standard deviation ratios): near 1 when the generator covers the data, far below 1 when it
@@ -255,9 +251,8 @@ def sample_spread(model: DSPP, shape_codes: torch.Tensor, rotations: torch.Tenso
     z_pose = torch.randn(count, model.config.pose_noise, generator=generator)
     fake_shape = model.shape_gen(z_shape.to(shape_codes.device))
     fake_pose = model.pose_gen(z_pose.to(shape_codes.device))
-    real_pose = model.pose_ae.encode(rotations)
     return {"shape_sample_spread": (fake_shape.std(0) / shape_codes.std(0)).mean().item(),
-            "pose_sample_spread": (fake_pose.std(0) / real_pose.std(0)).mean().item()}
+            "pose_sample_spread": (fake_pose.std(0) / pose_codes.std(0)).mean().item()}
 
 
 # --- logging, saving, resuming ---------------------------------------------------------------

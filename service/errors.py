@@ -3,6 +3,7 @@
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 
@@ -17,7 +18,8 @@ def error_response(status: int, code: str, message: str, headers=None) -> JSONRe
                         content={"error": {"code": code, "message": message}})
 
 
-def describe_validation_error(error: RequestValidationError) -> str:
+def describe_validation_error(error: RequestValidationError | ValidationError) -> str:
+    """One sentence for the first problem of a request or pydantic validation error."""
     first = error.errors()[0]
     where = ".".join(str(part) for part in first.get("loc", ()) if part != "body")
     message = first.get("msg", "invalid value")

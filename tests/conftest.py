@@ -63,3 +63,17 @@ def tiny_data(anny_model, tmp_path_factory):
     build_shapes(48, seed=3, out=root / "shapes", model=anny_model)
     build_poses(root / "poses", ShapeData(root / "shapes").template, seed=0)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_shapes(tiny_data):
+    from model.data.shapes import ShapeData
+
+    return ShapeData(tiny_data / "shapes")
+
+
+@pytest.fixture(scope="session")
+def tiny_poses(tiny_data):
+    from model.data.poses import PoseData
+
+    return PoseData(tiny_data / "poses")

@@ -6,7 +6,7 @@ import torch
 
 from model.data.__main__ import main as data_cli
 from model.data.poses import deepmimic_clips
-from model.data.shapes import ShapeData, build_shapes, template_assets
+from model.data.shapes import build_shapes, template_assets
 from model.measure import measurements
 from model.rig import CANONICAL_JOINTS, Rig, mirror_poses
 from model.rotations import quat_to_matrix
@@ -14,21 +14,8 @@ from model.rotations import quat_to_matrix
 TINY = 48
 
 
-@pytest.fixture(scope="module")
-def tiny_shapes(tiny_data):
-    return ShapeData(tiny_data / "shapes")
-
-
-@pytest.fixture(scope="module")
-def tiny_poses(tiny_data):
-    from model.data.poses import PoseData
-
-    return PoseData(tiny_data / "poses")
-
-
 def rig_of(template) -> Rig:
-    return Rig.from_sparse_weights(template["bone_names"], template["bone_parents"],
-                                   template["skin_indices"], template["skin_weights"])
+    return Rig.from_assets(template, template["bone_names"])
 
 
 def test_shapes_have_template_topology_in_metres(tiny_shapes):

@@ -10,8 +10,6 @@ import pytest
 import torch
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
-from model.data.poses import PoseData
-from model.data.shapes import ShapeData
 from model.rig import Rig
 from service.gltf import (
     ANNY_TO_GLTF,
@@ -113,27 +111,18 @@ def human_mesh_nodes(gltf: dict) -> list[int]:
 # ---- fixtures -------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def shapes(tiny_data):
-    return ShapeData(tiny_data / "shapes")
+def template(tiny_shapes):
+    return GlbTemplate.from_assets(tiny_shapes.template, tiny_shapes.template["bone_names"])
 
 
 @pytest.fixture(scope="module")
-def poses(tiny_data):
-    return PoseData(tiny_data / "poses")
-
-
-@pytest.fixture(scope="module")
-def template(shapes):
-    return GlbTemplate.from_assets(shapes.template, shapes.template["bone_names"])
-
-
-@pytest.fixture(scope="module")
-def bodies(shapes, poses):
+def bodies(tiny_shapes, tiny_poses):
     """Three bodies in three training poses from different clips, with numpy extras."""
-    train = poses.split("train")
+    train = tiny_poses.split("train")
     picks = train[np.linspace(0, len(train) - 1, 3).astype(int)]
-    return [HumanGeometry(np.array(shapes.vertices[i]), shapes.bone_heads[i], poses.quats[p],
-                          {"height_m": shapes.params["height_m"][i], "index": np.int64(i)})
+    return [HumanGeometry(np.array(tiny_shapes.vertices[i]), tiny_shapes.bone_heads[i],
+                          tiny_poses.quats[p],
+                          {"height_m": tiny_shapes.params["height_m"][i], "index": np.int64(i)})
             for i, p in zip(range(3), picks)]
 
 
@@ -350,8 +339,8 @@ def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
         assert placed[:, 0].mean() == pytest.approx(x_offset + positions[:, 0].mean())
 
 
-def test_morph_sequence(template, shapes):
-    frames = np.array(shapes.vertices[:4])
+def test_morph_sequence(template, tiny_shapes):
+    frames = np.array(tiny_shapes.vertices[:4])
     frames[2, :, 2] += 0.3  # lifted: put back on the ground
     gltf, binary = read_glb(encode_morph_sequence(template, frames, {"steps": 4}))
     mesh = gltf["meshes"][0]
@@ -400,12 +389,13 @@ def test_vertex_count_mismatch_is_a_clear_error(template, bodies):
 # ---- the Khronos validator ------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def encodings(template, bodies, shapes):
+def encodings(template, bodies, tiny_shapes):
     return {
         "human": encode_humans(template, bodies[:1]),
         "humans3": encode_humans(template, bodies),
         "shapes": encode_shapes(template, bodies[:2]),
-        "sequence": encode_morph_sequence(template, np.array(shapes.vertices[:3]), {"steps": 3}),
+        "sequence": encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
+                                          {"steps": 3}),
     }
 
 

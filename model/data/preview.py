@@ -62,11 +62,6 @@ def contact_sheet(bodies: np.ndarray, faces: np.ndarray, titles: list[str], out:
     plt.close(fig)
 
 
-def rig_of(template: dict) -> Rig:
-    return Rig.from_sparse_weights(template["bone_names"], template["bone_parents"],
-                                   template["skin_indices"], template["skin_weights"])
-
-
 def preview(shapes_dir: Path, poses_dir: Path, out: Path, count: int = 24, seed: int = 0):
     """Write shapes.png (random training shapes) and poses.png (training poses on the mean body)."""
     shapes, poses = ShapeData(shapes_dir), PoseData(poses_dir)
@@ -86,8 +81,8 @@ def preview(shapes_dir: Path, poses_dir: Path, out: Path, count: int = 24, seed:
     mean_heads = torch.from_numpy(shapes.bone_heads[train[:512]].mean(0))[None]
     quats = torch.from_numpy(poses.quats[pose_index])
     n = len(quats)
-    posed = rig_of(shapes.template).skin(mean_vertices.expand(n, -1, -1),
-                                         mean_heads.expand(n, -1, -1), quats).numpy()
+    rig = Rig.from_assets(shapes.template, shapes.template["bone_names"])
+    posed = rig.skin(mean_vertices.expand(n, -1, -1), mean_heads.expand(n, -1, -1), quats).numpy()
     titles = [f"{poses.clip[i]} #{poses.frame[i]}" + (" (mirror)" if poses.mirrored[i] else "")
               for i in pose_index]
     contact_sheet(posed, faces, titles, out / "poses.png",

@@ -45,7 +45,7 @@ def run_interpolate(state: ServiceState, body: InterpolateRequest) -> Response:
                                   endpoint_code(state, body.end, d, body.truncation),
                                   body.steps, body.method) for d in domains}
     BATCH_SIZE.observe(body.steps)
-    shapes = humans.decode_shapes(codes["shape"]) if "shape" in codes else humans.mean_shape()
+    shapes = humans.decode_shapes(codes["shape"]) if "shape" in codes else humans.mean_shape
     poses = humans.decode_poses(codes["pose"]) if "pose" in codes else None
     if poses is None:
         frames = shapes.rest_vertices

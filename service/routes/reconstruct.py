@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
 from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
-from service.errors import ApiError
+from service.errors import ApiError, describe_validation_error
 from service.gltf import encode_shapes
 from service.meshes import upload_to_vertices
 from service.metrics import encode_timer
@@ -48,10 +48,7 @@ async def read_input(request: Request, state: ServiceState, up, unit):
         try:
             payload = RECONSTRUCT_JSON.validate_json(await request.body())
         except ValidationError as error:
-            first = error.errors()[0]
-            where = ".".join(str(p) for p in first["loc"])
-            reason = "unknown field" if first["type"] == "extra_forbidden" else first["msg"]
-            raise ApiError(422, "invalid_request", f"{where}: {reason}" if where else reason)
+            raise ApiError(422, "invalid_request", describe_validation_error(error)) from None
         if isinstance(payload, ShapeInput):
             vertices = np.asarray(payload.vertices, dtype=np.float32)
             if len(vertices) != vertex_count:

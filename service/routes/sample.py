@@ -63,7 +63,7 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
         poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, body.truncation))
     with_body = body.what == "pose" and (body.with_body or fmt == "glb")
     if with_body:
-        shapes = humans.mean_shape()
+        shapes = humans.mean_shape
     name = f"{body.what}-{seed}" + (f"-x{body.count}" if body.count > 1 else "")
 
     if fmt == "glb":
