@@ -27,7 +27,7 @@ class ModelConfig:
     pose_noise: int = 16
     hidden: int = 256
     discriminator: str = "code"  # "code" (DSPP) or "geometry" (the paper's baseline)
-    geometry_points: int = 2048  # vertices per step seen by the PointNet discriminator
+    geometry_points: int = 512  # fixed vertices seen by the geometry-space discriminator
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -114,28 +114,33 @@ class Generator(nn.Module):
         return self.net(z)
 
 
-class CodeDiscriminator(nn.Module):
-    """psi over codes: real (encoded data) against generated.
+class Discriminator(nn.Module):
+    """psi over flat vectors: auto-encoder codes for DSPP, or, for the geometry-space baseline,
+    flattened vertex coordinates and rotation matrices; real against generated.
 
-    Codes are standardised by running statistics of the real codes first: the auto-encoder's
+    Inputs are standardised by running statistics of the real ones first: the auto-encoder's
     latent scale is arbitrary (often a few hundredths), and a spectrally normalised (1-Lipschitz)
     network over so small a range cannot tell anything apart, which lets the generator collapse.
     """
 
-    def __init__(self, code: int, hidden: int, momentum: float = 0.01):
+    def __init__(self, size: int, hidden: int, momentum: float = 0.01):
         super().__init__()
-        self.net = mlp([code, hidden, hidden, 1], spectral=True)
+        self.net = mlp([size, hidden, hidden, 1], spectral=True)
         self.momentum = momentum
-        self.register_buffer("code_mean", torch.zeros(code))
-        self.register_buffer("code_std", torch.ones(code))
+        self.register_buffer("code_mean", torch.zeros(size))
+        self.register_buffer("code_std", torch.ones(size))
         self.register_buffer("observed", torch.zeros((), dtype=torch.long))
 
     @torch.no_grad()
-    def observe(self, real_codes: torch.Tensor) -> None:
-        """Update the running mean and standard deviation with a batch of real codes."""
-        if len(real_codes) < 2:  # no spread to measure
+    def observe(self, real: torch.Tensor) -> None:
+        """Update the running mean and standard deviation with a batch of real inputs."""
+        real = real.flatten(1)
+        if len(real) < 2:  # no spread to measure
             return
-        mean, std = real_codes.mean(0), real_codes.std(0).clamp_min(1e-6)
+        # Floored at a tenth of the typical spread: in geometry space some inputs never
+        # vary (the wrists of mocap without wrists), and dividing by ~0 makes logits explode.
+        mean, std = real.mean(0), real.std(0)
+        std = std.clamp_min(max(0.1 * std.mean().item(), 1e-6))
         if self.observed == 0:
             self.code_mean.copy_(mean)
             self.code_std.copy_(std)
@@ -144,33 +149,8 @@ class CodeDiscriminator(nn.Module):
             self.code_std.lerp_(std, self.momentum)
         self.observed += 1
 
-    def forward(self, code: torch.Tensor) -> torch.Tensor:
-        return self.net((code - self.code_mean) / self.code_std)[:, 0]
-
-
-class PointDiscriminator(nn.Module):
-    """Geometry-space baseline for shapes: per-point features max-pooled over the points
-    (PointNet), then an MLP."""
-
-    def __init__(self, hidden: int):
-        super().__init__()
-        self.points = mlp([3, 64, 128, hidden], spectral=True)
-        self.head = mlp([hidden, hidden, 1], spectral=True)
-
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        features = torch.relu(self.points(points)).amax(dim=1)
-        return self.head(features)[:, 0]
-
-
-class RotationDiscriminator(nn.Module):
-    """Geometry-space baseline for poses: an MLP over the joints' rotation matrices."""
-
-    def __init__(self, joint_count: int, hidden: int):
-        super().__init__()
-        self.net = mlp([joint_count * 9, hidden, hidden, 1], spectral=True)
-
-    def forward(self, rotations: torch.Tensor) -> torch.Tensor:
-        return self.net(rotations.flatten(1))[:, 0]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net((x.flatten(1) - self.code_mean) / self.code_std)[:, 0]
 
 
 class DSPP(nn.Module):
@@ -185,11 +165,17 @@ class DSPP(nn.Module):
         self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden)
         self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden)
         if c.discriminator == "code":
-            self.shape_disc = CodeDiscriminator(c.shape_latent, c.hidden)
-            self.pose_disc = CodeDiscriminator(c.pose_latent, c.hidden)
+            self.shape_disc = Discriminator(c.shape_latent, c.hidden)
+            self.pose_disc = Discriminator(c.pose_latent, c.hidden)
         elif c.discriminator == "geometry":
-            self.shape_disc = PointDiscriminator(c.hidden)
-            self.pose_disc = RotationDiscriminator(c.joint_count, c.hidden)
+            # The same discriminator in the original spaces: the xyz of a fixed, random subset
+            # of vertices (a PointNet over all of them costs 100x more per step on a CPU) and
+            # the joints' rotation matrices.
+            points = min(c.geometry_points, c.vertex_count)
+            index = torch.randperm(c.vertex_count, generator=torch.Generator().manual_seed(0))
+            self.register_buffer("geometry_index", index[:points].sort().values)
+            self.shape_disc = Discriminator(points * 3, c.hidden)
+            self.pose_disc = Discriminator(c.joint_count * 9, c.hidden)
         else:
             raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
 

@@ -128,14 +128,14 @@ def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
     return (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
 
 
-def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, points):
+def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose):
     """Real and generated inputs of both discriminators: codes, or geometry for the baseline."""
     fake_shape_code = model.shape_gen(z_shape)
     fake_pose_code = model.pose_gen(z_pose)
     if model.config.discriminator == "code":
         return ((model.shape_ae.encoder(coeffs), fake_shape_code),
                 (model.pose_ae.encode(rotations), fake_pose_code))
-    ae = model.shape_ae
+    ae, points = model.shape_ae, model.geometry_index
     real_points = ae.unproject_points(coeffs, points)
     fake_points = ae.unproject_points(ae.decoder(fake_shape_code), points)
     return ((real_points, fake_points), (rotations, model.pose_ae.decode(fake_pose_code)))
@@ -187,21 +187,18 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     # 2. discriminators on the updated real codes and on generated codes
     z_shape = torch.randn(config.batch_size, c.shape_noise, generator=generator).to(device)
     z_pose = torch.randn(config.batch_size, c.pose_noise, generator=generator).to(device)
-    points = torch.randperm(c.vertex_count, generator=generator)[:c.geometry_points].to(device)
     with torch.no_grad():
         (real_s, fake_s), (real_p, fake_p) = discriminator_inputs(
-            model, coeffs, rotations, z_shape, z_pose, points)
-        for disc, real in ((model.shape_disc, real_s), (model.pose_disc, real_p)):
-            if hasattr(disc, "observe"):
-                disc.observe(real)
+            model, coeffs, rotations, z_shape, z_pose)
+        model.shape_disc.observe(real_s)
+        model.pose_disc.observe(real_p)
     # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit)
     d_shape = F.softplus(-model.shape_disc(real_s)).mean() + F.softplus(model.shape_disc(fake_s)).mean()
     d_pose = F.softplus(-model.pose_disc(real_p)).mean() + F.softplus(model.pose_disc(fake_p)).mean()
     update(optimisers.d, d_shape + d_pose)
 
     # 3. generators, non-saturating: -log psi(phi(z))
-    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose,
-                                                    points)
+    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose)
     g_shape = F.softplus(-model.shape_disc(fake_s)).mean()
     g_pose = F.softplus(-model.pose_disc(fake_p)).mean()
     update(optimisers.g, g_shape + g_pose)

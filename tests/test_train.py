@@ -206,7 +206,7 @@ def test_geometry_discriminator_baseline_trains(tiny_data, tmp_path):
                  "--discriminator", "geometry")
     bundle = load_bundle(out)
     assert bundle.manifest["model"]["discriminator"] == "geometry"
-    assert type(bundle.model.shape_disc).__name__ == "PointDiscriminator"
+    assert bundle.model.geometry_index.shape == (256,)
 
 
 def test_data_parallel_with_two_gloo_processes(tiny_data, tmp_path):
