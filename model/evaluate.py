@@ -1,0 +1,448 @@
+"""Evaluate a DSPP bundle against the priors a user would pick instead, on the test split.
+
+    python -m model.evaluate --bundle checkpoints/default --out reports/default \
+        [--baselines pca,geometry,vae] [--geometry DIR] [--vae DIR] [--quick]
+
+Baselines not given as a directory are trained first, on the bundle's training split with its
+latent sizes and budget (steps, batch size), into --work. Every method is then scored on the
+test split, which none of them saw: reconstruction errors, and, from --samples samples per
+domain, precision / recall / density / coverage and MMD in a fixed feature space plus
+plausibility checks (see model/realism.py). The report directory gets report.md, metrics.json,
+contact sheets, histograms and the shape feature space (shape_features.safetensors).
+"""
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+from model import realism
+from model.baselines import GanPrior, LinearGaussian, PcaPrior, Prior, VaePrior, train_vae
+from model.bundle import load_bundle
+from model.data.io import write_json
+from model.measure import measurements
+from model.networks import ModelConfig
+from model.rig import CANONICAL_JOINTS, Rig, place_on_ground
+from model.rotations import geodesic_deg, matrix_to_quat, quat_to_axis_angle, quat_to_matrix
+from model.train import TrainConfig, TrainingData, train
+
+BASELINES = ("pca", "geometry", "vae")
+FEATURE_COMPONENTS = 64  # shape features: PCA coordinates in mm
+FEATURE_VERTEX_STRIDE = 4  # ... over every 4th vertex, which keeps the stored basis small
+POSE_FEATURE_BONES = [*CANONICAL_JOINTS, "finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R"]
+LIMIT_MARGIN_RAD = np.deg2rad(5.0)
+RANGE_QUANTILES = (0.01, 0.99)
+
+
+@dataclass
+class Settings:
+    samples: int = 2000
+    k: int = 5
+    seed: int = 0
+    sheet_columns: int = 8
+
+
+# --- the test set and the fixed feature spaces -----------------------------------------------
+
+class Reference:
+    """Real data and everything the metrics compare against: test shapes and poses, the shape
+    feature PCA, the mean skeleton, rotation limits, measurement ranges, capsules."""
+
+    def __init__(self, data: TrainingData, settings: Settings):
+        shapes, poses = data.shapes, data.poses
+        self.faces = torch.from_numpy(shapes.template["faces"]).long()
+        self.waist_loop = torch.from_numpy(shapes.template["waist_loop"]).long()
+        self.bone_names = [str(n) for n in shapes.template["bone_names"]]
+        self.rig = Rig.from_assets(shapes.template, self.bone_names)
+        train_index = shapes.split("train")
+        self.test_vertices = torch.from_numpy(np.array(shapes.vertices[shapes.split("test")]))
+        self.test_rotations = quat_to_matrix(torch.from_numpy(poses.quats[poses.split("test")]))
+        self.train_rotations = data.pose_rotations
+
+        rng = np.random.default_rng(settings.seed)
+        pick = np.sort(rng.choice(train_index, min(settings.samples, len(train_index)),
+                                  replace=False))
+        self.train_vertices = torch.from_numpy(np.array(shapes.vertices[pick]))
+        self.feature_index = torch.arange(0, data.mean.numel() // 3, FEATURE_VERTEX_STRIDE)
+        self.features = LinearGaussian.fit(self._feature_input(self.train_vertices),
+                                           min(FEATURE_COMPONENTS, len(pick) - 1), settings.seed)
+
+        self.mean_vertices = data.mean.unflatten(0, (-1, 3))
+        self.mean_heads = torch.from_numpy(shapes.bone_heads[train_index].mean(0))
+        self.feature_bones = torch.tensor([self.bone_names.index(b) for b in POSE_FEATURE_BONES])
+        self.limits = realism.rotation_limits(self.rotvecs(self.train_rotations), LIMIT_MARGIN_RAD)
+        self.capsules = realism.build_capsules(self.bone_names, self.mean_heads, self.mean_vertices)
+        self.laplacian = realism.umbrella_operator(self.faces, len(self.mean_vertices))
+        self.mirror = torch.from_numpy(realism.mirror_index(shapes.template["template_vertices"]))
+        test_measures = self.measure(self.test_vertices)
+        self.ranges = {name: tuple(torch.quantile(v, torch.tensor(RANGE_QUANTILES)).tolist())
+                       for name, v in test_measures.items()}
+        self.real_noise_mm = self.noise(self.test_vertices).mean().item()
+
+    def _feature_input(self, vertices: torch.Tensor) -> torch.Tensor:
+        return vertices[:, self.feature_index].flatten(1) * 1000.0  # mm
+
+    def shape_features(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.features.project(self._feature_input(vertices))
+
+    def measure(self, vertices: torch.Tensor) -> dict[str, torch.Tensor]:
+        return measurements(vertices, self.faces, self.waist_loop)
+
+    def noise(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(B,) mean surface noise per body, in mm, in chunks to bound memory."""
+        return torch.cat([realism.surface_noise_mm(chunk, self.faces, self.laplacian).mean(1)
+                          for chunk in vertices.split(250)])
+
+    @staticmethod
+    def rotvecs(rotations: torch.Tensor) -> torch.Tensor:
+        return quat_to_axis_angle(matrix_to_quat(rotations))
+
+    def posed_heads(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3) bone heads of the mean skeleton in the given (B, C, 3, 3) poses."""
+        quats = matrix_to_quat(rotations)
+        heads = self.mean_heads.expand(len(quats), -1, -1)
+        return self.rig.forward_kinematics(heads, self.rig.bone_rotations(quats))[1]
+
+    def pose_features(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, K * 3) positions (m) of the canonical joints, hands and toes, root at the origin."""
+        heads = self.posed_heads(rotations)
+        return (heads[:, self.feature_bones] - heads[:, :1]).flatten(1)
+
+    def posed_mean_bodies(self, rotations: torch.Tensor) -> torch.Tensor:
+        n = len(rotations)
+        return self.rig.skin(self.mean_vertices.expand(n, -1, -1),
+                             self.mean_heads.expand(n, -1, -1), matrix_to_quat(rotations))
+
+
+# --- scoring one method ----------------------------------------------------------------------
+
+def reconstruction(prior: Prior, ref: Reference) -> dict[str, float]:
+    errors = torch.cat([(prior.reconstruct_shapes(chunk) - chunk).norm(dim=-1).flatten() * 1000.0
+                        for chunk in ref.test_vertices.split(250)])
+    sample = errors[torch.randperm(len(errors), generator=torch.Generator().manual_seed(0))
+                    [:1_000_000]]
+    degrees = geodesic_deg(prior.reconstruct_poses(ref.test_rotations), ref.test_rotations)
+    return {"shape_mean_mm": errors.mean().item(), "shape_p95_mm": sample.quantile(0.95).item(),
+            "pose_mean_deg": degrees.mean().item()}
+
+
+def score_shapes(vertices: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
+    real = ref.shape_features(ref.test_vertices)
+    fake = ref.shape_features(vertices)
+    k = min(settings.k, len(real) - 1, len(fake) - 1)
+    result = realism.distribution_metrics(real, fake, k, realism.median_distance(real))
+    measures = ref.measure(vertices)
+    result.update(
+        noise_ratio=ref.noise(vertices).mean().item() / ref.real_noise_mm,
+        asymmetry_mm=realism.asymmetry_mm(vertices, ref.mirror).mean().item(),
+        in_range=realism.inside_ranges(measures, ref.ranges).double().mean().item(),
+        height_mean_m=measures["height_m"].mean().item(),
+        height_std_m=measures["height_m"].std().item(),
+        mass_mean_kg=measures["mass_kg"].mean().item(),
+        mass_std_kg=measures["mass_kg"].std().item())
+    return result
+
+
+def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
+    fake = ref.pose_features(rotations)
+    result = pose_distribution(fake, ref.pose_features(ref.test_rotations), settings)
+    result.update(
+        apd_mm=realism.average_pairwise_distance(fake.unflatten(1, (-1, 3))) * 1000.0,
+        beyond_limits=realism.beyond_limits(ref.rotvecs(rotations), *ref.limits)
+        .double().mean().item(),
+        penetration=ref.capsules.penetrating(ref.posed_heads(rotations)).double().mean().item())
+    return result
+
+
+def pose_distribution(fake: torch.Tensor, real: torch.Tensor, settings: Settings) -> dict:
+    k = min(settings.k, len(real) - 1, len(fake) - 1)
+    return realism.distribution_metrics(real, fake, k, realism.median_distance(real))
+
+
+def sample(prior: Prior, settings: Settings) -> tuple[torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(settings.seed)
+    shapes = torch.cat([prior.sample_shapes(min(500, settings.samples - i), generator)
+                        for i in range(0, settings.samples, 500)])
+    return shapes, prior.sample_poses(settings.samples, generator)
+
+
+class TrainingSet:
+    """The real training data posing as a method: the ceiling any prior can reach."""
+
+    name = "training data"
+
+    def __init__(self, ref: Reference, settings: Settings):
+        self.vertices = ref.train_vertices
+        index = torch.randperm(len(ref.train_rotations),
+                               generator=torch.Generator().manual_seed(settings.seed))
+        self.rotations = ref.train_rotations[index[:settings.samples]]
+
+
+# --- baselines -------------------------------------------------------------------------------
+
+def configs_of(bundle) -> tuple[ModelConfig, TrainConfig]:
+    config = bundle.manifest["training"]["config"]
+    return ModelConfig(**config["model"]), TrainConfig(**config["train"])
+
+
+def load_methods(args, bundle, data: TrainingData, model_config: ModelConfig,
+                 train_config: TrainConfig) -> list[Prior]:
+    methods: list[Prior] = [GanPrior("dspp", bundle.model)]
+    wanted = [b for b in args.baselines.split(",") if b]
+    unknown = sorted(set(wanted) - set(BASELINES))
+    if unknown:
+        raise ValueError(f"--baselines: unknown {unknown}; choose from {list(BASELINES)}")
+    for name in wanted:
+        started = time.time()
+        if name == "pca":
+            methods.append(PcaPrior.fit(data, model_config))
+            continue
+        if name == "geometry":
+            path = args.geometry or args.work / "geometry"
+            if args.geometry is None:
+                print(f"training the geometry-space GAN into {path} ...", file=sys.stderr)
+                train(replace(model_config, discriminator="geometry"), train_config, path,
+                      args.work / "geometry-run")
+            methods.append(GanPrior("geometry", load_bundle(path).model))
+        elif name == "vae":
+            path = args.vae or args.work / "vae"
+            if args.vae is None:
+                print(f"training the VAE into {path} ...", file=sys.stderr)
+                train_vae(model_config, train_config, path, data)
+            methods.append(VaePrior.load(path))
+        if time.time() - started > 5:
+            print(f"{name}: ready after {time.time() - started:.0f} s", file=sys.stderr)
+    return methods
+
+
+# --- pictures --------------------------------------------------------------------------------
+
+def contact_sheets(rows: dict[str, tuple[torch.Tensor, torch.Tensor]], ref: Reference,
+                   out: Path, columns: int) -> list[Path]:
+    """Random samples of every method side by side, a row each, as in the paper's figures 7
+    and 8: rest shapes, and the mean body in sampled poses."""
+    from model.data.preview import contact_sheet
+
+    faces = ref.faces.numpy()
+    shapes, poses, titles = [], [], []
+    for name, (vertices, rotations) in rows.items():
+        shapes.append(place_on_ground(vertices[:columns]))
+        poses.append(ref.posed_mean_bodies(rotations[:columns]))
+        heights = ref.measure(vertices[:columns])["height_m"].tolist()
+        titles += [f"{name}: {h:.2f} m" if i == 0 else f"{h:.2f} m" for i, h in enumerate(heights)]
+    contact_sheet(torch.cat(shapes).numpy(), faces, titles, out / "samples_shapes.png",
+                  columns=columns, title="Random shapes, a row per method (first row: test set)")
+    pose_titles = [f"{name}" if i == 0 else "" for name in rows for i in range(columns)]
+    contact_sheet(torch.cat(poses).numpy(), faces, pose_titles, out / "samples_poses.png",
+                  columns=columns, title="Random poses on the mean body, a row per method "
+                                         "(first row: test set)")
+    return [out / "samples_shapes.png", out / "samples_poses.png"]
+
+
+def histograms(measures: dict[str, dict[str, torch.Tensor]], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, (key, label) in zip(axes, (("height_m", "height (m)"), ("mass_kg", "mass (kg)")),
+                                strict=True):
+        real = measures["test set"][key].numpy()
+        bins = np.linspace(np.quantile(real, 0.001) * 0.85, np.quantile(real, 0.999) * 1.15, 40)
+        ax.hist(real, bins=bins, density=True, color="0.8", label="test set")
+        for name, values in measures.items():
+            if name != "test set":
+                ax.hist(values[key].clamp(bins[0], bins[-1]).numpy(), bins=bins, density=True,
+                        histtype="step", linewidth=1.4, label=name)
+        ax.set(xlabel=label, ylabel="density")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Height and mass: real test bodies against generated samples")
+    fig.tight_layout()
+    path = out / "histograms.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+# --- the report ------------------------------------------------------------------------------
+
+SHAPE_COLUMNS = [("shape_mean_mm", "rec. mean (mm)", 2), ("shape_p95_mm", "rec. p95 (mm)", 2),
+                 ("precision", "precision", 3), ("recall", "recall", 3),
+                 ("density", "density", 3), ("coverage", "coverage", 3), ("mmd", "MMD²", 4),
+                 ("noise_ratio", "noise / real", 3), ("asymmetry_mm", "asym. (mm)", 2),
+                 ("in_range", "in range", 3)]
+POSE_COLUMNS = [("pose_mean_deg", "rec. (deg)", 2), ("precision", "precision", 3),
+                ("recall", "recall", 3), ("density", "density", 3), ("coverage", "coverage", 3),
+                ("mmd", "MMD²", 4), ("apd_mm", "APD (mm)", 1),
+                ("beyond_limits", "beyond limits", 3), ("penetration", "penetration", 3)]
+
+
+def table(rows: dict[str, dict], columns) -> str:
+    lines = ["| method | " + " | ".join(label for _, label, _ in columns) + " |",
+             "| --- |" + " ---: |" * len(columns)]
+    for name, values in rows.items():
+        cells = [f"{values[key]:.{digits}f}" if key in values else "" for key, _, digits in columns]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_report(out: Path, results: dict, info: dict) -> Path:
+    shape_rows = {name: {**r.get("reconstruction", {}), **r["shapes"]} for name, r in results.items()}
+    pose_rows = {name: {**r.get("reconstruction", {}), **r["poses"]} for name, r in results.items()}
+    in_domain = {name: r["poses_vs_train"] for name, r in results.items() if "poses_vs_train" in r}
+    text = f"""# Evaluation: {info['bundle_id']}
+
+Bundle `{info['bundle']}`; shapes `{info['shapes']}` ({info['test_shapes']} test bodies), poses
+`{info['poses']}` ({info['test_poses']} test poses). {info['samples']} samples per method and
+domain, seed {info['seed']}, k = {info['k']}. Written by `{info['command']}` in
+{info['seconds']:.0f} s.
+
+## Shapes
+
+{table(shape_rows, SHAPE_COLUMNS)}
+
+Reconstruction: per-vertex error of the test bodies. Precision, recall, density, coverage
+(k = {info['k']}) and MMD² (Gaussian kernel, bandwidth the median test distance) are measured in
+the first {info['feature_components']} PCA coordinates (mm) of every {FEATURE_VERTEX_STRIDE}th
+vertex, fitted on training bodies (`shape_features.safetensors`). Noise / real: the mean normal
+component of the uniform mesh Laplacian over that of the test bodies ({info['real_noise_mm']:.3f}
+mm). Asym.: mean distance between a vertex and its mirrored left/right twin. In range: the
+fraction whose height, waist and mass all lie inside the test set's 1st-99th percentiles.
+
+## Poses
+
+{table(pose_rows, POSE_COLUMNS)}
+
+Reconstruction: mean per-joint geodesic error of the test poses. Distribution metrics in the
+positions of {len(POSE_FEATURE_BONES)} joints (canonical joints, hands, toes) from forward
+kinematics on the mean training skeleton. APD: mean distance between two samples' joints.
+Beyond limits: the fraction with a joint's rotation vector outside the training range by more
+than {np.rad2deg(LIMIT_MARGIN_RAD):.0f} degrees on an axis. Penetration: the fraction whose
+mean-body capsules ({len(info['capsules'])} parts: {', '.join(info['capsules'])}; radius the
+median distance of the part's vertices to its segment) overlap by more than 40% of their radii for a pair of
+parts that do not meet at a joint.
+
+The test poses are whole clips held out ({info['test_clips']}): motions unlike any training clip,
+so even real training poses score a precision near zero against them, and these columns measure
+how far a prior reaches beyond its training motions. Against the {info['train_poses']} training
+poses instead (which rewards memorising them, but shows realism and dropped modes within the
+motions it was taught):
+
+{table(in_domain, POSE_COLUMNS[1:6])}
+
+## Pictures
+
+![shapes](samples_shapes.png)
+
+![poses](samples_poses.png)
+
+![height and mass](histograms.png)
+"""
+    path = out / "report.md"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def evaluate(args) -> dict:
+    started = time.time()
+    settings = Settings(samples=args.samples, k=args.k, seed=args.seed,
+                        sheet_columns=4 if args.quick else 8)
+    bundle = load_bundle(args.bundle)
+    model_config, train_config = configs_of(bundle)
+    train_config = replace(train_config, **{k: v for k, v in (("shapes", args.shapes),
+                                                                ("poses", args.poses),
+                                                                ("steps", args.steps)) if v})
+    torch.set_num_threads(train_config.threads)
+    data = TrainingData(train_config, model_config.shape_basis)
+    methods = load_methods(args, bundle, data, model_config, train_config)
+    ref = Reference(data, settings)
+    real = TrainingSet(ref, settings)
+
+    results: dict[str, dict] = {}
+    drawn = {"test set": (ref.test_vertices, ref.test_rotations)}
+    steps = [(real.name, None), *((m.name, m) for m in methods)]
+    for name, prior in tqdm(steps, desc="evaluate", unit="method"):
+        if prior is None:
+            vertices, rotations, rec = real.vertices, real.rotations, {}
+        else:
+            vertices, rotations = sample(prior, settings)
+            rec = reconstruction(prior, ref)
+            drawn[name] = (vertices, rotations)
+        results[name] = {"reconstruction": rec, "shapes": score_shapes(vertices, ref, settings),
+                         "poses": score_poses(rotations, ref, settings)}
+        if prior is not None:  # the test clips are motions no method saw: compare in-domain too
+            results[name]["poses_vs_train"] = pose_distribution(
+                ref.pose_features(rotations), ref.pose_features(ref.train_rotations), settings)
+    args.out.mkdir(parents=True, exist_ok=True)
+    contact_sheets(drawn, ref, args.out, settings.sheet_columns)
+    histograms({name: ref.measure(v) for name, (v, _) in drawn.items()}, args.out)
+    save_file({"mean_mm": ref.features.mean, "components": ref.features.components,
+               "vertex_index": ref.feature_index}, args.out / "shape_features.safetensors")
+    info = {"bundle": str(args.bundle), "bundle_id": bundle.bundle_id,
+            "shapes": train_config.shapes, "poses": train_config.poses,
+            "test_shapes": len(ref.test_vertices), "test_poses": len(ref.test_rotations),
+            "samples": settings.samples, "seed": settings.seed, "k": settings.k,
+            "feature_components": len(ref.features.components),
+            "real_noise_mm": ref.real_noise_mm, "capsules": ref.capsules.names,
+            "test_clips": ", ".join(sorted(set(data.poses.clip[data.poses.split("test")]))),
+            "train_poses": len(ref.train_rotations),
+            "command": "python -m model.evaluate " + " ".join(args.argv),
+            "seconds": time.time() - started}
+    write_json(args.out / "metrics.json", {"info": info, "results": results})
+    write_report(args.out, results, info)
+    return results
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
+    parser.add_argument("--out", type=Path, required=True, help="report directory")
+    parser.add_argument("--baselines", default=",".join(BASELINES),
+                        help="comma-separated, from: " + ", ".join(BASELINES))
+    parser.add_argument("--geometry", type=Path, help="a trained geometry-space GAN bundle")
+    parser.add_argument("--vae", type=Path, help="a trained VAE directory")
+    parser.add_argument("--work", type=Path, help="where baselines are trained "
+                                                  "(default runs/eval-NAME)")
+    parser.add_argument("--shapes", help="shape data set (default: the bundle's)")
+    parser.add_argument("--poses", help="pose data set (default: the bundle's)")
+    parser.add_argument("--samples", type=int, default=2000)
+    parser.add_argument("--k", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, help="training steps of the baselines "
+                                                  "(default: the bundle's)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run: 200 samples, baselines trained for 20 steps")
+    args = parser.parse_args(argv)
+    args.argv = argv
+    if args.quick:
+        args.samples, args.steps = min(args.samples, 200), args.steps or 20
+    args.work = args.work or Path("runs") / f"eval-{args.out.name}"
+    if args.samples < 2:
+        parser.error("--samples must be at least 2")
+    try:
+        results = evaluate(args)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for name, r in results.items():
+        s, p = r["shapes"], r["poses"]
+        print(f"{name:>14}: shapes P {s['precision']:.3f} R {s['recall']:.3f} "
+              f"D {s['density']:.3f} C {s['coverage']:.3f} | poses P {p['precision']:.3f} "
+              f"R {p['recall']:.3f} D {p['density']:.3f} C {p['coverage']:.3f}")
+    print(f"wrote {args.out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""The evaluation command, end to end in --quick mode on the tiny data sets."""
+
+import json
+
+import pytest
+from safetensors.torch import load_file
+from test_train import run, write_config
+
+from model.evaluate import main as evaluate_cli
+
+METHODS = {"training data", "dspp", "pca", "geometry", "vae"}
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tiny_data, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("evaluate")
+    return run(tmp, write_config(tmp, tiny_data, steps=20), "dspp")[0]
+
+
+def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle, tmp_path):
+    out, work = tmp_path / "report", tmp_path / "work"
+    assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(out), "--work", str(work),
+                         "--quick"]) == 0
+    assert (work / "geometry" / "manifest.json").exists()  # both trained baselines were kept
+    assert (work / "vae" / "weights.safetensors").exists()
+
+    results = json.loads((out / "metrics.json").read_text())["results"]
+    assert set(results) == METHODS
+    for name, result in results.items():
+        for domain in ("shapes", "poses"):
+            values = result[domain]
+            for metric in ("precision", "recall", "coverage"):
+                assert 0.0 <= values[metric] <= 1.0, (name, domain, metric)
+            assert values["density"] >= 0.0
+        if name != "training data":
+            assert result["reconstruction"]["shape_mean_mm"] > 0
+            assert 0 < result["reconstruction"]["pose_mean_deg"] < 180
+    assert 1.5 < results["pca"]["shapes"]["height_mean_m"] < 2.0  # adult bodies, in metres
+    assert results["training data"]["shapes"]["noise_ratio"] == pytest.approx(1.0, abs=0.2)
+
+    report = (out / "report.md").read_text()
+    for name in METHODS:
+        assert f"| {name} |" in report
+    for picture in ("samples_shapes.png", "samples_poses.png", "histograms.png"):
+        assert (out / picture).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({picture})" in report
+    features = load_file(out / "shape_features.safetensors")
+    assert features["components"].shape[1] == features["vertex_index"].numel() * 3
+
+
+def test_given_baselines_are_loaded_not_trained(tiny_bundle, tmp_path):
+    first = tmp_path / "first"
+    assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(tmp_path / "a"),
+                         "--work", str(first), "--quick", "--baselines", "vae"]) == 0
+    again = tmp_path / "again"
+    assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(tmp_path / "b"),
+                         "--work", str(again), "--quick", "--baselines", "vae",
+                         "--vae", str(first / "vae")]) == 0
+    assert not again.exists()
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())["results"]["vae"]
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())["results"]["vae"]
+    assert a == b
+
+
+def test_bad_arguments_are_one_line_errors(tiny_bundle, tmp_path, capsys):
+    assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(tmp_path / "r"),
+                         "--baselines", "pca,smpl", "--quick"]) == 2
+    assert "unknown ['smpl']" in capsys.readouterr().err
+    assert evaluate_cli(["--bundle", str(tmp_path / "missing"), "--out", str(tmp_path / "r"),
+                         "--quick"]) == 2
+    assert "missing" in capsys.readouterr().err
