@@ -1,10 +1,21 @@
-"""Prometheus metrics, names fixed in DESIGN.md."""
+"""Prometheus metrics, names fixed in DESIGN.md.
 
+With several worker processes each one writes its samples to files in PROMETHEUS_MULTIPROC_DIR
+(prometheus-client's multiprocess mode, chosen when the variable is set before the client is
+imported) and `/metrics` adds them up, so a scrape counts every request once whichever worker
+answered it. `python -m service` sets the directory up when DSPP_WORKERS > 1.
+"""
+
+import os
+import tempfile
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
-from prometheus_client import Gauge, Histogram
+from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest, multiprocess
 
+MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0,
                    2.5, 5.0, 10.0)
 
@@ -16,7 +27,40 @@ ENCODE = Histogram("dspp_encode_seconds", "GLB/JSON encoding time", ["format"],
                    buckets=LATENCY_BUCKETS)
 BATCH_SIZE = Histogram("dspp_batch_size", "Humans, shapes or poses per request",
                        buckets=(1, 2, 4, 8, 16, 32, 64))
-MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"])
+# Every worker loads the same bundle and sets 1: "max" shows one series per (bundle, device)
+# across workers, labelled as in a single process (no pid label).
+MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"],
+                   multiprocess_mode="max")
+
+
+def exposition() -> bytes:
+    """The Prometheus text of this process, or of all workers in multiprocess mode."""
+    if os.environ.get(MULTIPROC_DIR):
+        registry = CollectorRegistry()
+        multiprocess.MultiProcessCollector(registry)
+        return generate_latest(registry)
+    return generate_latest()
+
+
+@contextmanager
+def multiprocess_dir() -> Iterator[Path]:
+    """PROMETHEUS_MULTIPROC_DIR for worker processes started inside the block: the one given,
+    emptied of an earlier run's files (they would add old counts), or else a temporary one that
+    is removed afterwards."""
+    given = os.environ.get(MULTIPROC_DIR)
+    if given:
+        path = Path(given)
+        path.mkdir(parents=True, exist_ok=True)
+        for old in path.glob("*.db"):
+            old.unlink()
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix="dspp-metrics-") as tmp:
+        os.environ[MULTIPROC_DIR] = tmp
+        try:
+            yield Path(tmp)
+        finally:
+            del os.environ[MULTIPROC_DIR]
 
 
 def inference_timer(device: str):

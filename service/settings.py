@@ -17,6 +17,7 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(20.0, gt=0)
     torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
     log_level: str = "info"
+    workers: int = Field(1, ge=1, description="server processes; metrics are aggregated over them")
 
     def resolved_device(self) -> str:
         if self.device == "auto":

@@ -4,8 +4,9 @@ import hashlib
 
 import orjson
 from fastapi import APIRouter, Request, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 
+from service.metrics import exposition
 from service.schemas import ErrorResponse
 from service.state import ReadyState, ServiceState
 
@@ -28,7 +29,7 @@ def readyz(state: ReadyState) -> dict:
 @router.get("/metrics", tags=["ops"], response_class=Response)
 def metrics() -> Response:
     """Prometheus text format."""
-    return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+    return Response(exposition(), media_type=CONTENT_TYPE_LATEST)
 
 
 @router.get("/v1/models", tags=["model"], responses=NOT_READY)
