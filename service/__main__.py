@@ -1,9 +1,39 @@
 """python -m service: run the server with the DSPP_* settings."""
 
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
 import uvicorn
 
-from service.metrics import multiprocess_dir
 from service.settings import Settings
+
+# Not imported from service.metrics: this process must not load the metrics itself, since
+# prometheus-client would open its files before the directory is ready.
+MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"
+
+
+@contextmanager
+def multiprocess_dir() -> Iterator[Path]:
+    """PROMETHEUS_MULTIPROC_DIR for the workers started inside the block: the one given, emptied
+    of an earlier run's files (they would add old counts), or else a temporary one that is
+    removed afterwards."""
+    given = os.environ.get(MULTIPROC_DIR)
+    if given:
+        path = Path(given)
+        path.mkdir(parents=True, exist_ok=True)
+        for old in path.glob("*.db"):
+            old.unlink()
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix="dspp-metrics-") as tmp:
+        os.environ[MULTIPROC_DIR] = tmp
+        try:
+            yield Path(tmp)
+        finally:
+            del os.environ[MULTIPROC_DIR]
 
 
 def serve(settings: Settings) -> None:
@@ -19,8 +49,8 @@ def main() -> None:
     if settings.workers == 1:
         serve(settings)
         return
-    # The workers are spawned after this and inherit the variable, so their metrics go to
-    # files that /metrics in any of them adds up.
+    # The workers are spawned inside the block and inherit the variable: each writes its samples
+    # to its own files there and /metrics in any of them adds all of them up.
     with multiprocess_dir():
         serve(settings)
 

@@ -3,15 +3,12 @@
 With several worker processes each one writes its samples to files in PROMETHEUS_MULTIPROC_DIR
 (prometheus-client's multiprocess mode, chosen when the variable is set before the client is
 imported) and `/metrics` adds them up, so a scrape counts every request once whichever worker
-answered it. `python -m service` sets the directory up when DSPP_WORKERS > 1.
+answered it. `python -m service` sets the directory up when DSPP_WORKERS > 1 (service/__main__.py).
 """
 
 import os
-import tempfile
 import time
-from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest, multiprocess
 
@@ -40,27 +37,6 @@ def exposition() -> bytes:
         multiprocess.MultiProcessCollector(registry)
         return generate_latest(registry)
     return generate_latest()
-
-
-@contextmanager
-def multiprocess_dir() -> Iterator[Path]:
-    """PROMETHEUS_MULTIPROC_DIR for worker processes started inside the block: the one given,
-    emptied of an earlier run's files (they would add old counts), or else a temporary one that
-    is removed afterwards."""
-    given = os.environ.get(MULTIPROC_DIR)
-    if given:
-        path = Path(given)
-        path.mkdir(parents=True, exist_ok=True)
-        for old in path.glob("*.db"):
-            old.unlink()
-        yield path
-        return
-    with tempfile.TemporaryDirectory(prefix="dspp-metrics-") as tmp:
-        os.environ[MULTIPROC_DIR] = tmp
-        try:
-            yield Path(tmp)
-        finally:
-            del os.environ[MULTIPROC_DIR]
 
 
 def inference_timer(device: str):
