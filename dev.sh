@@ -27,12 +27,26 @@ setup() {
     fi
 }
 
+# The tests run a real Prometheus server (tests/servers.py): its Debian package, when missing.
+# Quietly and without prompts; only as root with apt-get (else those tests skip, or fail in CI).
+test_tools() {
+    command -v prometheus >/dev/null && return
+    if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
+        echo "note: prometheus is not installed (Debian: apt-get install prometheus)" >&2
+        return
+    fi
+    echo "installing the Debian package prometheus for the tests" >&2
+    { DEBIAN_FRONTEND=noninteractive apt-get update -qq &&
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+            prometheus >/dev/null; } || echo "warning: could not install prometheus" >&2
+}
+
 command=${1:-help}
 shift || true
 case "$command" in
     setup) setup ;;
     serve) setup; exec "$VENV/bin/python" -m service "$@" ;;
-    test) setup; exec "$VENV/bin/python" -m pytest "$@" ;;
+    test) setup; test_tools; exec "$VENV/bin/python" -m pytest "$@" ;;
     train)
         setup
         "$VENV/bin/python" -m model.data shapes --out data/shapes
