@@ -21,7 +21,8 @@ from service.__main__ import MULTIPROC_DIR, multiprocess_dir
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
-KUBERNETES_VERSION = "1.30.0"  # the oldest still-supported minor whose schema the checks use
+# The schemas of an older minor that clusters still run and of the newest that the package ships.
+KUBERNETES_VERSIONS = ("1.30.0", kubernetes_validate.latest_version())
 
 
 # --- the image ---------------------------------------------------------------------------
@@ -188,8 +189,9 @@ def manifests() -> dict[str, dict]:
 def test_kubernetes_manifests_pass_the_schemas():
     resources = manifests()
     assert set(resources) == {"Deployment", "Service", "HorizontalPodAutoscaler"}
-    for resource in resources.values():
-        kubernetes_validate.validate(resource, KUBERNETES_VERSION, strict=True)
+    for version in KUBERNETES_VERSIONS:
+        for resource in resources.values():
+            kubernetes_validate.validate(resource, version, strict=True)
 
 
 def test_the_schema_check_rejects_a_misspelt_field():
@@ -197,7 +199,7 @@ def test_the_schema_check_rejects_a_misspelt_field():
     container = deployment["spec"]["template"]["spec"]["containers"][0]
     container["readinesProbe"] = container.pop("readinessProbe")
     with pytest.raises(kubernetes_validate.ValidationError):
-        kubernetes_validate.validate(deployment, KUBERNETES_VERSION, strict=True)
+        kubernetes_validate.validate(deployment, KUBERNETES_VERSIONS[0], strict=True)
 
 
 def test_the_deployment_probes_the_service_and_the_hpa_scales_it():
