@@ -1,10 +1,18 @@
-"""Prometheus metrics, names fixed in DESIGN.md."""
+"""Prometheus metrics, names fixed in DESIGN.md.
 
+With several worker processes each one writes its samples to files in PROMETHEUS_MULTIPROC_DIR
+(prometheus-client's multiprocess mode, chosen when the variable is set before the client is
+imported) and `/metrics` adds them up, so a scrape counts every request once whichever worker
+answered it. `python -m service` sets the directory up when DSPP_WORKERS > 1 (service/__main__.py).
+"""
+
+import os
 import time
 from contextlib import contextmanager
 
-from prometheus_client import Gauge, Histogram
+from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest, multiprocess
 
+MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0,
                    2.5, 5.0, 10.0)
 
@@ -16,7 +24,19 @@ ENCODE = Histogram("dspp_encode_seconds", "GLB/JSON encoding time", ["format"],
                    buckets=LATENCY_BUCKETS)
 BATCH_SIZE = Histogram("dspp_batch_size", "Humans, shapes or poses per request",
                        buckets=(1, 2, 4, 8, 16, 32, 64))
-MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"])
+# Every worker loads the same bundle and sets 1: "max" shows one series per (bundle, device)
+# across workers, labelled as in a single process (no pid label).
+MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"],
+                   multiprocess_mode="max")
+
+
+def exposition() -> bytes:
+    """The Prometheus text of this process, or of all workers in multiprocess mode."""
+    if os.environ.get(MULTIPROC_DIR):
+        registry = CollectorRegistry()
+        multiprocess.MultiProcessCollector(registry)
+        return generate_latest(registry)
+    return generate_latest()
 
 
 def inference_timer(device: str):
