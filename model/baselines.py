@@ -170,7 +170,8 @@ VAE_SHAPE_SIGMA_MM = 3.0
 VAE_POSE_SIGMA = 0.1  # rotation-matrix entries
 
 
-def vae_step(nets: VaeNets, optimiser, coeffs: torch.Tensor, rotations: torch.Tensor):
+def vae_step(nets: VaeNets, optimiser, coeffs: torch.Tensor, rotations: torch.Tensor,
+             shape_sigma_mm: float = VAE_SHAPE_SIGMA_MM, pose_sigma: float = VAE_POSE_SIGMA):
     """One step on both VAEs: reconstruction of a reparameterised sample plus the weighted KL."""
     c = nets.config
     mean, log_var = nets.shape.distribution(coeffs)
@@ -179,14 +180,14 @@ def vae_step(nets: VaeNets, optimiser, coeffs: torch.Tensor, rotations: torch.Te
     error = (ae.decoder(code) - coeffs) * ae.coeff_std
     rec_shape = error.pow(2).sum(1).mean() * 1e6 / c.vertex_count
     kl_shape = kl_divergence(mean, log_var)
-    shape_weight = 2 * VAE_SHAPE_SIGMA_MM**2 / c.vertex_count
+    shape_weight = 2 * shape_sigma_mm**2 / c.vertex_count
 
     sixd = matrix_to_6d(rotations).flatten(1)
     mean, log_var = nets.pose.distribution(sixd)
     decoded = nets.pose.decode(mean + torch.randn_like(mean) * (0.5 * log_var).exp())
     rec_pose = (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
     kl_pose = kl_divergence(mean, log_var)
-    pose_weight = 2 * VAE_POSE_SIGMA**2
+    pose_weight = 2 * pose_sigma**2
 
     loss = rec_shape + shape_weight * kl_shape + rec_pose + pose_weight * kl_pose
     optimiser.zero_grad(set_to_none=True)
@@ -197,7 +198,8 @@ def vae_step(nets: VaeNets, optimiser, coeffs: torch.Tensor, rotations: torch.Te
 
 
 def train_vae(model_config: ModelConfig, config: TrainConfig, out: Path,
-              data: TrainingData | None = None) -> Path:
+              data: TrainingData | None = None, shape_sigma_mm: float = VAE_SHAPE_SIGMA_MM,
+              pose_sigma: float = VAE_POSE_SIGMA) -> Path:
     """Train both VAEs with DSPP's budget (steps, batch size, auto-encoder optimiser) on the
     same training data and write `out` (weights.safetensors, config.json) atomically."""
     torch.set_num_threads(config.threads)
@@ -212,13 +214,14 @@ def train_vae(model_config: ModelConfig, config: TrainConfig, out: Path,
     with tqdm(range(config.steps), desc="vae", unit="step") as bar:
         for step in bar:
             coeffs, rotations = data.batch(config.batch_size, generator, "cpu")
-            losses = vae_step(nets, optimiser, coeffs, rotations)
+            losses = vae_step(nets, optimiser, coeffs, rotations, shape_sigma_mm, pose_sigma)
             if (step + 1) % config.log_every == 0:
                 bar.set_postfix({k: f"{v:.3g}" for k, v in losses.items()})
     with atomic_directory(out) as tmp:
         save_file({k: v.contiguous() for k, v in nets.state_dict().items()},
                   tmp / "weights.safetensors")
         write_json(tmp / "config.json", {"model": asdict(model_config), "train": asdict(config),
+                                         "sigma": {"shape_mm": shape_sigma_mm, "pose": pose_sigma},
                                          "wall_seconds": round(time.time() - started, 1),
                                          "final_losses": losses})
     return out

@@ -84,6 +84,9 @@ class Reference:
         self.ranges = {name: tuple(torch.quantile(v, torch.tensor(RANGE_QUANTILES)).tolist())
                        for name, v in test_measures.items()}
         self.real_noise_mm = self.noise(self.test_vertices).mean().item()
+        self.test_shape_features = self.shape_features(self.test_vertices)
+        self.test_pose_features = self.pose_features(self.test_rotations)
+        self.train_pose_features = self.pose_features(self.train_rotations)
 
     def _feature_input(self, vertices: torch.Tensor) -> torch.Tensor:
         return vertices[:, self.feature_index].flatten(1) * 1000.0  # mm
@@ -133,10 +136,7 @@ def reconstruction(prior: Prior, ref: Reference) -> dict[str, float]:
 
 
 def score_shapes(vertices: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
-    real = ref.shape_features(ref.test_vertices)
-    fake = ref.shape_features(vertices)
-    k = min(settings.k, len(real) - 1, len(fake) - 1)
-    result = realism.distribution_metrics(real, fake, k, realism.median_distance(real))
+    result = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
     measures = ref.measure(vertices)
     result.update(
         noise_ratio=ref.noise(vertices).mean().item() / ref.real_noise_mm,
@@ -151,7 +151,7 @@ def score_shapes(vertices: torch.Tensor, ref: Reference, settings: Settings) -> 
 
 def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
     fake = ref.pose_features(rotations)
-    result = pose_distribution(fake, ref.pose_features(ref.test_rotations), settings)
+    result = distribution(fake, ref.test_pose_features, settings)
     result.update(
         apd_mm=realism.average_pairwise_distance(fake.unflatten(1, (-1, 3))) * 1000.0,
         beyond_limits=realism.beyond_limits(ref.rotvecs(rotations), *ref.limits)
@@ -160,7 +160,9 @@ def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings) -> 
     return result
 
 
-def pose_distribution(fake: torch.Tensor, real: torch.Tensor, settings: Settings) -> dict:
+def distribution(fake: torch.Tensor, real: torch.Tensor, settings: Settings) -> dict:
+    """Precision, recall, density, coverage and MMD of fake against real features; k shrinks
+    for sets too small for it (the tiny test data)."""
     k = min(settings.k, len(real) - 1, len(fake) - 1)
     return realism.distribution_metrics(real, fake, k, realism.median_distance(real))
 
@@ -232,9 +234,12 @@ def contact_sheets(rows: dict[str, tuple[torch.Tensor, torch.Tensor]], ref: Refe
     faces = ref.faces.numpy()
     shapes, poses, titles = [], [], []
     for name, (vertices, rotations) in rows.items():
-        shapes.append(place_on_ground(vertices[:columns]))
-        poses.append(ref.posed_mean_bodies(rotations[:columns]))
-        heights = ref.measure(vertices[:columns])["height_m"].tolist()
+        generator = torch.Generator().manual_seed(0)  # the test set is ordered by clip
+        vertices = vertices[torch.randperm(len(vertices), generator=generator)[:columns]]
+        rotations = rotations[torch.randperm(len(rotations), generator=generator)[:columns]]
+        shapes.append(place_on_ground(vertices))
+        poses.append(ref.posed_mean_bodies(rotations))
+        heights = ref.measure(vertices)["height_m"].tolist()
         titles += [f"{name}: {h:.2f} m" if i == 0 else f"{h:.2f} m" for i, h in enumerate(heights)]
     contact_sheet(torch.cat(shapes).numpy(), faces, titles, out / "samples_shapes.png",
                   columns=columns, title="Random shapes, a row per method (first row: test set)")
@@ -380,8 +385,8 @@ def evaluate(args) -> dict:
         results[name] = {"reconstruction": rec, "shapes": score_shapes(vertices, ref, settings),
                          "poses": score_poses(rotations, ref, settings)}
         if prior is not None:  # the test clips are motions no method saw: compare in-domain too
-            results[name]["poses_vs_train"] = pose_distribution(
-                ref.pose_features(rotations), ref.pose_features(ref.train_rotations), settings)
+            results[name]["poses_vs_train"] = distribution(
+                ref.pose_features(rotations), ref.train_pose_features, settings)
     args.out.mkdir(parents=True, exist_ok=True)
     contact_sheets(drawn, ref, args.out, settings.sheet_columns)
     histograms({name: ref.measure(v) for name, (v, _) in drawn.items()}, args.out)

@@ -3,9 +3,11 @@
 import json
 
 import pytest
+import torch
 from safetensors.torch import load_file
 from test_train import run, write_config
 
+from model.baselines import LinearGaussian, kl_divergence
 from model.evaluate import main as evaluate_cli
 
 METHODS = {"training data", "dspp", "pca", "geometry", "vae"}
@@ -69,3 +71,22 @@ def test_bad_arguments_are_one_line_errors(tiny_bundle, tmp_path, capsys):
     assert evaluate_cli(["--bundle", str(tmp_path / "missing"), "--out", str(tmp_path / "r"),
                          "--quick"]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_kl_divergence_is_zero_only_at_the_prior():
+    zeros = torch.zeros(4, 3)
+    assert kl_divergence(zeros, zeros).item() == 0.0
+    # N(1, 1) per dimension: KL = mean^2 / 2 = 0.5 each, over 3 dimensions.
+    assert kl_divergence(torch.ones(4, 3), zeros).item() == pytest.approx(1.5)
+
+
+def test_linear_gaussian_recovers_a_known_subspace_and_its_spread():
+    generator = torch.Generator().manual_seed(0)
+    basis = torch.linalg.qr(torch.randn(10, 2, generator=generator))[0].T  # 2 directions in 10-D
+    coeffs = torch.randn(5000, 2, generator=generator) * torch.tensor([3.0, 1.0])
+    prior = LinearGaussian.fit(coeffs @ basis + 5.0, size=2)
+    assert prior.std.tolist() == pytest.approx([3.0, 1.0], rel=0.05)
+    x = coeffs[:10] @ basis + 5.0
+    assert torch.allclose(prior.unproject(prior.project(x)), x, atol=1e-4)  # inside the span
+    samples = prior.sample(5000, generator)
+    assert samples.mean(0).tolist() == pytest.approx([5.0] * 10, abs=0.15)
