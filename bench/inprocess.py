@@ -1,0 +1,64 @@
+"""Benchmark: the request path in-process (no HTTP), median milliseconds per request.
+
+    .venv/bin/python bench/inprocess.py [--bundle checkpoints/default] [--repeats 200]
+
+Calls the routes' work functions directly, one torch thread as the service runs, seeds varying.
+To compare two checkouts on a busy machine, run this file against each in turn
+(`PYTHONPATH=OTHER_CHECKOUT python bench/inprocess.py` from that checkout), several times.
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
+
+from service.routes.reconstruct import reconstruct_shape
+from service.routes.sample import run_sample
+from service.schemas import SampleRequest
+from service.settings import Settings
+from service.state import ServiceState
+
+SCENARIOS = [("human", "glb"), ("human", "json"), ("pose", "json"), ("shape", "glb")]
+
+
+def median_ms(call, repeats: int) -> float:
+    times = []
+    for i in range(repeats):
+        start = time.perf_counter()
+        call(i)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
+    parser.add_argument("--repeats", type=int, default=200)
+    args = parser.parse_args()
+    state = ServiceState(Settings(bundle=args.bundle, device="cpu"))
+    state.load()
+    if not state.ready.is_set():
+        print(f"cannot load the bundle: {state.error}", file=sys.stderr)
+        return 1
+    row = {}
+    for what, fmt in SCENARIOS:
+        row[f"{what} {fmt}"] = median_ms(
+            lambda i, what=what, fmt=fmt: run_sample(
+                state, SampleRequest(what=what, seed=i, format=fmt), fmt), args.repeats)
+    shape = state.humans.decode_shapes(state.humans.shape_codes_from_seeds([1]))
+    vertices = shape.rest_vertices[0].numpy()
+    row["reconstruct shape json"] = median_ms(
+        lambda i: reconstruct_shape(state, vertices, "json"), args.repeats)
+    print(f"{torch.__version__}, {args.repeats} requests each; median ms: "
+          + ", ".join(f"{name} {ms:.2f}" for name, ms in row.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
