@@ -49,6 +49,21 @@ class HumanModel:
         self.waist_loop = bundle.assets["waist_loop"].long().to(self.device)
         self.timer = timer
         self.joints = list(CANONICAL_JOINTS)
+        self.head_mean, self.head_basis = self._compose_head_regressor()
+
+    def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
+        and (K, J * 3), so that the heads of a decoded body are one small product of its basis
+        coefficients. Reading the (J, V) regressor per body cost more than the whole product,
+        and this is closer to the exact heads (the regressor's rows have large cancelling
+        coefficients, which amplify the float32 rounding of the vertices)."""
+        ae = self.net.shape_ae
+        regressor = self.bundle.regressor.double()
+        basis = ae.basis.double() * ae.coeff_std.double()[:, None]  # (K, V * 3)
+        per_vertex = basis.unflatten(1, (-1, 3)).permute(1, 0, 2).flatten(1)  # (V, K * 3)
+        heads = (regressor @ per_vertex).unflatten(1, (-1, 3))  # (J, K, 3)
+        mean = regressor @ ae.mean.double().unflatten(0, (-1, 3))  # (J, 3)
+        return mean.flatten().float(), heads.permute(1, 0, 2).flatten(1).float().contiguous()
 
     # --- noise and codes -------------------------------------------------------------------
 
@@ -81,8 +96,9 @@ class HumanModel:
     def decode_shapes(self, codes: torch.Tensor) -> Shapes:
         codes = codes.to(self.device, torch.float32)
         with self.timer("shape", "decode"):
-            vertices = self.net.shape_ae.decode(codes)
-            heads = self.bundle.regress_bone_heads(vertices)
+            coefficients = self.net.shape_ae.decoder(codes)
+            vertices = self.net.shape_ae.unproject(coefficients)
+            heads = torch.addmm(self.head_mean, coefficients, self.head_basis).unflatten(1, (-1, 3))
         return Shapes(codes, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
 
     @torch.no_grad()
