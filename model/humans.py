@@ -13,7 +13,7 @@ from functools import cached_property
 import torch
 
 from model.bundle import Bundle
-from model.measure import measurements
+from model.measure import BodyMeasure
 from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
@@ -47,6 +47,7 @@ class HumanModel:
         self.rig = bundle.rig().to(self.device)
         self.faces = bundle.assets["faces"].long().to(self.device)
         self.waist_loop = bundle.assets["waist_loop"].long().to(self.device)
+        self.measure = BodyMeasure(self.faces, self.waist_loop, self.config.vertex_count)
         self.timer = timer
         self.joints = list(CANONICAL_JOINTS)
         self.head_mean, self.head_basis = self._compose_head_regressor()
@@ -99,7 +100,7 @@ class HumanModel:
             coefficients = self.net.shape_ae.decoder(codes)
             vertices = self.net.shape_ae.unproject(coefficients)
             heads = torch.addmm(self.head_mean, coefficients, self.head_basis).unflatten(1, (-1, 3))
-        return Shapes(codes, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+        return Shapes(codes, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def decode_poses(self, codes: torch.Tensor) -> Poses:
@@ -116,7 +117,7 @@ class HumanModel:
         with torch.no_grad():
             code = self.net.shape_ae.encode(vertices)
         heads = self.bundle.regress_bone_heads(vertices)
-        return Shapes(code, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+        return Shapes(code, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def pose_vertices(self, shapes: Shapes, poses: Poses) -> torch.Tensor:

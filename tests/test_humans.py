@@ -7,6 +7,7 @@ import torch
 
 from model.bundle import load_bundle
 from model.humans import HumanModel
+from model.measure import BODY_DENSITY_KG_M3, volume_m3
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 
@@ -29,3 +30,21 @@ def test_bone_heads_from_coefficients_are_the_regressed_heads(humans):
     regressed = humans.bundle.regress_bone_heads(shapes.rest_vertices).double()
     assert error < 1e-6
     assert error < (regressed - exact).abs().max()
+
+
+def reference_volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """The signed tetrahedra summed as the first version did: nine fancy-indexed gathers."""
+    x, y, z = vertices.unbind(-1)
+    (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = ([c[..., faces[:, i]] for i in range(3)]
+                                                for c in (x, y, z))
+    det = x0 * (y1 * z2 - z1 * y2) + y0 * (z1 * x2 - x1 * z2) + z0 * (x1 * y2 - y1 * x2)
+    return det.sum(-1).abs() / 6.0
+
+
+@pytest.mark.parametrize("count", [1, 5])
+def test_volume_is_bit_identical_to_the_plain_gathers(humans, count):
+    vertices = humans.decode_shapes(humans.shape_codes_from_seeds(list(range(count)))).rest_vertices
+    reference = reference_volume_m3(vertices, humans.faces)
+    assert torch.equal(volume_m3(vertices, humans.measure.planes), reference)
+    assert torch.equal(volume_m3(vertices[0], humans.measure.planes), reference[0])  # unbatched
+    assert torch.equal(humans.measure(vertices)["mass_kg"], reference * BODY_DENSITY_KG_M3)
