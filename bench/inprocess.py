@@ -1,8 +1,10 @@
-"""Benchmark: the request path in-process (no HTTP), median milliseconds per request.
+"""Benchmark: the request path in-process (no HTTP), milliseconds per request.
 
     .venv/bin/python bench/inprocess.py [--bundle checkpoints/default] [--repeats 200]
 
-Calls the routes' work functions directly, one torch thread as the service runs, seeds varying.
+Calls the routes' work functions directly, one torch thread as the service runs, seeds varying;
+prints the median wall time and the median CPU time of the thread (steadier than wall time on a
+shared machine, whose other tenants' work shows as steal and waiting, not as our CPU time).
 To compare two checkouts on a busy machine, run this file against each in turn
 (`PYTHONPATH=OTHER_CHECKOUT python bench/inprocess.py` from that checkout), several times.
 """
@@ -26,13 +28,15 @@ from service.state import ServiceState
 SCENARIOS = [("human", "glb"), ("human", "json"), ("pose", "json"), ("shape", "glb")]
 
 
-def median_ms(call, repeats: int) -> float:
-    times = []
+def median_ms(call, repeats: int) -> tuple[float, float]:
+    """(wall, thread CPU) median milliseconds of `call(i)`, i = 0 .. repeats - 1."""
+    wall, cpu = [], []
     for i in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         call(i)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.thread_time() - start_cpu)
+    return statistics.median(wall) * 1e3, statistics.median(cpu) * 1e3
 
 
 def main() -> int:
@@ -55,8 +59,8 @@ def main() -> int:
     vertices = shape.rest_vertices[0].numpy()
     row["reconstruct shape json"] = median_ms(
         lambda i: reconstruct_shape(state, vertices, "json"), args.repeats)
-    print(f"{torch.__version__}, {args.repeats} requests each; median ms: "
-          + ", ".join(f"{name} {ms:.2f}" for name, ms in row.items()))
+    print(f"{torch.__version__}, {args.repeats} requests each; median ms, wall / CPU: "
+          + ", ".join(f"{name} {wall:.2f} / {cpu:.2f}" for name, (wall, cpu) in row.items()))
     return 0
 
 

@@ -4,6 +4,8 @@ Quaternions are stored scalar-first, (w, x, y, z), everywhere in this project (d
 API). roma works scalar-last, so every call into it goes through the two converters here.
 """
 
+import math
+
 import roma
 import torch
 
@@ -58,10 +60,28 @@ def euler_to_quat(convention: str, angles_deg: torch.Tensor) -> torch.Tensor:
     return xyzw_to_wxyz(roma.euler_to_unitquat(convention, angles_deg, degrees=True))
 
 
-def quat_to_euler_xyz_deg(q: torch.Tensor) -> torch.Tensor:
-    """Intrinsic XYZ Euler angles in degrees, (..., 3)."""
-    angles = roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(q), degrees=True)
-    return torch.stack(angles, dim=-1) if isinstance(angles, (list, tuple)) else angles
+def quat_to_euler_xyz_deg(q: torch.Tensor, epsilon: float = 1e-7) -> torch.Tensor:
+    """Intrinsic XYZ Euler angles in degrees, (..., 3); at gimbal lock the third angle is 0.
+
+    roma.unitquat_to_euler("XYZ", ..., degrees=True) written out for this one convention, the
+    same float operations with torch.where instead of masked writes: bit-identical, and a third
+    of the time (it was the costliest step of a pose request).
+    """
+    w, x, y, z = q.unbind(-1)
+    a, b, c, d = w - y, z - x, y + w, -x - z
+    second = 2 * torch.atan2(torch.hypot(c, d), torch.hypot(a, b))
+    at_zero = torch.abs(second) <= epsilon
+    at_pi = torch.abs(second - math.pi) <= epsilon
+    half_sum, half_diff = torch.atan2(b, a), torch.atan2(d, c)
+    third = torch.where(at_zero | at_pi, 0.0, half_sum - half_diff)
+    first = torch.where(at_zero, 2 * half_sum, half_sum + half_diff)
+    first = -torch.where(at_pi, 2 * half_diff, first)
+    angles = []
+    for angle in (first, second - math.pi / 2, third):
+        angle = torch.where(angle < -math.pi, angle + 2 * math.pi, angle)
+        angle = torch.where(angle > math.pi, angle - 2 * math.pi, angle)
+        angles.append(torch.rad2deg(angle))
+    return torch.stack(angles, dim=-1)
 
 
 def matrix_to_6d(R: torch.Tensor) -> torch.Tensor:

@@ -1,13 +1,16 @@
-"""model.humans on the committed default bundle: the shortcuts of the decoding path."""
+"""The fast paths of decoding, measuring and converting poses, against the plain versions
+(on the committed default bundle)."""
 
 from pathlib import Path
 
 import pytest
+import roma
 import torch
 
 from model.bundle import load_bundle
 from model.humans import HumanModel
 from model.measure import BODY_DENSITY_KG_M3, volume_m3
+from model.rotations import euler_to_quat, quat_to_euler_xyz_deg, wxyz_to_xyzw
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 
@@ -48,3 +51,14 @@ def test_volume_is_bit_identical_to_the_plain_gathers(humans, count):
     assert torch.equal(volume_m3(vertices, humans.measure.planes), reference)
     assert torch.equal(volume_m3(vertices[0], humans.measure.planes), reference[0])  # unbatched
     assert torch.equal(humans.measure(vertices)["mass_kg"], reference * BODY_DENSITY_KG_M3)
+
+
+def test_euler_angles_are_bit_identical_to_roma():
+    generator = torch.Generator().manual_seed(0)
+    random = torch.nn.functional.normalize(torch.randn(10000, 4, generator=generator), dim=-1)
+    locked = euler_to_quat("XYZ", torch.tensor([[10.0, 90.0, 30.0], [10.0, -90.0, 30.0],
+                                                [180.0, 0.0, 0.0], [0.0, 0.0, 180.0],
+                                                [-180.0, 90.0, 180.0], [0.0, 0.0, 0.0]]))
+    for quats in (random, locked, -locked, torch.eye(4), random.view(-1, 20, 4)):
+        expected = roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(quats), degrees=True)
+        assert torch.equal(quat_to_euler_xyz_deg(quats), expected)
