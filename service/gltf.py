@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import orjson
+import scipy.sparse
 
 from model.rig import CANONICAL_JOINTS
 
@@ -99,13 +100,15 @@ class GlbTemplate:
         self.canonical_bones = np.array([self.bone_names.index(n) for n in CANONICAL_JOINTS])
         self.root = int(np.flatnonzero(self.parents < 0)[0])
         self.children = [np.flatnonzero(self.parents == j).tolist() for j in range(self.bone_count)]
-        self.levels = self._levels()
         self.corners = np.ascontiguousarray(faces.T)  # (3, F) for normals
+        self.incidence = corner_incidence(self.corners, self.vertex_count)
         self.joints, self.weights = truncate_influences(skin_indices, skin_weights, self.bone_count)
-        # The nonzero influences, flat, for the ground height of a posed body.
+        # The truncated weights as a sparse (V, J) matrix, for the ground height of a posed body.
         vertex, slot = np.nonzero(self.weights > 0)
-        self.influence_vertex, self.influence_joint = vertex, self.joints[vertex, slot]
-        self.influence_weight = self.weights[vertex, slot]
+        self.skin_matrix = scipy.sparse.csr_matrix(
+            (self.weights[vertex, slot], (vertex, self.joints[vertex, slot])),
+            shape=(self.vertex_count, self.bone_count))
+        self._kinematics()
         index_dtype = np.uint16 if self.vertex_count < 2**16 else np.uint32
         joint_dtype = np.uint8 if self.bone_count <= 2**8 else np.uint16
         self.indices = np.ascontiguousarray(faces.reshape(-1).astype(index_dtype))
@@ -133,13 +136,30 @@ class GlbTemplate:
         if (self.parents >= np.arange(self.bone_count)).any():
             raise ValueError("bones must be ordered parents first")
 
-    def _levels(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(bones, their parents) per depth below the root, for level-by-level kinematics."""
-        depth = np.zeros(self.bone_count, dtype=int)
-        for j, p in enumerate(self.parents):
-            depth[j] = depth[p] + 1 if p >= 0 else 0
-        levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
-        return [(bones, self.parents[bones]) for bones in levels]
+    def _kinematics(self):
+        """What posing needs when only the canonical joints rotate: each bone turns with its
+        nearest canonical ancestor-or-self (`turns_with`, C for none), the canonical joints'
+        own hierarchy level by level, and the (J, J) path matrix (bone j sums the offsets of
+        the bones from the root down to j)."""
+        canonical = {int(bone): c for c, bone in enumerate(self.canonical_bones)}
+        self.turns_with = np.full(self.bone_count, len(canonical))
+        self.path = np.zeros((self.bone_count, self.bone_count))
+        canonical_parent = np.full(len(canonical), -1)
+        for j, p in enumerate(self.parents):  # parents first
+            if p >= 0:
+                self.path[j] = self.path[p]
+                self.turns_with[j] = self.turns_with[p]
+            self.path[j, j] = 1.0
+            if j in canonical:
+                canonical_parent[canonical[j]] = -1 if p < 0 else self.turns_with[p]
+                self.turns_with[j] = canonical[j]
+        depth = np.zeros(len(canonical), dtype=int)
+        for c in np.argsort(self.canonical_bones):  # parents first
+            parent = canonical_parent[c]
+            depth[c] = 0 if parent in (-1, len(canonical)) else depth[parent] + 1
+        self.canonical_levels = [(np.flatnonzero(depth == d), canonical_parent[depth == d])
+                                 for d in range(1, depth.max() + 1)]
+        self.canonical_roots = np.flatnonzero(depth == 0)
 
     def rigs(self):
         """`model.rig.Rig`s with the full and with the truncated weights (built on first use)."""
@@ -195,17 +215,26 @@ def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_q
 
 # ---- per-body geometry ----------------------------------------------------------------------
 
+def corner_incidence(corners: np.ndarray, vertex_count: int) -> scipy.sparse.csr_matrix:
+    """The (V, F) float64 matrix with a 1 where a vertex is a corner of a face."""
+    faces = np.tile(np.arange(corners.shape[1]), 3)
+    ones = np.ones(corners.size)
+    return scipy.sparse.csr_matrix((ones, (corners.reshape(-1), faces)),
+                                   shape=(vertex_count, corners.shape[1]))
+
+
 def vertex_normals(vertices: np.ndarray, template: GlbTemplate) -> np.ndarray:
     """Area-weighted unit vertex normals (V, 3) float32; +Y where a vertex has no area.
 
-    Per-coordinate (3, F) planes and np.bincount: much faster than stacked cross products and
-    np.add.at. Normalised in float64, so that the float32 normals are unit to ~1e-7.
+    Per-coordinate (3, F) planes of face normals, summed onto the vertices by the sparse
+    incidence matrix in float64 (in face order, as np.bincount did: the same bits, faster).
+    Normalised in float64, so that the float32 normals are unit to ~1e-7.
     """
     planes = np.take(np.ascontiguousarray(vertices.T), template.corners, axis=1)  # (3, 3, F)
     u, w = planes[:, 1] - planes[:, 0], planes[:, 2] - planes[:, 0]
     faces = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
-    corners, count = template.corners.reshape(-1), template.vertex_count
-    sums = [np.bincount(corners, np.tile(n, 3), minlength=count) for n in faces]
+    count = template.vertex_count
+    sums = [template.incidence @ n.astype(np.float64) for n in faces]
     length = np.sqrt(sums[0] * sums[0] + sums[1] * sums[1] + sums[2] * sums[2])
     area = length > 1e-30
     inverse = np.divide(1.0, length, out=np.zeros_like(length), where=area)
@@ -230,26 +259,28 @@ def quat_matrices(q: np.ndarray) -> np.ndarray:
 def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
                    rotations: np.ndarray) -> float:
     """The lowest y of the skinned body (glTF axes, root left in place), with the truncated
-    weights the engines use: forward kinematics level by level, then only the vertical
-    coordinate of each nonzero influence, summed per vertex with np.bincount.
+    weights the engines use. `rotations` are the (C, 3, 3) local rotations of the canonical
+    joints (every other bone keeps its rest orientation relative to its parent).
 
-    This sparse sum touches ~2.5 influences per vertex; a dense (V, J) @ (J, 4) product is no
-    cheaper when warm and, being multi-threaded BLAS, can stall for tens of ms on a busy CPU.
+    Forward kinematics over the canonical joints only, then each vertex's blended vertical row
+    (x, y, z, 1) through the sparse (V, J) weights: ~2.5 influences per vertex, in C.
     """
-    world = rotations.copy()
-    posed = heads.astype(np.float64)
-    offsets = heads - heads[np.maximum(template.parents, 0)]
-    for bones, parents in template.levels:
-        posed[bones] = posed[parents] + np.einsum("nij,nj->ni", world[parents], offsets[bones])
-        world[bones] = world[parents] @ rotations[bones]
-    vertical = np.empty((4, template.bone_count), dtype=np.float32)  # y = row . (x, y, z, 1)
-    vertical[:3] = world[:, 1].T
-    vertical[3] = posed[:, 1] - np.einsum("ji,ji->j", world[:, 1], heads)
-    rows = np.take(vertical, template.influence_joint, axis=1)
-    points = np.take(np.ascontiguousarray(vertices.T), template.influence_vertex, axis=1)
-    influence = rows[0] * points[0] + rows[1] * points[1] + rows[2] * points[2] + rows[3]
-    heights = np.bincount(template.influence_vertex, influence * template.influence_weight,
-                          minlength=template.vertex_count)
+    world = np.empty((len(rotations) + 1, 3, 3))
+    world[-1] = np.eye(3)
+    world[template.canonical_roots] = rotations[template.canonical_roots]
+    for joints, parents in template.canonical_levels:
+        world[joints] = world[parents] @ rotations[joints]
+    bone_world = world[template.turns_with]  # (J, 3, 3)
+    steps = np.einsum("jab,jb->ja", bone_world[np.maximum(template.parents, 0)],
+                      heads - heads[np.maximum(template.parents, 0)])
+    steps[template.root] = heads[template.root]
+    posed = template.path @ steps
+    vertical = np.empty((template.bone_count, 4), dtype=np.float32)  # y = row . (x, y, z, 1)
+    vertical[:, :3] = bone_world[:, 1]
+    vertical[:, 3] = posed[:, 1] - np.einsum("ji,ji->j", bone_world[:, 1], heads)
+    rows = template.skin_matrix @ vertical  # (V, 4)
+    heights = (rows[:, 0] * vertices[:, 0] + rows[:, 1] * vertices[:, 1]
+               + rows[:, 2] * vertices[:, 2] + rows[:, 3])
     return float(heights.min())
 
 
@@ -374,7 +405,7 @@ def _add_human(template, builder, shared, body, x_offset, nodes, meshes, skins, 
     if body.pose_quats is not None:
         pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
         quats[template.canonical_bones] = quats_to_gltf(pose)
-    lowest = posed_lowest_y(template, rest, heads, quat_matrices(quats))
+    lowest = posed_lowest_y(template, rest, heads, quat_matrices(quats[template.canonical_bones]))
 
     base = len(nodes)
     translations = heads - heads[np.maximum(template.parents, 0)]

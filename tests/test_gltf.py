@@ -16,6 +16,7 @@ from service.gltf import (
     SPACING_M,
     GlbTemplate,
     HumanGeometry,
+    corner_incidence,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
@@ -273,10 +274,29 @@ def test_posed_lowest_point_matches_the_rig(template, bodies, rig_truncated):
     for body in bodies:
         quats = np.tile([0.0, 0.0, 0.0, 1.0], (BONES, 1))
         quats[template.canonical_bones] = quats_to_gltf(body.pose_quats)
-        rotations = quat_matrices(quats)
+        rotations = quat_matrices(quats[template.canonical_bones])
         lowest = posed_lowest_y(template, to_gltf_axes(body.rest_vertices),
                                 to_gltf_axes(body.bone_heads).astype(np.float64), rotations)
         assert lowest == pytest.approx(rig_posed(rig_truncated, body)[:, 1].min(), abs=1e-5)
+
+
+def test_posed_lowest_point_matches_the_rig_on_many_bodies(template, tiny_shapes, tiny_poses,
+                                                           rig_truncated):
+    """The canonical-joint kinematics and sparse weights give the rig's lowest point for every
+    training body, each in another pose (the extreme, lying and upside-down frames included)."""
+    count = len(tiny_shapes.vertices)
+    picks = np.linspace(0, len(tiny_poses.quats) - 1, count).astype(int)
+    rest = torch.as_tensor(np.array(tiny_shapes.vertices))
+    heads = torch.as_tensor(np.array(tiny_shapes.bone_heads))
+    quats = torch.as_tensor(np.array(tiny_poses.quats[picks]))
+    with torch.no_grad():
+        posed = rig_truncated.skin(rest, heads, quats, on_ground=False)
+    expected = posed[..., 2].amin(-1).numpy()
+    for i in range(count):
+        rotations = quat_matrices(quats_to_gltf(quats[i].numpy()))
+        lowest = posed_lowest_y(template, to_gltf_axes(rest[i].numpy()),
+                                to_gltf_axes(heads[i].numpy()).astype(np.float64), rotations)
+        assert lowest == pytest.approx(float(expected[i]), abs=2e-6)
 
 
 # ---- weights and normals --------------------------------------------------------------------
@@ -309,10 +329,29 @@ def test_vertex_normals_are_unit_and_degenerate_vertices_point_up():
     """Two triangles of a horizontal square seen from above, and a vertex in no face."""
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 0, -1], [0, 0, -1], [5, 5, 5]], np.float32)
-    topology = SimpleNamespace(corners=np.ascontiguousarray(faces.T), vertex_count=5)
+    corners = np.ascontiguousarray(faces.T)
+    topology = SimpleNamespace(corners=corners, vertex_count=5,
+                               incidence=corner_incidence(corners, 5))
     normals = vertex_normals(square, topology)
     assert normals.dtype == np.float32
     assert np.allclose(normals[:4], [0, 1, 0]) and normals[4].tolist() == [0, 1, 0]
+
+
+def bincount_normals(vertices: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """The first version: face normals scattered onto the vertices with np.bincount."""
+    planes = np.take(np.ascontiguousarray(vertices.T), corners, axis=1)
+    u, w = planes[:, 1] - planes[:, 0], planes[:, 2] - planes[:, 0]
+    faces = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
+    sums = np.stack([np.bincount(corners.reshape(-1), np.tile(n, 3), minlength=VERTICES)
+                     for n in faces], axis=1)
+    return (sums * (1.0 / np.linalg.norm(sums, axis=1, keepdims=True))).astype(np.float32)
+
+
+def test_body_normals_are_the_bincount_normals(template, tiny_shapes):
+    for vertices in tiny_shapes.vertices[:8]:
+        vertices = to_gltf_axes(np.array(vertices))
+        assert np.array_equal(vertex_normals(vertices, template),
+                              bincount_normals(vertices, template.corners))
 
 
 def test_body_normals_are_unit(template, bodies):
