@@ -1,8 +1,11 @@
 """The ASGI app, `service.app:app`: routers, error handlers, middleware, and a lifespan that
 loads the bundle in the background."""
 
+import atexit
 import logging
+import queue
 from contextlib import asynccontextmanager
+from logging.handlers import QueueHandler, QueueListener
 
 from fastapi import FastAPI
 
@@ -38,12 +41,18 @@ def create_app(settings: Settings | None = None, load: bool = True) -> FastAPI:
 
 
 def configure_logging() -> None:
-    """Our loggers print their message alone (the access log is already JSON)."""
+    """Our loggers print their message alone (the access log is already JSON), from a thread of
+    their own: a write on the event loop lets go of the GIL and waits to get it back from a busy
+    model thread (0.7 ms a request under load)."""
     logger = logging.getLogger("dspp")
     if not logger.handlers:
         handler = logging.StreamHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
-        logger.addHandler(handler)
+        records = queue.SimpleQueue()
+        listener = QueueListener(records, handler)
+        listener.start()
+        atexit.register(listener.stop)
+        logger.addHandler(QueueHandler(records))
         logger.setLevel(logging.INFO)
         logger.propagate = False
 

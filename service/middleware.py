@@ -2,8 +2,8 @@
 
 import json
 import logging
+import random
 import time
-import uuid
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -11,6 +11,12 @@ from service.errors import error_response
 from service.metrics import REQUEST_DURATION
 
 access_log = logging.getLogger("dspp.access")
+
+
+def new_request_id() -> str:
+    """32 random hex digits. Not uuid4: its os.urandom is a system call, which lets go of the
+    GIL, and the event loop then waits for a busy model thread to hand it back."""
+    return f"{random.getrandbits(128):032x}"
 
 
 class RequestMetrics:
@@ -26,7 +32,7 @@ class RequestMetrics:
             return
         start = time.perf_counter()
         headers = dict(scope.get("headers") or [])
-        request_id = headers.get(b"x-request-id", b"").decode("latin-1")[:128] or uuid.uuid4().hex
+        request_id = headers.get(b"x-request-id", b"").decode("latin-1")[:128] or new_request_id()
         status = 500
 
         async def send_with_id(message: Message) -> None:

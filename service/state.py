@@ -60,8 +60,9 @@ def get_state(request: Request) -> ServiceState:
     return request.app.state.service
 
 
-def ready_state(request: Request) -> ServiceState:
-    """Dependency of the model routes: 503 until the bundle is loaded."""
+async def ready_state(request: Request) -> ServiceState:
+    """Dependency of the model routes: 503 until the bundle is loaded. Async (it never blocks),
+    so FastAPI calls it on the event loop instead of sending it to a worker thread."""
     state = get_state(request)
     if not state.ready.is_set():
         reason = state.error or "the bundle is still loading"
