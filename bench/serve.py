@@ -76,21 +76,26 @@ def wrk(url: str, body_file: Path, concurrency: int, duration: float) -> dict:
     return report
 
 
-def memory_mb(pid: int) -> tuple[float, float]:
-    """(resident, peak resident) MB of a process and its children (uvicorn workers)."""
+def memory_mb(pid: int) -> tuple[float, float, float]:
+    """(resident, peak resident, proportional) MB of a process and its children (uvicorn
+    workers). Resident counts the pages that workers share (torch's code) once per worker;
+    proportional (PSS) splits each shared page among its users, so its sum is what they take."""
     children = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True,
                               check=False).stdout.split()
     pids = [pid] + [int(p) for p in children]
-    rss = hwm = 0.0
+    rss = hwm = pss = 0.0
     for p in pids:
         try:
             status = Path(f"/proc/{p}/status").read_text()
+            rollup = Path(f"/proc/{p}/smaps_rollup").read_text()
         except OSError:
             continue
         fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
         rss += int(fields["VmRSS"].split()[0]) / 1024
         hwm += int(fields["VmHWM"].split()[0]) / 1024
-    return rss, hwm
+        pss += sum(int(line.split()[1]) for line in rollup.splitlines()
+                   if line.startswith("Pss:")) / 1024
+    return rss, hwm, pss
 
 
 def anny_body_ms() -> dict[int, float]:
@@ -125,6 +130,7 @@ def main() -> int:
     if shutil.which("wrk") is None:
         print("wrk not found: apt-get install wrk", file=sys.stderr)
         return 2
+    start_load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
     base = f"http://127.0.0.1:{args.port}"
     tmp = Path(tempfile.mkdtemp(prefix="dspp-bench-"))
     rows, sizes = [], {}
@@ -159,8 +165,10 @@ def main() -> int:
         finally:
             stop(static)
 
+    load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
     print(f"service: {args.workers} uvicorn worker(s), wrk for {args.duration:g} s per row; "
-          f"server memory {memory[0]:.0f} MB resident, {memory[1]:.0f} MB peak")
+          f"server memory {memory[0]:.0f} MB resident ({memory[2]:.0f} MB proportional), "
+          f"{memory[1]:.0f} MB peak; load average at the start {start_load}, at the end {load}")
     print(f"| {'scenario':<30} | conc | {'bytes':>9} | p50 ms | p95 ms | p99 ms | {'req/s':>7} "
           f"| ceiling req/s | ratio |")
     print(f"| {'-' * 30} | ---: | {'-' * 8}: | -----: | -----: | -----: | {'-' * 6}: "
