@@ -35,6 +35,7 @@ def endpoint_code(state: ServiceState, end: Endpoint, domain: str, truncation: f
     return from_seeds([end.seed], truncation)[0]
 
 
+@torch.inference_mode()
 def run_interpolate(state: ServiceState, body: InterpolateRequest) -> Response:
     humans = state.humans
     if body.what == "human" and (body.start.latent is not None or body.end.latent is not None):

@@ -85,6 +85,7 @@ def pose_quaternions(rotations: dict[str, list[float]], joints: list[str]) -> np
     return quats
 
 
+@torch.inference_mode()
 def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Response:
     humans = state.humans
     shapes, errors = humans.reconstruct_shapes(torch.from_numpy(vertices)[None])
@@ -103,6 +104,7 @@ def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Re
             "error": error}, option=JSON_OPTIONS))
 
 
+@torch.inference_mode()
 def reconstruct_pose(state: ServiceState, quats: np.ndarray) -> Response:
     humans = state.humans
     poses, degrees = humans.reconstruct_poses(torch.from_numpy(quats)[None])

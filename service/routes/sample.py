@@ -2,6 +2,7 @@
 
 import secrets
 
+import torch
 from fastapi import APIRouter, Request, Response
 
 from model.humans import Poses, Shapes
@@ -51,6 +52,7 @@ def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGe
             for i, seed in enumerate(seeds)]
 
 
+@torch.inference_mode()  # cheaper per tensor operation than no_grad
 def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     humans = state.humans
     seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
