@@ -4,6 +4,7 @@ import secrets
 
 import torch
 from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
 
 from model.humans import Poses, Shapes
 from service.encode import (
@@ -96,8 +97,8 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
 
 
 @router.post("/v1/sample", responses=RESPONSES, response_class=Response)
-def sample(body: SampleRequest, request: Request,
-           state: ReadyState) -> Response:
+async def sample(body: SampleRequest, request: Request,
+                 state: ReadyState) -> Response:
     """Random humans (a sampled shape skinned with a sampled pose), shapes (rest pose) or poses.
 
     Same seed, same bundle, same device: the same bytes. Sample i of a request uses seed + i.
@@ -108,7 +109,9 @@ def sample(body: SampleRequest, request: Request,
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
         raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
-    return run_sample(state, body, fmt)
+    if body.what == "pose" and fmt == "json" and not body.with_body:
+        return run_sample(state, body, fmt)  # about a millisecond: less than a thread hop costs
+    return await run_in_threadpool(run_sample, state, body, fmt)
 
 
 def warm_up(state: ServiceState) -> None:
