@@ -13,7 +13,7 @@ from functools import cached_property
 import torch
 
 from model.bundle import Bundle
-from model.measure import measurements
+from model.measure import BodyMeasure
 from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
@@ -47,8 +47,24 @@ class HumanModel:
         self.rig = bundle.rig().to(self.device)
         self.faces = bundle.assets["faces"].long().to(self.device)
         self.waist_loop = bundle.assets["waist_loop"].long().to(self.device)
+        self.measure = BodyMeasure(self.faces, self.waist_loop, self.config.vertex_count)
         self.timer = timer
         self.joints = list(CANONICAL_JOINTS)
+        self.head_mean, self.head_basis = self._compose_head_regressor()
+
+    def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
+        and (K, J * 3), so that the heads of a decoded body are one small product of its basis
+        coefficients. Reading the (J, V) regressor per body cost more than the whole product,
+        and this is closer to the exact heads (the regressor's rows have large cancelling
+        coefficients, which amplify the float32 rounding of the vertices)."""
+        ae = self.net.shape_ae
+        regressor = self.bundle.regressor.double()
+        basis = ae.basis.double() * ae.coeff_std.double()[:, None]  # (K, V * 3)
+        per_vertex = basis.unflatten(1, (-1, 3)).permute(1, 0, 2).flatten(1)  # (V, K * 3)
+        heads = (regressor @ per_vertex).unflatten(1, (-1, 3))  # (J, K, 3)
+        mean = regressor @ ae.mean.double().unflatten(0, (-1, 3))  # (J, 3)
+        return mean.flatten().float(), heads.permute(1, 0, 2).flatten(1).float().contiguous()
 
     # --- noise and codes -------------------------------------------------------------------
 
@@ -81,9 +97,10 @@ class HumanModel:
     def decode_shapes(self, codes: torch.Tensor) -> Shapes:
         codes = codes.to(self.device, torch.float32)
         with self.timer("shape", "decode"):
-            vertices = self.net.shape_ae.decode(codes)
-            heads = self.bundle.regress_bone_heads(vertices)
-        return Shapes(codes, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+            coefficients = self.net.shape_ae.decoder(codes)
+            vertices = self.net.shape_ae.unproject(coefficients)
+            heads = torch.addmm(self.head_mean, coefficients, self.head_basis).unflatten(1, (-1, 3))
+        return Shapes(codes, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def decode_poses(self, codes: torch.Tensor) -> Poses:
@@ -100,7 +117,7 @@ class HumanModel:
         with torch.no_grad():
             code = self.net.shape_ae.encode(vertices)
         heads = self.bundle.regress_bone_heads(vertices)
-        return Shapes(code, vertices, heads, measurements(vertices, self.faces, self.waist_loop))
+        return Shapes(code, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def pose_vertices(self, shapes: Shapes, poses: Poses) -> torch.Tensor:

@@ -1,0 +1,64 @@
+"""The fast paths of decoding, measuring and converting poses, against the plain versions
+(on the committed default bundle)."""
+
+from pathlib import Path
+
+import pytest
+import roma
+import torch
+
+from model.bundle import load_bundle
+from model.humans import HumanModel
+from model.measure import BODY_DENSITY_KG_M3, volume_m3
+from model.rotations import euler_to_quat, quat_to_euler_xyz_deg, wxyz_to_xyzw
+
+DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
+
+
+@pytest.fixture(scope="module")
+def humans():
+    return HumanModel(load_bundle(DEFAULT_BUNDLE))
+
+
+def test_bone_heads_from_coefficients_are_the_regressed_heads(humans):
+    """The composed regressor gives the regressor's heads of the decoded bodies, computed in
+    float64, more closely than regressing the float32 vertices does."""
+    shapes = humans.decode_shapes(humans.shape_codes_from_seeds(list(range(16))))
+    ae = humans.net.shape_ae
+    with torch.no_grad():
+        coefficients = ae.decoder(shapes.codes).double()
+    exact_vertices = (coefficients * ae.coeff_std.double()) @ ae.basis.double() + ae.mean.double()
+    exact = humans.bundle.regressor.double() @ exact_vertices.unflatten(1, (-1, 3))
+    error = (shapes.bone_heads.double() - exact).abs().max()
+    regressed = humans.bundle.regress_bone_heads(shapes.rest_vertices).double()
+    assert error < 1e-6
+    assert error < (regressed - exact).abs().max()
+
+
+def reference_volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """The signed tetrahedra summed as the first version did: nine fancy-indexed gathers."""
+    x, y, z = vertices.unbind(-1)
+    (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = ([c[..., faces[:, i]] for i in range(3)]
+                                                for c in (x, y, z))
+    det = x0 * (y1 * z2 - z1 * y2) + y0 * (z1 * x2 - x1 * z2) + z0 * (x1 * y2 - y1 * x2)
+    return det.sum(-1).abs() / 6.0
+
+
+@pytest.mark.parametrize("count", [1, 5])
+def test_volume_is_bit_identical_to_the_plain_gathers(humans, count):
+    vertices = humans.decode_shapes(humans.shape_codes_from_seeds(list(range(count)))).rest_vertices
+    reference = reference_volume_m3(vertices, humans.faces)
+    assert torch.equal(volume_m3(vertices, humans.measure.planes), reference)
+    assert torch.equal(volume_m3(vertices[0], humans.measure.planes), reference[0])  # unbatched
+    assert torch.equal(humans.measure(vertices)["mass_kg"], reference * BODY_DENSITY_KG_M3)
+
+
+def test_euler_angles_are_bit_identical_to_roma():
+    generator = torch.Generator().manual_seed(0)
+    random = torch.nn.functional.normalize(torch.randn(10000, 4, generator=generator), dim=-1)
+    locked = euler_to_quat("XYZ", torch.tensor([[10.0, 90.0, 30.0], [10.0, -90.0, 30.0],
+                                                [180.0, 0.0, 0.0], [0.0, 0.0, 180.0],
+                                                [-180.0, 90.0, 180.0], [0.0, 0.0, 0.0]]))
+    for quats in (random, locked, -locked, torch.eye(4), random.view(-1, 20, 4)):
+        expected = roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(quats), degrees=True)
+        assert torch.equal(quat_to_euler_xyz_deg(quats), expected)
