@@ -135,8 +135,11 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="dspp-bench-"))
     rows, sizes = [], {}
 
-    server = start_server("service.app:app", args.port,
-                          {"DSPP_BUNDLE": str(args.bundle), "DSPP_DEVICE": "cpu"}, args.workers,
+    service_env = {"DSPP_BUNDLE": str(args.bundle), "DSPP_DEVICE": "cpu"}
+    if args.workers > 1:  # the workers' metrics are aggregated, as `python -m service` does
+        (tmp / "metrics").mkdir()
+        service_env["PROMETHEUS_MULTIPROC_DIR"] = str(tmp / "metrics")
+    server = start_server("service.app:app", args.port, service_env, args.workers,
                           tmp / "service.log")
     try:
         wait_for(base + "/readyz")
