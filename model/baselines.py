@@ -41,29 +41,50 @@ class Prior(Protocol):
     def sample_poses(self, count: int, generator: torch.Generator) -> torch.Tensor: ...
 
 
-class GanPrior:
-    """A trained DSPP network set (code or geometry discriminator): z -> generator -> decoder."""
+class LatentPrior:
+    """Reconstructs through a pair of auto-encoders and samples by decoding codes; subclasses
+    say how the codes are drawn."""
 
-    def __init__(self, name: str, net: DSPP):
-        self.name, self.net = name, net.eval()
+    def __init__(self, name: str, shape_ae: nn.Module, pose_ae: nn.Module):
+        self.name, self.shape_ae, self.pose_ae = name, shape_ae, pose_ae
+
+    def shape_codes(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        raise NotImplementedError
+
+    def pose_codes(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        raise NotImplementedError
 
     @torch.no_grad()
     def reconstruct_shapes(self, vertices):
-        return self.net.shape_ae.decode(self.net.shape_ae.encode(vertices))
+        return self.shape_ae.decode(self.shape_ae.encode(vertices))
 
     @torch.no_grad()
     def reconstruct_poses(self, rotations):
-        return self.net.pose_ae.decode(self.net.pose_ae.encode(rotations))
+        return self.pose_ae.decode(self.pose_ae.encode(rotations))
 
     @torch.no_grad()
     def sample_shapes(self, count, generator):
-        return self.net.sample_shapes(torch.randn(count, self.net.config.shape_noise,
-                                                  generator=generator))
+        return self.shape_ae.decode(self.shape_codes(count, generator))
 
     @torch.no_grad()
     def sample_poses(self, count, generator):
-        return self.net.sample_poses(torch.randn(count, self.net.config.pose_noise,
-                                                 generator=generator))
+        return self.pose_ae.decode(self.pose_codes(count, generator))
+
+
+class GanPrior(LatentPrior):
+    """A trained DSPP network set (code or geometry discriminator): z -> generator -> decoder."""
+
+    def __init__(self, name: str, net: DSPP):
+        self.net = net.eval()
+        super().__init__(name, net.shape_ae, net.pose_ae)
+
+    def shape_codes(self, count, generator):
+        return self.net.shape_gen(torch.randn(count, self.net.config.shape_noise,
+                                              generator=generator))
+
+    def pose_codes(self, count, generator):
+        return self.net.pose_gen(torch.randn(count, self.net.config.pose_noise,
+                                             generator=generator))
 
 
 # --- PCA + Gaussian --------------------------------------------------------------------------
@@ -227,11 +248,12 @@ def train_vae(model_config: ModelConfig, config: TrainConfig, out: Path,
     return out
 
 
-class VaePrior:
-    name = "vae"
+class VaePrior(LatentPrior):
+    """Codes z ~ N(0, I) through the VAE's decoders."""
 
     def __init__(self, nets: VaeNets):
         self.nets = nets.eval()
+        super().__init__("vae", nets.shape, nets.pose)
 
     @classmethod
     def load(cls, path: Path) -> "VaePrior":
@@ -241,20 +263,8 @@ class VaePrior:
         nets.load_state_dict(load_file(path / "weights.safetensors"))
         return cls(nets)
 
-    @torch.no_grad()
-    def reconstruct_shapes(self, vertices):
-        return self.nets.shape.decode(self.nets.shape.encode(vertices))
+    def shape_codes(self, count, generator):
+        return torch.randn(count, self.nets.config.shape_latent, generator=generator)
 
-    @torch.no_grad()
-    def reconstruct_poses(self, rotations):
-        return self.nets.pose.decode(self.nets.pose.encode(rotations))
-
-    @torch.no_grad()
-    def sample_shapes(self, count, generator):
-        z = torch.randn(count, self.nets.config.shape_latent, generator=generator)
-        return self.nets.shape.decode(z)
-
-    @torch.no_grad()
-    def sample_poses(self, count, generator):
-        z = torch.randn(count, self.nets.config.pose_latent, generator=generator)
-        return self.nets.pose.decode(z)
+    def pose_codes(self, count, generator):
+        return torch.randn(count, self.nets.config.pose_latent, generator=generator)

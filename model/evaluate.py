@@ -26,7 +26,7 @@ from model import realism
 from model.baselines import GanPrior, LinearGaussian, PcaPrior, Prior, VaePrior, train_vae
 from model.bundle import load_bundle
 from model.data.io import write_json
-from model.measure import measurements
+from model.measure import BodyMeasure
 from model.networks import ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig, place_on_ground
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_axis_angle, quat_to_matrix
@@ -80,22 +80,20 @@ class Reference:
         self.capsules = realism.build_capsules(self.bone_names, self.mean_heads, self.mean_vertices)
         self.laplacian = realism.umbrella_operator(self.faces, len(self.mean_vertices))
         self.mirror = torch.from_numpy(realism.mirror_index(shapes.template["template_vertices"]))
-        test_measures = self.measure(self.test_vertices)
+        self.measure = BodyMeasure(self.faces, self.waist_loop, len(self.mean_vertices))
+        self.test_measures = self.measure(self.test_vertices)
         self.ranges = {name: tuple(torch.quantile(v, torch.tensor(RANGE_QUANTILES)).tolist())
-                       for name, v in test_measures.items()}
+                       for name, v in self.test_measures.items()}
         self.real_noise_mm = self.noise(self.test_vertices).mean().item()
         self.test_shape_features = self.shape_features(self.test_vertices)
-        self.test_pose_features = self.pose_features(self.test_rotations)
-        self.train_pose_features = self.pose_features(self.train_rotations)
+        self.test_pose_features = self.pose_features(self.posed_heads(self.test_rotations))
+        self.train_pose_features = self.pose_features(self.posed_heads(self.train_rotations))
 
     def _feature_input(self, vertices: torch.Tensor) -> torch.Tensor:
         return vertices[:, self.feature_index].flatten(1) * 1000.0  # mm
 
     def shape_features(self, vertices: torch.Tensor) -> torch.Tensor:
         return self.features.project(self._feature_input(vertices))
-
-    def measure(self, vertices: torch.Tensor) -> dict[str, torch.Tensor]:
-        return measurements(vertices, self.faces, self.waist_loop)
 
     def noise(self, vertices: torch.Tensor) -> torch.Tensor:
         """(B,) mean surface noise per body, in mm, in chunks to bound memory."""
@@ -112,9 +110,9 @@ class Reference:
         heads = self.mean_heads.expand(len(quats), -1, -1)
         return self.rig.forward_kinematics(heads, self.rig.bone_rotations(quats))[1]
 
-    def pose_features(self, rotations: torch.Tensor) -> torch.Tensor:
-        """(B, K * 3) positions (m) of the canonical joints, hands and toes, root at the origin."""
-        heads = self.posed_heads(rotations)
+    def pose_features(self, heads: torch.Tensor) -> torch.Tensor:
+        """(B, K * 3) positions (m) of the canonical joints, hands and toes, root at the origin,
+        from the (B, J, 3) heads of a posed skeleton."""
         return (heads[:, self.feature_bones] - heads[:, :1]).flatten(1)
 
     def posed_mean_bodies(self, rotations: torch.Tensor) -> torch.Tensor:
@@ -135,9 +133,9 @@ def reconstruction(prior: Prior, ref: Reference) -> dict[str, float]:
             "pose_mean_deg": degrees.mean().item()}
 
 
-def score_shapes(vertices: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
+def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref: Reference,
+                 settings: Settings) -> dict[str, float]:
     result = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
-    measures = ref.measure(vertices)
     result.update(
         noise_ratio=ref.noise(vertices).mean().item() / ref.real_noise_mm,
         asymmetry_mm=realism.asymmetry_mm(vertices, ref.mirror).mean().item(),
@@ -149,15 +147,20 @@ def score_shapes(vertices: torch.Tensor, ref: Reference, settings: Settings) -> 
     return result
 
 
-def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings) -> dict[str, float]:
-    fake = ref.pose_features(rotations)
+def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings,
+                against_training: bool) -> tuple[dict[str, float], dict[str, float] | None]:
+    """Metrics against the test poses with the plausibility checks, and, when asked for, the
+    distribution metrics against the training poses."""
+    heads = ref.posed_heads(rotations)
+    fake = ref.pose_features(heads)
     result = distribution(fake, ref.test_pose_features, settings)
     result.update(
         apd_mm=realism.average_pairwise_distance(fake.unflatten(1, (-1, 3))) * 1000.0,
         beyond_limits=realism.beyond_limits(ref.rotvecs(rotations), *ref.limits)
         .double().mean().item(),
-        penetration=ref.capsules.penetrating(ref.posed_heads(rotations)).double().mean().item())
-    return result
+        penetration=ref.capsules.penetrating(heads).double().mean().item())
+    in_domain = distribution(fake, ref.train_pose_features, settings) if against_training else None
+    return result, in_domain
 
 
 def distribution(fake: torch.Tensor, real: torch.Tensor, settings: Settings) -> dict:
@@ -374,6 +377,7 @@ def evaluate(args) -> dict:
 
     results: dict[str, dict] = {}
     drawn = {"test set": (ref.test_vertices, ref.test_rotations)}
+    measures = {"test set": ref.test_measures}
     steps = [(real.name, None), *((m.name, m) for m in methods)]
     for name, prior in tqdm(steps, desc="evaluate", unit="method"):
         if prior is None:
@@ -382,14 +386,18 @@ def evaluate(args) -> dict:
             vertices, rotations = sample(prior, settings)
             rec = reconstruction(prior, ref)
             drawn[name] = (vertices, rotations)
-        results[name] = {"reconstruction": rec, "shapes": score_shapes(vertices, ref, settings),
-                         "poses": score_poses(rotations, ref, settings)}
-        if prior is not None:  # the test clips are motions no method saw: compare in-domain too
-            results[name]["poses_vs_train"] = distribution(
-                ref.pose_features(rotations), ref.train_pose_features, settings)
+        body_measures = ref.measure(vertices)
+        if prior is not None:
+            measures[name] = body_measures
+        # The test clips are motions no method saw: methods are compared in-domain too.
+        poses, in_domain = score_poses(rotations, ref, settings, against_training=prior is not None)
+        results[name] = {"reconstruction": rec, "poses": poses,
+                         "shapes": score_shapes(vertices, body_measures, ref, settings)}
+        if in_domain is not None:
+            results[name]["poses_vs_train"] = in_domain
     args.out.mkdir(parents=True, exist_ok=True)
     contact_sheets(drawn, ref, args.out, settings.sheet_columns)
-    histograms({name: ref.measure(v) for name, (v, _) in drawn.items()}, args.out)
+    histograms(measures, args.out)
     save_file({"mean_mm": ref.features.mean, "components": ref.features.components,
                "vertex_index": ref.feature_index}, args.out / "shape_features.safetensors")
     info = {"bundle": str(args.bundle), "bundle_id": bundle.bundle_id,
