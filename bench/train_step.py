@@ -1,6 +1,6 @@
 """Benchmark: one DSPP training cycle and one generation, next to the paper's figures.
 
-    .venv/bin/python bench/train_step.py [--bundle checkpoints/default] [--repeats 50]
+    .venv/bin/python bench/train_step.py [--config configs/default.toml] [--repeats 50]
 
 The paper reports 70 ms per training cycle (GTX 1080, batch of one) and 5 ms to generate a shape
 and pose pair. Measured here in the same run: anny building one body in-process (what a user would
@@ -10,13 +10,14 @@ do instead of sampling), as the baseline for generation.
 import argparse
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from model.networks import DSPP, ModelConfig
 from model.rotations import quat_to_matrix
-from model.train import Optimisers, TrainConfig, train_step
+from model.train import GeneratorAverage, Optimisers, load_config, train_step
 
 
 class SyntheticData:
@@ -48,14 +49,6 @@ def timed(fn, repeats: int, device) -> float:
     return statistics.median(samples)
 
 
-def load_model(bundle: Path | None, device) -> DSPP:
-    if bundle is not None and (bundle / "manifest.json").exists():
-        from model.bundle import load_bundle
-
-        return load_bundle(bundle, device).model
-    return DSPP(ModelConfig()).to(device)
-
-
 def anny_one_body_ms(repeats: int) -> float | None:
     try:
         from model.data.shapes import ShapeSampler, load_anny
@@ -68,7 +61,8 @@ def anny_one_body_ms(repeats: int) -> float | None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
+    parser.add_argument("--config", type=Path, default=Path("configs/default.toml"),
+                        help="the training configuration to time (default: the shipped one)")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -76,15 +70,18 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    model = load_model(args.bundle, device).train()
+    model_config, shipped = load_config(args.config)
+    model = DSPP(model_config).to(device).train()
     generator = torch.Generator().manual_seed(0)
     data = SyntheticData(model.config)
+    average = GeneratorAverage(model, shipped.ema_decay) if shipped.ema_decay > 0 else None
     rows = []
-    for batch in (1, 64):
-        config = TrainConfig(batch_size=batch)
+    for batch in sorted({1, shipped.batch_size}):
+        config = replace(shipped, batch_size=batch)
         optimisers = Optimisers(model, config)
         ms = timed(lambda c=config, o=optimisers: train_step(model, o, data, c, generator,
-                                                              device), args.repeats, device)
+                                                              device, average),
+                   args.repeats, device)
         rows.append((f"training cycle (shape + pose), batch {batch}", ms, "70 ms (batch 1)"))
     model.eval()
     z_shape = torch.randn(1, model.config.shape_noise)
@@ -100,7 +97,8 @@ def main() -> None:
     if anny_ms is not None:
         rows.append(("baseline: anny, one rest body in-process", anny_ms, "-"))
 
-    print(f"device: {device}, torch threads: {args.threads}, repeats: {args.repeats}")
+    print(f"config: {args.config}, device: {device}, torch threads: {args.threads}, "
+          f"repeats: {args.repeats}")
     print(f"| {'measurement':<45} | {'this run':>10} | {'paper (GTX 1080)':>16} |")
     print(f"| {'-' * 45} | {'-' * 10}: | {'-' * 16}: |")
     for name, ms, paper in rows:

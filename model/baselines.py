@@ -87,6 +87,38 @@ class GanPrior(LatentPrior):
                                              generator=generator))
 
 
+class CodeGaussianPrior(LatentPrior):
+    """A full-covariance Gaussian fitted to a DSPP bundle's own codes of the training data,
+    decoded by its decoders: the row the latent GAN has to beat (a GAN that does worse than
+    the Gaussian of its own codes has not learned their distribution)."""
+
+    def __init__(self, net: DSPP, data: TrainingData):
+        super().__init__("codes gaussian", net.shape_ae, net.pose_ae)
+        with torch.no_grad():
+            self.shape = self._fit(net.shape_ae.encoder(data.shape_coeffs))
+            self.pose = self._fit(net.pose_ae.encode(data.pose_rotations))
+
+    @staticmethod
+    def _fit(codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and Cholesky factor of the codes' covariance (jittered to stay positive)."""
+        codes = codes.double()
+        mean = codes.mean(0)
+        cov = torch.cov((codes - mean).T).reshape(codes.shape[1], codes.shape[1])
+        cov += torch.eye(len(cov), dtype=cov.dtype) * 1e-9 * cov.diagonal().mean().clamp_min(1e-12)
+        return mean.float(), torch.linalg.cholesky(cov).float()
+
+    @staticmethod
+    def _draw(fit: tuple[torch.Tensor, torch.Tensor], count: int, generator: torch.Generator):
+        mean, chol = fit
+        return mean + torch.randn(count, len(mean), generator=generator) @ chol.T
+
+    def shape_codes(self, count, generator):
+        return self._draw(self.shape, count, generator)
+
+    def pose_codes(self, count, generator):
+        return self._draw(self.pose, count, generator)
+
+
 # --- PCA + Gaussian --------------------------------------------------------------------------
 
 class LinearGaussian:
@@ -258,7 +290,7 @@ class VaePrior(LatentPrior):
     @classmethod
     def load(cls, path: Path) -> "VaePrior":
         path = Path(path)
-        config = ModelConfig(**json.loads((path / "config.json").read_text())["model"])
+        config = ModelConfig.from_dict(json.loads((path / "config.json").read_text())["model"])
         nets = VaeNets(config)
         nets.load_state_dict(load_file(path / "weights.safetensors"))
         return cls(nets)

@@ -166,7 +166,7 @@ def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
     try:
         manifest = json.loads(manifest_path.read_text())
         specs = manifest["tensors"]
-        config = ModelConfig(**manifest["model"])
+        config = ModelConfig.from_dict(manifest["model"])
     except (ValueError, KeyError, TypeError) as error:
         raise BundleError(f"{manifest_path}: not a valid manifest ({error})") from None
     if manifest.get("format_version") != FORMAT_VERSION:

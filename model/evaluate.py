@@ -23,7 +23,15 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from model import realism
-from model.baselines import GanPrior, LinearGaussian, PcaPrior, Prior, VaePrior, train_vae
+from model.baselines import (
+    CodeGaussianPrior,
+    GanPrior,
+    LinearGaussian,
+    PcaPrior,
+    Prior,
+    VaePrior,
+    train_vae,
+)
 from model.bundle import load_bundle
 from model.data.io import write_json
 from model.measure import BodyMeasure
@@ -35,6 +43,9 @@ from model.train import TrainConfig, TrainingData, train
 BASELINES = ("pca", "geometry", "vae")
 FEATURE_COMPONENTS = 64  # shape features: PCA coordinates in mm
 FEATURE_VERTEX_STRIDE = 4  # ... over every 4th vertex, which keeps the stored basis small
+WHITENED_COMPONENTS = 16  # the second shape space: the test bodies' leading directions, whitened
+SPREAD_DIRECTIONS = 32  # the test bodies' principal directions along which spreads are compared
+MEASURES = ("height_m", "waist_m", "mass_kg")
 POSE_FEATURE_BONES = [*CANONICAL_JOINTS, "finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R"]
 LIMIT_MARGIN_RAD = np.deg2rad(5.0)
 RANGE_QUANTILES = (0.01, 0.99)
@@ -86,6 +97,21 @@ class Reference:
                        for name, v in self.test_measures.items()}
         self.real_noise_mm = self.noise(self.test_vertices).mean().item()
         self.test_shape_features = self.shape_features(self.test_vertices)
+        # PCA-64 in mm is dominated by one direction (92% of its variance), where a dropped
+        # mode can hide: the second space scales the test bodies' 16 leading directions to
+        # unit variance, the third z-scores the measurements.
+        test_input = self._feature_input(self.test_vertices)
+        self.whitened = LinearGaussian.fit(test_input, min(WHITENED_COMPONENTS,
+                                                           len(test_input) - 1), settings.seed)
+        self.test_whitened = self.whitened_features(self.test_vertices)
+        self.measure_mean = {k: v.mean() for k, v in self.test_measures.items()}
+        self.measure_std = {k: v.std() for k, v in self.test_measures.items()}
+        self.test_measure_features = self.measure_features(self.test_measures)
+        self.spread_input = test_input
+        # Memorisation: distances to training bodies outside `pick`, as many as test bodies.
+        rest = np.setdiff1d(train_index, pick)[:len(self.test_vertices)]
+        self.memory_features = self.shape_features(torch.from_numpy(
+            np.array(shapes.vertices[np.sort(rest)]))) if len(rest) else None
         self.test_pose_features = self.pose_features(self.posed_heads(self.test_rotations))
         self.train_pose_features = self.pose_features(self.posed_heads(self.train_rotations))
 
@@ -94,6 +120,19 @@ class Reference:
 
     def shape_features(self, vertices: torch.Tensor) -> torch.Tensor:
         return self.features.project(self._feature_input(vertices))
+
+    def whitened_features(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.whitened.project(self._feature_input(vertices)) / self.whitened.std
+
+    def measure_features(self, measures: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.stack([(measures[k] - self.measure_mean[k]) / self.measure_std[k]
+                            for k in MEASURES], 1)
+
+    def spread(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(SPREAD_DIRECTIONS,) the bodies' spread over the test bodies' along the latter's
+        principal directions."""
+        return realism.spread_along_directions(self.spread_input, self._feature_input(vertices),
+                                               SPREAD_DIRECTIONS)["spread"]
 
     def noise(self, vertices: torch.Tensor) -> torch.Tensor:
         """(B,) mean surface noise per body, in mm, in chunks to bound memory."""
@@ -134,8 +173,20 @@ def reconstruction(prior: Prior, ref: Reference) -> dict[str, float]:
 
 
 def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref: Reference,
-                 settings: Settings) -> dict[str, float]:
-    result = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
+                 settings: Settings) -> dict[str, dict]:
+    """Distribution metrics in the three shape spaces, and the statistics of the measurements:
+    KS against the test bodies, tail fractions, memorisation, plausibility."""
+    features = ref.shape_features(vertices)
+    result = distribution(features, ref.test_shape_features, settings)
+    result.update({f"ks_{k.split('_')[0]}": realism.ks_statistic(measures[k], ref.test_measures[k])
+                   for k in MEASURES})
+    result.update(realism.tail_fractions(measures, ref.test_measures))
+    if ref.memory_features is not None:
+        # Median distance to the nearest training body over that to the nearest test body:
+        # near 1 when samples are no closer to what was trained on than to fresh bodies.
+        result["memorisation"] = (realism.nearest_distances(features, ref.memory_features)
+                                  .median() / realism.nearest_distances(
+                                      features, ref.test_shape_features).median()).item()
     result.update(
         noise_ratio=ref.noise(vertices).mean().item() / ref.real_noise_mm,
         asymmetry_mm=realism.asymmetry_mm(vertices, ref.mirror).mean().item(),
@@ -143,8 +194,14 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
         height_mean_m=measures["height_m"].mean().item(),
         height_std_m=measures["height_m"].std().item(),
         mass_mean_kg=measures["mass_kg"].mean().item(),
-        mass_std_kg=measures["mass_kg"].std().item())
-    return result
+        mass_std_kg=measures["mass_kg"].std().item(),
+        waist_mean_m=measures["waist_m"].mean().item())
+    return {"shapes": result,
+            "shapes_whitened16": distribution(ref.whitened_features(vertices), ref.test_whitened,
+                                              settings),
+            "shapes_measures": distribution(ref.measure_features(measures),
+                                            ref.test_measure_features, settings),
+            "shape_spread": [round(x, 4) for x in ref.spread(vertices).tolist()]}
 
 
 def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings,
@@ -193,12 +250,12 @@ class TrainingSet:
 
 def configs_of(bundle) -> tuple[ModelConfig, TrainConfig]:
     config = bundle.manifest["training"]["config"]
-    return ModelConfig(**config["model"]), TrainConfig(**config["train"])
+    return ModelConfig.from_dict(config["model"]), TrainConfig(**config["train"])
 
 
 def load_methods(args, bundle, data: TrainingData, model_config: ModelConfig,
                  train_config: TrainConfig) -> list[Prior]:
-    methods: list[Prior] = [GanPrior("dspp", bundle.model)]
+    methods: list[Prior] = [GanPrior("dspp", bundle.model), CodeGaussianPrior(bundle.model, data)]
     wanted = [b for b in args.baselines.split(",") if b]
     unknown = sorted(set(wanted) - set(BASELINES))
     if unknown:
@@ -286,6 +343,13 @@ SHAPE_COLUMNS = [("shape_mean_mm", "rec. mean (mm)", 2), ("shape_p95_mm", "rec. 
                  ("density", "density", 3), ("coverage", "coverage", 3), ("mmd", "MMD²", 4),
                  ("noise_ratio", "noise / real", 3), ("asymmetry_mm", "asym. (mm)", 2),
                  ("in_range", "in range", 3)]
+SPACE_COLUMNS = [("precision", "precision", 3), ("recall", "recall", 3), ("density", "density", 3),
+                 ("coverage", "coverage", 3), ("mmd", "MMD²", 4)]
+MEASURE_COLUMNS = [("height_mean_m", "height (m)", 3), ("waist_mean_m", "waist (m)", 3),
+                   ("mass_mean_kg", "mass (kg)", 1), ("ks_height", "KS height", 3),
+                   ("ks_waist", "KS waist", 3), ("ks_mass", "KS mass", 3),
+                   ("bmi_above_p95", "BMI > p95", 3), ("bmi_below_p5", "BMI < p5", 3),
+                   ("short_heavy", "short & heavy", 3), ("memorisation", "memorisation", 2)]
 POSE_COLUMNS = [("pose_mean_deg", "rec. (deg)", 2), ("precision", "precision", 3),
                 ("recall", "recall", 3), ("density", "density", 3), ("coverage", "coverage", 3),
                 ("mmd", "MMD²", 4), ("apd_mm", "APD (mm)", 1),
@@ -301,8 +365,34 @@ def table(rows: dict[str, dict], columns) -> str:
     return "\n".join(lines)
 
 
+def spread_plot(results: dict, out: Path) -> Path:
+    """Each method's spread over the test bodies' along their principal directions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    for name, r in results.items():
+        spread = r["shape_spread"]
+        ax.plot(range(1, len(spread) + 1), spread, marker="o", markersize=3, label=name,
+                linestyle="--" if name == TrainingSet.name else "-")
+    ax.axhspan(0.9, 1.1, color="0.9", zorder=0)
+    ax.axhline(1.0, color="0.5", linewidth=0.8)
+    ax.set(xlabel="principal direction of the test bodies", ylabel="spread / real spread",
+           title="Sample spread per principal direction (shaded: 0.9-1.1)")
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    path = out / "shape_spread.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def write_report(out: Path, results: dict, info: dict) -> Path:
     shape_rows = {name: {**r.get("reconstruction", {}), **r["shapes"]} for name, r in results.items()}
+    whitened_rows = {name: r["shapes_whitened16"] for name, r in results.items()}
+    measure_rows = {name: r["shapes_measures"] for name, r in results.items()}
     pose_rows = {name: {**r.get("reconstruction", {}), **r["poses"]} for name, r in results.items()}
     in_domain = {name: r["poses_vs_train"] for name, r in results.items() if "poses_vs_train" in r}
     text = f"""# Evaluation: {info['bundle_id']}
@@ -323,6 +413,28 @@ vertex, fitted on training bodies (`shape_features.safetensors`). Noise / real: 
 component of the uniform mesh Laplacian over that of the test bodies ({info['real_noise_mm']:.3f}
 mm). Asym.: mean distance between a vertex and its mirrored left/right twin. In range: the
 fraction whose height, waist and mass all lie inside the test set's 1st-99th percentiles.
+The first row is real: training bodies against the test bodies, the ceiling of every column.
+
+In that space one direction holds 92% of the variance, so a dropped mode can hide. The same
+metrics in the test bodies' first {info['whitened_components']} principal directions, each
+scaled to unit variance, where every direction counts:
+
+{table(whitened_rows, SPACE_COLUMNS)}
+
+And in height, waist and mass, z-scored by the test bodies:
+
+{table(measure_rows, SPACE_COLUMNS)}
+
+Measurements: means, two-sample Kolmogorov-Smirnov statistics against the test bodies, the
+fractions in the test bodies' tails (BMI above their 95th and below their 5th percentile; shorter
+than their 10th height percentile with a BMI above their 90th: a real set has 0.05, 0.05 and
+{info['real_short_heavy']:.3f}), and memorisation (median distance of a sample to the nearest of
+{info['memory_bodies']} training bodies over that to the nearest of the test bodies, in the
+PCA-64 space; near 1 means samples are no closer to what was trained on than to fresh bodies):
+
+{table(shape_rows, MEASURE_COLUMNS)}
+
+![spread per direction](shape_spread.png)
 
 ## Poses
 
@@ -392,12 +504,13 @@ def evaluate(args) -> dict:
         # The test clips are motions no method saw: methods are compared in-domain too.
         poses, in_domain = score_poses(rotations, ref, settings, against_training=prior is not None)
         results[name] = {"reconstruction": rec, "poses": poses,
-                         "shapes": score_shapes(vertices, body_measures, ref, settings)}
+                         **score_shapes(vertices, body_measures, ref, settings)}
         if in_domain is not None:
             results[name]["poses_vs_train"] = in_domain
     args.out.mkdir(parents=True, exist_ok=True)
     contact_sheets(drawn, ref, args.out, settings.sheet_columns)
     histograms(measures, args.out)
+    spread_plot(results, args.out)
     save_file({"mean_mm": ref.features.mean, "components": ref.features.components,
                "vertex_index": ref.feature_index}, args.out / "shape_features.safetensors")
     info = {"bundle": str(args.bundle), "bundle_id": bundle.bundle_id,
@@ -405,6 +518,10 @@ def evaluate(args) -> dict:
             "test_shapes": len(ref.test_vertices), "test_poses": len(ref.test_rotations),
             "samples": settings.samples, "seed": settings.seed, "k": settings.k,
             "feature_components": len(ref.features.components),
+            "whitened_components": len(ref.whitened.components),
+            "memory_bodies": 0 if ref.memory_features is None else len(ref.memory_features),
+            "real_short_heavy": realism.tail_fractions(ref.test_measures,
+                                                       ref.test_measures)["short_heavy"],
             "real_noise_mm": ref.real_noise_mm, "capsules": ref.capsules.names,
             "test_clips": ", ".join(sorted(set(data.poses.clip[data.poses.split("test")]))),
             "train_poses": len(ref.train_rotations),
@@ -449,10 +566,12 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for name, r in results.items():
-        s, p = r["shapes"], r["poses"]
+        s, w, p = r["shapes"], r["shapes_whitened16"], r["poses"]
         print(f"{name:>14}: shapes P {s['precision']:.3f} R {s['recall']:.3f} "
-              f"D {s['density']:.3f} C {s['coverage']:.3f} | poses P {p['precision']:.3f} "
-              f"R {p['recall']:.3f} D {p['density']:.3f} C {p['coverage']:.3f}")
+              f"D {s['density']:.3f} C {s['coverage']:.3f} | whitened P {w['precision']:.3f} "
+              f"R {w['recall']:.3f} D {w['density']:.3f} C {w['coverage']:.3f} | "
+              f"poses P {p['precision']:.3f} R {p['recall']:.3f} D {p['density']:.3f} "
+              f"C {p['coverage']:.3f}")
     print(f"wrote {args.out / 'report.md'}")
     return 0
 

@@ -9,6 +9,7 @@ import itertools
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
@@ -23,14 +24,25 @@ class ModelConfig:
     shape_basis: int = 128  # PCA basis: the shape encoder's first and decoder's last layer
     shape_latent: int = 32
     shape_noise: int = 32
-    pose_latent: int = 16
-    pose_noise: int = 16
+    pose_latent: int = 24
+    pose_noise: int = 24
     hidden: int = 256
     discriminator: str = "code"  # "code" (DSPP) or "geometry" (the paper's baseline)
     geometry_points: int = 512  # fixed vertices seen by the geometry-space discriminator
+    shape_linear_path: bool = True  # the shape AE is PCA plus a learned correction
+    generator_skip: bool = True  # a linear path z -> code beside the generator's MLP
+    minibatch_std: bool = True  # the discriminators see the batch's spread as one more input
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ModelConfig":
+        """A config from a manifest; bundles written before a switch existed had it off."""
+        return cls(**{**LEGACY_SWITCHES, **values})
+
+
+LEGACY_SWITCHES = {"shape_linear_path": False, "generator_skip": False, "minibatch_std": False}
 
 
 def mlp(sizes: list[int], spectral: bool = False) -> nn.Sequential:
@@ -47,9 +59,30 @@ def mlp(sizes: list[int], spectral: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class LinearPlusCorrection(nn.Sequential):
+    """(B, n_in) -> (B, n_out): the leading coefficients of the input (truncated, or padded
+    with zeros) plus an MLP's correction whose last layer starts at zero. Between whitened PCA
+    coefficients this starts as PCA of the smaller size and learns only what PCA misses. (The
+    layers are this module's own children, so the weights keep the plain MLP's names.)"""
+
+    def __init__(self, sizes: list[int]):
+        super().__init__(*mlp(sizes))
+        nn.init.zeros_(self[-1].weight)
+        nn.init.zeros_(self[-1].bias)
+        self.n_out = sizes[-1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = min(self.n_out, x.shape[1])
+        linear = F.pad(x[:, :n], (0, self.n_out - n))
+        return linear + super().forward(x)
+
+
 class ShapeAutoEncoder(nn.Module):
     """f_shape and h_shape. The mesh enters through a fixed PCA basis of the training bodies
-    (whitened coefficients) and leaves through it, with non-linear layers in between."""
+    (whitened coefficients) and leaves through it, with non-linear layers in between. With
+    `shape_linear_path` the code is the first `shape_latent` coefficients plus a learned
+    correction and the decoder is PCA plus a learned correction: the paper's plain MLPs
+    reconstructed held-out bodies at 3.8 mm where PCA of the same size reaches 2.1 mm."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -57,8 +90,9 @@ class ShapeAutoEncoder(nn.Module):
         self.register_buffer("mean", torch.zeros(size))
         self.register_buffer("basis", torch.zeros(k, size))  # orthonormal rows
         self.register_buffer("coeff_std", torch.ones(k))
-        self.encoder = mlp([k, config.hidden, config.hidden, config.shape_latent])
-        self.decoder = mlp([config.shape_latent, config.hidden, config.hidden, k])
+        layer = LinearPlusCorrection if config.shape_linear_path else mlp
+        self.encoder = layer([k, config.hidden, config.hidden, config.shape_latent])
+        self.decoder = layer([config.shape_latent, config.hidden, config.hidden, k])
 
     def set_basis(self, mean: torch.Tensor, basis: torch.Tensor, coeff_std: torch.Tensor):
         self.mean.copy_(mean)
@@ -104,14 +138,18 @@ class PoseAutoEncoder(nn.Module):
 
 
 class Generator(nn.Module):
-    """phi: noise z ~ N(0, I) -> a code of the auto-encoder's latent space."""
+    """phi: noise z ~ N(0, I) -> a code of the auto-encoder's latent space. With `skip`, a
+    linear map of z is added to the MLP's output, so that any Gaussian over the codes is one
+    layer away and the MLP shapes what is not Gaussian."""
 
-    def __init__(self, noise: int, code: int, hidden: int):
+    def __init__(self, noise: int, code: int, hidden: int, skip: bool = False):
         super().__init__()
         self.net = mlp([noise, hidden, hidden, code])
+        self.skip = nn.Linear(noise, code) if skip else None
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return self.net(z)
+        out = self.net(z)
+        return out if self.skip is None else out + self.skip(z)
 
 
 class Discriminator(nn.Module):
@@ -123,9 +161,11 @@ class Discriminator(nn.Module):
     network over so small a range cannot tell anything apart, which lets the generator collapse.
     """
 
-    def __init__(self, size: int, hidden: int, momentum: float = 0.01):
+    def __init__(self, size: int, hidden: int, momentum: float = 0.01,
+                 minibatch_std: bool = False):
         super().__init__()
-        self.net = mlp([size, hidden, hidden, 1], spectral=True)
+        self.minibatch_std = minibatch_std
+        self.net = mlp([size + minibatch_std, hidden, hidden, 1], spectral=True)
         self.momentum = momentum
         self.register_buffer("code_mean", torch.zeros(size))
         self.register_buffer("code_std", torch.ones(size))
@@ -150,7 +190,14 @@ class Discriminator(nn.Module):
         self.observed += 1
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x.flatten(1) - self.code_mean) / self.code_std)[:, 0]
+        x = (x.flatten(1) - self.code_mean) / self.code_std
+        if self.minibatch_std:
+            # The batch's mean spread as one more input (StyleGAN's minibatch standard
+            # deviation): a generator that narrows its samples is seen as a whole batch. The
+            # epsilon keeps the gradient finite where an input never varies (mocap wrists).
+            spread = (x.var(0) + 1e-8).sqrt().mean() if len(x) > 1 else x.new_ones(())
+            x = torch.cat([x, spread.expand(len(x), 1)], 1)
+        return self.net(x)[:, 0]
 
 
 class DSPP(nn.Module):
@@ -162,11 +209,12 @@ class DSPP(nn.Module):
         c = config
         self.shape_ae = ShapeAutoEncoder(c)
         self.pose_ae = PoseAutoEncoder(c)
-        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden)
-        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden)
+        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden, c.generator_skip)
+        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden, c.generator_skip)
         if c.discriminator == "code":
-            self.shape_disc = Discriminator(c.shape_latent, c.hidden)
-            self.pose_disc = Discriminator(c.pose_latent, c.hidden)
+            self.shape_disc = Discriminator(c.shape_latent, c.hidden,
+                                            minibatch_std=c.minibatch_std)
+            self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std)
         elif c.discriminator == "geometry":
             # The same discriminator in the original spaces: the xyz of a fixed, random subset
             # of vertices (a PointNet over all of them costs 100x more per step on a CPU) and
@@ -174,8 +222,9 @@ class DSPP(nn.Module):
             points = min(c.geometry_points, c.vertex_count)
             index = torch.randperm(c.vertex_count, generator=torch.Generator().manual_seed(0))
             self.register_buffer("geometry_index", index[:points].sort().values)
-            self.shape_disc = Discriminator(points * 3, c.hidden)
-            self.pose_disc = Discriminator(c.joint_count * 9, c.hidden)
+            self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std)
+            self.pose_disc = Discriminator(c.joint_count * 9, c.hidden,
+                                           minibatch_std=c.minibatch_std)
         else:
             raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
 

@@ -40,6 +40,60 @@ def density_coverage(real: torch.Tensor, fake: torch.Tensor, k: int = 5) -> tupl
     return density.item(), coverage.item()
 
 
+def spread_along_directions(real: torch.Tensor, fake: torch.Tensor,
+                            directions: int | None = None) -> dict[str, torch.Tensor]:
+    """Along the real set's principal directions (the first `directions`, or all): the fake
+    set's standard deviation over the real one's ("spread", 1 when it matches) and its mean's
+    offset in real standard deviations ("shift", 0 when it matches). A mode the generator drops
+    shows as a spread below 1 on the directions that separate it."""
+    real, fake = real.double(), fake.double()
+    mean = real.mean(0)
+    _, singular, v = torch.linalg.svd(real - mean, full_matrices=False)
+    rank = int((singular > 1e-6 * singular[0]).sum())  # directions the real set spans
+    v = v[:min(rank, directions or rank)].T  # (D, directions)
+    real_std = ((real - mean) @ v).std(0)
+    projected = (fake - mean) @ v
+    return {"spread": (projected.std(0) / real_std).float(),
+            "shift": (projected.mean(0) / real_std).float()}
+
+
+def spread_summary(match: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The worst directions of `spread_along_directions`: for logs and the manifest."""
+    return {"spread_min": match["spread"].min().item(), "spread_max": match["spread"].max().item(),
+            "shift_max": match["shift"].abs().max().item()}
+
+
+def ks_statistic(a: torch.Tensor, b: torch.Tensor) -> float:
+    """The two-sample Kolmogorov-Smirnov statistic: the largest gap between the two empirical
+    distribution functions (0 for identical samples, 1 for disjoint ones)."""
+    a, b = a.double().sort().values, b.double().sort().values
+    grid = torch.cat([a, b])
+    cdf_a = torch.searchsorted(a, grid, right=True) / len(a)
+    cdf_b = torch.searchsorted(b, grid, right=True) / len(b)
+    return (cdf_a - cdf_b).abs().max().item()
+
+
+def tail_fractions(measures: dict[str, torch.Tensor],
+                   real: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The fractions of bodies in the tails of the real set: BMI above its 95th and below its
+    5th percentile, and short (below the 10th height percentile) with a BMI above the 90th."""
+    def bmi(m):
+        return m["mass_kg"] / m["height_m"] ** 2
+
+    real_bmi, values = bmi(real), bmi(measures)
+    q = torch.quantile(real_bmi.double(), torch.tensor([0.05, 0.90, 0.95], dtype=torch.float64))
+    short = torch.quantile(real["height_m"].double(), 0.10)
+    return {"bmi_above_p95": (values > q[2]).double().mean().item(),
+            "bmi_below_p5": (values < q[0]).double().mean().item(),
+            "short_heavy": ((measures["height_m"] < short) & (values > q[1])).double().mean().item()}
+
+
+def nearest_distances(points: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """(N,) distance from each point to its nearest reference point."""
+    return torch.cat([torch.cdist(chunk.double(), reference.double()).amin(1)
+                      for chunk in points.split(1024)])
+
+
 def median_distance(points: torch.Tensor) -> float:
     distances = torch.cdist(points.double(), points.double())
     upper = torch.triu_indices(len(points), len(points), offset=1)

@@ -10,7 +10,10 @@ runs/NAME/state.pt, so `--resume` continues where a killed run last saved.
 """
 
 import argparse
+import contextlib
+import copy
 import csv
+import math
 import os
 import sys
 import time
@@ -24,6 +27,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from model import realism
 from model.bundle import make_assets, save_bundle
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
@@ -31,21 +35,28 @@ from model.networks import DSPP, ModelConfig
 from model.rotations import geodesic_deg, quat_to_matrix
 
 LOG_COLUMNS = ["step", "seconds", "shape_rec_mm", "pose_rec", "d_shape", "g_shape", "d_pose",
-               "g_pose"]
+               "g_pose", "shape_spread_min", "shape_spread_max", "shape_shift_max",
+               "pose_spread_min", "pose_spread_max", "pose_shift_max"]
 
 
 @dataclass
 class TrainConfig:
+    """Training settings; the defaults are configs/default.toml's (a test keeps them equal)."""
+
     seed: int = 0
     shapes: str = "data/shapes"
     poses: str = "data/poses"
-    steps: int = 20000
+    steps: int = 12000
     batch_size: int = 64
-    lr: float = 1e-3
+    lr: float = 1e-3  # auto-encoders
     beta1: float = 0.9
     beta2: float = 0.999
-    gan_lr: float = 1e-3  # generators and discriminators
-    gan_beta1: float = 0.9
+    gan_lr: float = 2e-4  # generators and discriminators: the DCGAN settings
+    gan_beta1: float = 0.5
+    ae_steps: int = 3000  # the auto-encoders train for these first steps, then stay fixed
+    lr_final: float = 0.05  # every learning rate follows a cosine down to this fraction
+    ema_decay: float = 0.999  # samples come from a moving average of the generator (0: off)
+    r1_gamma: float = 1.0  # gradient penalty on real codes, in standardised units (0: off)
     pose_loss_weight: float = 1.0
     save_every: int = 2000
     log_every: int = 50
@@ -63,7 +74,7 @@ def load_config(path: Path, overrides: dict | None = None) -> tuple[ModelConfig,
     if overrides and overrides.get("discriminator"):
         model["discriminator"] = overrides["discriminator"]
     try:
-        return ModelConfig(**model), TrainConfig(**train)
+        return ModelConfig.from_dict({**ModelConfig().to_dict(), **model}), TrainConfig(**train)
     except TypeError as error:
         raise ValueError(f"{path}: {error}") from None
 
@@ -175,14 +186,81 @@ def update(optimiser: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     optimiser.step()
 
 
+def discriminator_loss(disc, real: torch.Tensor, fake: torch.Tensor, r1_gamma: float):
+    """-log psi(real) - log(1 - psi(fake)), plus R1 (Mescheder et al. 2018): gamma / 2 times the
+    squared gradient norm of the logit at real inputs, taken in the discriminator's standardised
+    units so that one gamma suits both domains whatever their code scale."""
+    if r1_gamma <= 0:
+        return F.softplus(-disc(real)).mean() + F.softplus(disc(fake)).mean()
+    real = real.detach().requires_grad_(True)
+    logits = disc(real)
+    (grad,) = torch.autograd.grad(logits.sum(), real, create_graph=True)
+    penalty = (grad.flatten(1) * disc.code_std).pow(2).sum(1).mean()
+    return (F.softplus(-logits).mean() + F.softplus(disc(fake)).mean()
+            + 0.5 * r1_gamma * penalty)
+
+
+class GeneratorAverage:
+    """An exponential moving average of both generators' weights (Karras et al. 2018). The
+    averaged generators are the ones that sample: in the logs, the held-out metrics and the
+    bundle; the live ones keep training."""
+
+    def __init__(self, model: DSPP, decay: float):
+        self.decay = decay
+        self.shape = copy.deepcopy(model.shape_gen).requires_grad_(False)
+        self.pose = copy.deepcopy(model.pose_gen).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: DSPP) -> None:
+        for average, live in ((self.shape, model.shape_gen), (self.pose, model.pose_gen)):
+            torch._foreach_lerp_(list(average.parameters()), list(live.parameters()),
+                                 1.0 - self.decay)
+
+    def state_dict(self) -> dict:
+        return {"shape": self.shape.state_dict(), "pose": self.pose.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.shape.load_state_dict(state["shape"])
+        self.pose.load_state_dict(state["pose"])
+
+    @contextlib.contextmanager
+    def swapped_in(self, model: DSPP):
+        """The model with the averaged generators in place of the live ones, for a while."""
+        live = model.shape_gen, model.pose_gen
+        model.shape_gen, model.pose_gen = self.shape, self.pose
+        try:
+            yield model
+        finally:
+            model.shape_gen, model.pose_gen = live
+
+
+def learning_rate_factor(step: int, total: int, final: float) -> float:
+    """Cosine from 1 at step 0 to `final` at step `total`."""
+    progress = min(step / max(total, 1), 1.0)
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def set_learning_rates(optimisers: "Optimisers", config: TrainConfig, step: int) -> None:
+    """The auto-encoders' cosine spans their `ae_steps`, the GANs' the whole run."""
+    for optimiser, base, total in ((optimisers.ae, config.lr, config.ae_steps),
+                                   (optimisers.d, config.gan_lr, config.steps),
+                                   (optimisers.g, config.gan_lr, config.steps)):
+        for group in optimiser.param_groups:
+            group["lr"] = base * learning_rate_factor(step, total, config.lr_final)
+
+
 def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: TrainConfig,
-               generator: torch.Generator, device) -> dict[str, float]:
+               generator: torch.Generator, device, average: GeneratorAverage | None = None,
+               train_ae: bool = True) -> dict[str, float]:
     c = model.config
     coeffs, rotations = data.batch(config.batch_size, generator, device)
-    # 1. auto-encoders on real data
-    rec_shape = shape_rec_loss(model, coeffs)
-    rec_pose = pose_rec_loss(model, rotations)
-    update(optimisers.ae, rec_shape + config.pose_loss_weight * rec_pose)
+    # 1. auto-encoders on real data (only during their first `ae_steps`: longer, the shape
+    # auto-encoder overfits and ends worse than PCA on held-out bodies)
+    with torch.set_grad_enabled(train_ae):
+        rec_shape = shape_rec_loss(model, coeffs)
+        rec_pose = pose_rec_loss(model, rotations)
+    if train_ae:
+        update(optimisers.ae, rec_shape + config.pose_loss_weight * rec_pose)
 
     # 2. discriminators on the updated real codes and on generated codes
     z_shape = torch.randn(config.batch_size, c.shape_noise, generator=generator).to(device)
@@ -192,9 +270,9 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
             model, coeffs, rotations, z_shape, z_pose)
         model.shape_disc.observe(real_s)
         model.pose_disc.observe(real_p)
-    # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit)
-    d_shape = F.softplus(-model.shape_disc(real_s)).mean() + F.softplus(model.shape_disc(fake_s)).mean()
-    d_pose = F.softplus(-model.pose_disc(real_p)).mean() + F.softplus(model.pose_disc(fake_p)).mean()
+    # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit), plus the R1 penalty
+    d_shape = discriminator_loss(model.shape_disc, real_s, fake_s, config.r1_gamma)
+    d_pose = discriminator_loss(model.pose_disc, real_p, fake_p, config.r1_gamma)
     update(optimisers.d, d_shape + d_pose)
 
     # 3. generators, non-saturating: -log psi(phi(z))
@@ -202,6 +280,8 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     g_shape = F.softplus(-model.shape_disc(fake_s)).mean()
     g_pose = F.softplus(-model.pose_disc(fake_p)).mean()
     update(optimisers.g, g_shape + g_pose)
+    if average is not None:
+        average.update(model)
     return {"shape_rec_mm": rec_shape.detach().sqrt().item(), "pose_rec": rec_pose.item(),
             "d_shape": d_shape.item(), "g_shape": g_shape.item(), "d_pose": d_pose.item(),
             "g_pose": g_pose.item()}
@@ -215,11 +295,10 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
     """Reconstruction errors on full meshes: per-vertex mm (mean, p95) and per-joint degrees."""
     model.eval()
     index = data.shapes.split(split)[:max_shapes]
-    errors, codes = [], []
+    errors = []
     for i in range(0, len(index), 256):
         vertices = torch.from_numpy(np.array(data.shapes.vertices[index[i:i + 256]])).to(device)
-        codes.append(model.shape_ae.encode(vertices))
-        decoded = model.shape_ae.decode(codes[-1])
+        decoded = model.shape_ae.decode(model.shape_ae.encode(vertices))
         errors.append((decoded - vertices).norm(dim=-1).flatten().cpu() * 1000.0)
     poses = quat_to_matrix(torch.from_numpy(data.poses.quats[data.poses.split(split)])).to(device)
     result = {}
@@ -232,24 +311,48 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
         pose_codes = model.pose_ae.encode(poses)
         degrees = geodesic_deg(model.pose_ae.decode(pose_codes), poses)
         result["pose_mean_deg"] = degrees.mean().item()
-        if len(index) > 1 and len(poses) > 1:
-            result.update(sample_spread(model, torch.cat(codes)[:512], pose_codes))
     model.train()
     return {k: round(v, 4) for k, v in result.items()}
 
 
-def sample_spread(model: DSPP, shape_codes: torch.Tensor, pose_codes: torch.Tensor,
-                  count: int = 1000) -> dict[str, float]:
-    """Spread of generated codes over that of real held-out codes (mean of per-dimension
-    standard deviation ratios): near 1 when the generator covers the data, far below 1 when it
-    collapses onto a few modes."""
-    generator = torch.Generator().manual_seed(0)
-    z_shape = torch.randn(count, model.config.shape_noise, generator=generator)
-    z_pose = torch.randn(count, model.config.pose_noise, generator=generator)
-    fake_shape = model.shape_gen(z_shape.to(shape_codes.device))
-    fake_pose = model.pose_gen(z_pose.to(shape_codes.device))
-    return {"shape_sample_spread": (fake_shape.std(0) / shape_codes.std(0)).mean().item(),
-            "pose_sample_spread": (fake_pose.std(0) / pose_codes.std(0)).mean().item()}
+MATCH_DIRECTIONS = 32  # principal directions of the real codes that the generator must match
+
+
+class LatentMonitor:
+    """Generated codes against the real training codes along the real codes' principal
+    directions (see `realism.spread_along_directions`), with a fixed noise batch as large as
+    the real set: the numbers the log, the progress bar and the manifest carry. (Against the
+    1,000 test codes, two real sets already differ by 0.84-1.24 in spread: the directions
+    fitted to a small set are biased towards its own extremes.)"""
+
+    def __init__(self, coeffs: torch.Tensor, rotations: torch.Tensor, config: ModelConfig,
+                 seed: int = 0):
+        generator = torch.Generator().manual_seed(seed)
+        self.coeffs, self.rotations = coeffs, rotations
+        self.z_shape = torch.randn(len(coeffs), config.shape_noise, generator=generator)
+        self.z_pose = torch.randn(len(rotations), config.pose_noise, generator=generator)
+
+    @torch.no_grad()
+    def match(self, model: DSPP) -> dict[str, dict[str, torch.Tensor]]:
+        device = next(model.parameters()).device
+        real_shape = model.shape_ae.encoder(self.coeffs.to(device))
+        real_pose = model.pose_ae.encode(self.rotations.to(device))
+        fake_shape = model.shape_gen(self.z_shape.to(device))
+        fake_pose = model.pose_gen(self.z_pose.to(device))
+        return {"shape": realism.spread_along_directions(real_shape, fake_shape, MATCH_DIRECTIONS),
+                "pose": realism.spread_along_directions(real_pose, fake_pose, MATCH_DIRECTIONS)}
+
+    def summary(self, model: DSPP) -> dict[str, float]:
+        return {f"{domain}_{key}": value for domain, match in self.match(model).items()
+                for key, value in realism.spread_summary(match).items()}
+
+    def report(self, model: DSPP) -> dict:
+        """Per direction and worst cases, rounded, for the manifest."""
+        report = {}
+        for domain, match in self.match(model).items():
+            report[domain] = {**{k: round(v, 4) for k, v in realism.spread_summary(match).items()},
+                              **{k: [round(x, 4) for x in v.tolist()] for k, v in match.items()}}
+        return report
 
 
 # --- logging, saving, resuming ---------------------------------------------------------------
@@ -293,27 +396,34 @@ def atomic_torch_save(value, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers, generator, step: int,
-         data: TrainingData, configs, wall_seconds: float, last: dict, device) -> dict:
+def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
+         average: GeneratorAverage | None, generator, step: int, data: TrainingData, configs,
+         wall_seconds: float, last: dict, device) -> dict:
+    """The run state (live networks) and then the bundle, whose generators are the averaged
+    ones when there is an average."""
     model_config, train_config = configs
     atomic_torch_save({"step": step, "model": model.state_dict(),
+                       "average": average.state_dict() if average else None,
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
                        "wall_seconds": wall_seconds}, run_dir / "state.pt")
-    metrics = {"test": held_out_errors(model, data, "test", train_config.eval_shapes, device),
-               "val": held_out_errors(model, data, "val", train_config.eval_shapes, device)}
-    plots = plot_losses(run_dir / "train_log.csv", run_dir)
-    info = {
-        "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
-                     "final_losses": {k: round(v, 5) for k, v in last.items()},
-                     "config": {"model": model_config.to_dict(), "train": asdict(train_config)}},
-        "data": data.fingerprint,
-        "metrics": {"reconstruction": metrics},
-        "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
-    }
-    template = data.shapes.template
-    regressor = np.load(Path(train_config.shapes) / "regressor.npy")
-    return save_bundle(out, model, make_assets(template, regressor),
-                       list(template["bone_names"]), info)
+    with average.swapped_in(model) if average else contextlib.nullcontext(model) as sampler:
+        metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
+                   for split in ("test", "val")}
+        match = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config).report(sampler)
+        plots = plot_losses(run_dir / "train_log.csv", run_dir)
+        info = {
+            "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
+                         "final_losses": {k: round(v, 5) for k, v in last.items()},
+                         "config": {"model": model_config.to_dict(),
+                                    "train": asdict(train_config)}},
+            "data": data.fingerprint,
+            "metrics": {"reconstruction": metrics, "latent_match": match},
+            "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
+        }
+        template = data.shapes.template
+        regressor = np.load(Path(train_config.shapes) / "regressor.npy")
+        return save_bundle(out, sampler, make_assets(template, regressor),
+                           list(template["bone_names"]), info)
 
 
 def open_log(path: Path, resume_step: int):
@@ -347,6 +457,8 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     model.shape_ae.set_basis(data.mean, data.basis, data.coeff_std)
     model.to(device).train()
     optimisers = Optimisers(model, config)
+    average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
+    monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     step, wall = 0, 0.0
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -357,6 +469,8 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
         state = torch.load(state_path, map_location=device, weights_only=False)
         model.load_state_dict(state["model"])
         optimisers.load_state_dict(state["optimisers"])
+        if average is not None:
+            average.load_state_dict(state["average"])
         generator.set_state(state["generator"])
         step, wall = state["step"], state["wall_seconds"]
         if rank:  # each rank draws its own batches
@@ -366,16 +480,27 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     started = time.time() - wall
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=rank != 0)
     while step < config.steps:
-        last = train_step(model, optimisers, data, config, generator, device)
+        set_learning_rates(optimisers, config, step)
+        last = train_step(model, optimisers, data, config, generator, device, average,
+                          train_ae=step < config.ae_steps)
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:
-            bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()})
+            with average.swapped_in(model) if average else contextlib.nullcontext(model) as m:
+                spread = monitor.summary(m)
+            bar.set_postfix({"shape_mm": f"{last['shape_rec_mm']:.2f}",
+                             "pose": f"{last['pose_rec']:.3g}",
+                             "shape_spread": f"{spread['shape_spread_min']:.2f}-"
+                                             f"{spread['shape_spread_max']:.2f}",
+                             "shape_shift": f"{spread['shape_shift_max']:.2f}",
+                             "pose_spread": f"{spread['pose_spread_min']:.2f}-"
+                                            f"{spread['pose_spread_max']:.2f}"})
             if log is not None:
-                log.writerow({"step": step, "seconds": round(time.time() - started, 2), **last})
+                log.writerow({"step": step, "seconds": round(time.time() - started, 2), **last,
+                              **{k: round(v, 4) for k, v in spread.items()}})
                 log_handle.flush()
         if rank == 0 and (step % config.save_every == 0 or step == config.steps):
-            manifest = save(out, run_dir, model, optimisers, generator, step, data,
+            manifest = save(out, run_dir, model, optimisers, average, generator, step, data,
                             (model_config, config), time.time() - started, last, device)
     bar.close()
     if log_handle is not None:

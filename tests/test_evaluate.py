@@ -10,7 +10,7 @@ from test_train import run, write_config
 from model.baselines import LinearGaussian, kl_divergence
 from model.evaluate import main as evaluate_cli
 
-METHODS = {"training data", "dspp", "pca", "geometry", "vae"}
+METHODS = {"codes gaussian", "training data", "dspp", "pca", "geometry", "vae"}
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle
     results = json.loads((out / "metrics.json").read_text())["results"]
     assert set(results) == METHODS
     for name, result in results.items():
-        for domain in ("shapes", "poses"):
+        for domain in ("shapes", "shapes_whitened16", "shapes_measures", "poses"):
             values = result[domain]
             for metric in ("precision", "recall", "coverage"):
                 assert 0.0 <= values[metric] <= 1.0, (name, domain, metric)
@@ -38,6 +38,14 @@ def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle
             assert result["reconstruction"]["shape_mean_mm"] > 0
             assert 0 < result["reconstruction"]["pose_mean_deg"] < 180
     assert 1.5 < results["pca"]["shapes"]["height_mean_m"] < 2.0  # adult bodies, in metres
+    for name, result in results.items():
+        shapes = result["shapes"]
+        assert all(0.0 <= shapes[f"ks_{m}"] <= 1.0 for m in ("height", "waist", "mass")), name
+        assert all(0.0 <= shapes[k] <= 1.0 for k in ("bmi_above_p95", "bmi_below_p5"))
+        assert all(s > 0 for s in result["shape_spread"]), name
+    assert (out / "shape_spread.png").stat().st_size > 0
+    report = (out / "report.md").read_text()
+    assert "unit variance" in report and "KS height" in report
     assert results["training data"]["shapes"]["noise_ratio"] == pytest.approx(1.0, abs=0.2)
 
     report = (out / "report.md").read_text()

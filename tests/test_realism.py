@@ -161,3 +161,44 @@ def test_capsules_pass_the_rest_pose_and_catch_limbs_through_the_body(tiny_shape
     crossed[0, CANONICAL_JOINTS.index("upperleg01.L")] = axis_angle_to_quat(
         torch.tensor([0.0, 0.25 * math.pi, 0.0]))
     assert capsules.penetrating(posed(crossed)).item()
+
+
+def test_spread_along_directions_reads_scale_and_offset():
+    generator = torch.Generator().manual_seed(0)
+    real = torch.randn(20000, 4, generator=generator) * torch.tensor([4.0, 2.0, 1.0, 0.5])
+    fake = torch.randn(20000, 4, generator=generator) * torch.tensor([4.0, 2.0, 1.0, 0.5])
+    same = realism.spread_along_directions(real, fake)
+    torch.testing.assert_close(same["spread"], torch.ones(4), atol=0.03, rtol=0)
+    torch.testing.assert_close(same["shift"], torch.zeros(4), atol=0.03, rtol=0)
+    narrow = realism.spread_along_directions(real, 0.5 * fake + torch.tensor([2.0, 0, 0, 0]))
+    torch.testing.assert_close(narrow["spread"], torch.full((4,), 0.5), atol=0.03, rtol=0)
+    assert abs(narrow["shift"][0].item()) == pytest.approx(0.5, abs=0.03)  # 2 / 4
+    summary = realism.spread_summary(narrow)
+    assert summary["spread_max"] < 0.55 and summary["shift_max"] == pytest.approx(0.5, abs=0.03)
+
+
+def test_ks_statistic_of_known_samples():
+    a = torch.arange(100.0)
+    assert realism.ks_statistic(a, a) == 0.0
+    assert realism.ks_statistic(a, a + 1000) == 1.0
+    assert realism.ks_statistic(a, a + 25) == pytest.approx(0.25)
+
+
+def test_tail_fractions_of_the_real_set_are_its_percentiles():
+    generator = torch.Generator().manual_seed(0)
+    height = 1.5 + 0.3 * torch.rand(10000, generator=generator)
+    mass = 20 * height**2 * (1 + 0.3 * torch.rand(10000, generator=generator))
+    real = {"height_m": height, "mass_kg": mass}
+    tails = realism.tail_fractions(real, real)
+    assert tails["bmi_above_p95"] == pytest.approx(0.05, abs=0.002)
+    assert tails["bmi_below_p5"] == pytest.approx(0.05, abs=0.002)
+    assert tails["short_heavy"] == pytest.approx(0.01, abs=0.004)  # independent: 0.1 x 0.1
+    thin = realism.tail_fractions({"height_m": height, "mass_kg": mass * 0.5}, real)
+    assert thin["bmi_above_p95"] == 0.0 and thin["bmi_below_p5"] > 0.9
+
+
+def test_nearest_distances():
+    points = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
+    reference = torch.tensor([[0.0, 1.0], [3.0, 0.0], [10.0, 10.0]])
+    torch.testing.assert_close(realism.nearest_distances(points, reference),
+                               torch.tensor([1.0, 4.0], dtype=torch.float64))

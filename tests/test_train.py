@@ -63,12 +63,21 @@ def trained(tiny_data, tmp_path_factory):
     return tmp, config, out, run_dir
 
 
-def test_a_short_run_lowers_both_reconstruction_losses(trained):
+def test_a_short_run_lowers_the_pose_loss_and_keeps_shapes_at_pca_or_better(trained, tiny_shapes):
     rows = log_rows(trained[3])
     assert [int(r["step"]) for r in rows] == list(range(5, 61, 5))
-    first, last = rows[0], rows[-1]
-    assert float(last["shape_rec_mm"]) < 0.7 * float(first["shape_rec_mm"])
-    assert float(last["pose_rec"]) < 0.7 * float(first["pose_rec"])
+    assert float(rows[-1]["pose_rec"]) < 0.7 * float(rows[0]["pose_rec"])
+    # The shape auto-encoder starts as PCA of its latent size and must stay at least as good
+    # on held-out bodies.
+    ae = load_bundle(trained[2]).model.shape_ae
+    vertices = torch.from_numpy(tiny_shapes.vertices[tiny_shapes.split("test")].copy())
+    coeffs = ae.project(vertices)
+    latent = ae.encoder.n_out
+    with torch.no_grad():
+        pca = ae.unproject(torch.cat([coeffs[:, :latent], 0 * coeffs[:, latent:]], 1))
+        decoded = ae.decode(ae.encode(vertices))
+    pca_mm = (pca - vertices).norm(dim=-1).mean() * 1000
+    assert (decoded - vertices).norm(dim=-1).mean() * 1000 <= 1.02 * pca_mm
 
 
 def test_bundle_records_training_and_held_out_errors(trained):
@@ -91,6 +100,9 @@ def test_loaded_bundle_gives_identical_samples(trained):
 
     original = DSPP(bundle.model.config)
     original.load_state_dict(state["model"])
+    # the bundle samples with the moving average of the generators, not the live ones
+    original.shape_gen.load_state_dict(state["average"]["shape"])
+    original.pose_gen.load_state_dict(state["average"]["pose"])
     original.eval()
     z_shape = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
     z_pose = torch.randn(4, 6, generator=torch.Generator().manual_seed(1))
@@ -105,6 +117,67 @@ def test_loaded_bundle_gives_identical_samples(trained):
                                rtol=0)
 
 
+def test_bundle_records_the_generated_codes_spread_per_direction(trained):
+    manifest = json.loads((trained[2] / "manifest.json").read_text())
+    match = manifest["metrics"]["latent_match"]
+    assert len(match["shape"]["spread"]) == 8 and len(match["pose"]["spread"]) == 6
+    for domain in ("shape", "pose"):
+        assert match[domain]["spread_min"] == pytest.approx(min(match[domain]["spread"]), abs=1e-4)
+        assert match[domain]["shift_max"] >= 0
+    row = log_rows(trained[3])[-1]
+    assert 0 < float(row["shape_spread_min"]) <= float(row["shape_spread_max"])
+
+
+def test_the_dataclass_defaults_are_the_shipped_configuration():
+    from pathlib import Path
+
+    from model.networks import ModelConfig
+    from model.train import TrainConfig, load_config
+
+    model_config, train_config = load_config(Path(__file__).parents[1] / "configs/default.toml")
+    assert model_config == ModelConfig()
+    assert train_config == TrainConfig()
+
+
+def test_bundles_from_before_the_switches_load_with_them_off():
+    from model.networks import LEGACY_SWITCHES, ModelConfig
+
+    old = {k: v for k, v in ModelConfig().to_dict().items() if k not in LEGACY_SWITCHES}
+    config = ModelConfig.from_dict(old)
+    assert not (config.shape_linear_path or config.generator_skip or config.minibatch_std)
+    assert ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()
+
+
+def test_the_shape_auto_encoder_starts_as_pca_of_its_latent_size():
+    from model.networks import ModelConfig, ShapeAutoEncoder
+
+    config = ModelConfig(vertex_count=50, shape_basis=12, shape_latent=4, hidden=16)
+    ae = ShapeAutoEncoder(config)
+    basis = torch.linalg.qr(torch.randn(150, 12))[0].T
+    ae.set_basis(torch.randn(150), basis, torch.rand(12) + 0.5)
+    vertices = torch.randn(5, 50, 3)
+    coeffs = ae.project(vertices)
+    with torch.no_grad():
+        torch.testing.assert_close(ae.encode(vertices), coeffs[:, :4])
+        expected = ae.unproject(torch.cat([coeffs[:, :4], torch.zeros(5, 8)], 1))
+        torch.testing.assert_close(ae.decode(ae.encode(vertices)), expected)
+
+
+def test_r1_penalty_adds_to_the_discriminator_loss():
+    from model.networks import Discriminator
+    from model.train import discriminator_loss
+
+    torch.manual_seed(0)
+    disc = Discriminator(6, 16, minibatch_std=True)
+    real, fake = torch.randn(32, 6), torch.randn(32, 6) + 1.0
+    disc.observe(real)
+    plain = discriminator_loss(disc, real, fake, 0.0)
+    penalised = discriminator_loss(disc, real, fake, 10.0)
+    assert penalised > plain
+    penalised.backward()
+    assert all(p.grad is not None for p in disc.parameters() if p.requires_grad)
+
+
 def test_regressed_skeleton_of_a_decoded_body_is_close_to_the_data(trained, tiny_data):
     from model.data.shapes import ShapeData
 
@@ -116,12 +189,27 @@ def test_regressed_skeleton_of_a_decoded_body_is_close_to_the_data(trained, tiny
     assert error_mm.mean() < 10.0
 
 
-def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path):
-    straight, _ = run(tmp_path, write_config(tmp_path, tiny_data, 40), "straight")
-    half_config = write_config(tmp_path, tiny_data, 20, "half.toml")
-    resumed, run_dir = run(tmp_path, half_config, "resumed")
+def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path, monkeypatch):
+    import model.train as train_module
+
+    config = write_config(tmp_path, tiny_data, 40)
+    straight, _ = run(tmp_path, config, "straight")
+    real_step, calls = train_module.train_step, []
+
+    def dying_step(*args, **kwargs):  # killed after the save at step 20
+        calls.append(1)
+        if len(calls) > 20:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "train_step", dying_step)
+    out, run_dir = tmp_path / "resumed", tmp_path / "runs" / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        train_cli(["--config", str(config), "--out", str(out), "--run-dir", str(run_dir),
+                   "--device", "cpu"])
     assert torch.load(run_dir / "state.pt", weights_only=False)["step"] == 20
-    run(tmp_path, write_config(tmp_path, tiny_data, 40, "full.toml"), "resumed", "--resume")
+    monkeypatch.setattr(train_module, "train_step", real_step)
+    resumed, _ = run(tmp_path, config, "resumed", "--resume")
     assert [int(r["step"]) for r in log_rows(run_dir)] == list(range(5, 41, 5))
     a, b = load_file(straight / WEIGHTS), load_file(resumed / WEIGHTS)
     assert a.keys() == b.keys()
