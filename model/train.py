@@ -53,7 +53,7 @@ class TrainConfig:
     beta2: float = 0.999
     gan_lr: float = 2e-4  # generators and discriminators: the DCGAN settings
     gan_beta1: float = 0.5
-    ae_steps: int = 3000  # the auto-encoders train for these first steps, then stay fixed
+    shape_ae_steps: int = 3000  # the shape auto-encoder trains for these first steps only
     lr_final: float = 0.05  # every learning rate follows a cosine down to this fraction
     ema_decay: float = 0.999  # samples come from a moving average of the generator (0: off)
     r1_gamma: float = 1.0  # gradient penalty on real codes, in standardised units (0: off)
@@ -164,8 +164,9 @@ def average_gradients(parameters) -> None:
 class Optimisers:
     def __init__(self, model: DSPP, config: TrainConfig):
         def adam(modules, lr, beta1):
-            params = [p for m in modules for p in m.parameters()]
-            return torch.optim.Adam(params, lr=lr, betas=(beta1, config.beta2), foreach=True)
+            """One parameter group per network (shape, pose): their schedules may differ."""
+            groups = [{"params": list(m.parameters())} for m in modules]
+            return torch.optim.Adam(groups, lr=lr, betas=(beta1, config.beta2), foreach=True)
 
         self.ae = adam([model.shape_ae, model.pose_ae], config.lr, config.beta1)
         self.d = adam([model.shape_disc, model.pose_disc], config.gan_lr, config.gan_beta1)
@@ -241,26 +242,27 @@ def learning_rate_factor(step: int, total: int, final: float) -> float:
 
 
 def set_learning_rates(optimisers: "Optimisers", config: TrainConfig, step: int) -> None:
-    """The auto-encoders' cosine spans their `ae_steps`, the GANs' the whole run."""
-    for optimiser, base, total in ((optimisers.ae, config.lr, config.ae_steps),
-                                   (optimisers.d, config.gan_lr, config.steps),
-                                   (optimisers.g, config.gan_lr, config.steps)):
-        for group in optimiser.param_groups:
-            group["lr"] = base * learning_rate_factor(step, total, config.lr_final)
+    """The shape auto-encoder's cosine spans its `shape_ae_steps`, all others the whole run."""
+    shape_group, pose_group = optimisers.ae.param_groups
+    for group, base, total in ((shape_group, config.lr, config.shape_ae_steps),
+                               (pose_group, config.lr, config.steps),
+                               *((g, config.gan_lr, config.steps) for g in
+                                 optimisers.d.param_groups + optimisers.g.param_groups)):
+        group["lr"] = base * learning_rate_factor(step, total, config.lr_final)
 
 
 def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: TrainConfig,
                generator: torch.Generator, device, average: GeneratorAverage | None = None,
-               train_ae: bool = True) -> dict[str, float]:
+               train_shape_ae: bool = True) -> dict[str, float]:
     c = model.config
     coeffs, rotations = data.batch(config.batch_size, generator, device)
-    # 1. auto-encoders on real data (only during their first `ae_steps`: longer, the shape
-    # auto-encoder overfits and ends worse than PCA on held-out bodies)
-    with torch.set_grad_enabled(train_ae):
+    # 1. auto-encoders on real data; the shape one only during its first `shape_ae_steps`
+    # (trained for the whole run, it overfits: 2.25 mm on held-out bodies against PCA's 2.12)
+    with torch.set_grad_enabled(train_shape_ae):
         rec_shape = shape_rec_loss(model, coeffs)
-        rec_pose = pose_rec_loss(model, rotations)
-    if train_ae:
-        update(optimisers.ae, rec_shape + config.pose_loss_weight * rec_pose)
+    rec_pose = pose_rec_loss(model, rotations)
+    loss = config.pose_loss_weight * rec_pose
+    update(optimisers.ae, loss + rec_shape if train_shape_ae else loss)
 
     # 2. discriminators on the updated real codes and on generated codes
     z_shape = torch.randn(config.batch_size, c.shape_noise, generator=generator).to(device)
@@ -482,7 +484,7 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     while step < config.steps:
         set_learning_rates(optimisers, config, step)
         last = train_step(model, optimisers, data, config, generator, device, average,
-                          train_ae=step < config.ae_steps)
+                          train_shape_ae=step < config.shape_ae_steps)
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:

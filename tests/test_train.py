@@ -216,16 +216,19 @@ def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path, monkeypatch
     assert all(torch.equal(a[k], b[k]) for k in a), "resumed run differs from a straight run"
 
 
-def test_the_auto_encoders_stay_fixed_after_their_steps(tiny_data, tmp_path):
+def test_the_shape_auto_encoder_stays_fixed_after_its_steps(tiny_data, tmp_path):
     bundles = []
     for steps in (10, 20):
         config = write_config(tmp_path, tiny_data, steps, f"ae{steps}.toml")
-        config.write_text(config.read_text() + "ae_steps = 10\n")
+        config.write_text(config.read_text() + "shape_ae_steps = 10\n")
         bundles.append(load_file(run(tmp_path, config, f"ae{steps}")[0] / WEIGHTS))
     short, long = bundles
-    auto_encoders = [k for k in short if k.startswith(("shape_ae.", "pose_ae."))]
-    assert auto_encoders and all(torch.equal(short[k], long[k]) for k in auto_encoders)
-    assert any(not torch.equal(short[k], long[k]) for k in short if k.startswith("shape_gen."))
+
+    def changed(prefix):
+        return [not torch.equal(short[k], long[k]) for k in short if k.startswith(prefix)]
+
+    assert changed("shape_ae.") and not any(changed("shape_ae."))
+    assert any(changed("pose_ae.")) and any(changed("shape_gen."))
 
 
 def test_resume_without_state_is_a_clear_error(tiny_data, tmp_path, capsys):
