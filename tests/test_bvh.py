@@ -12,7 +12,7 @@ import model.data
 from model.data.__main__ import main
 from model.data.bvh import BvhError, bvh_clips, read_bvh, read_mapping
 from model.rig import CANONICAL_JOINTS, Rig
-from model.rotations import quat_to_matrix, wxyz_to_xyzw
+from model.rotations import quat_to_matrix, rotation_between, wxyz_to_xyzw
 
 CMU_MAPPING = Path(model.data.__file__).parent / "mappings" / "cmu.toml"
 
@@ -60,13 +60,15 @@ def rotation_channels(order: str) -> list[str]:
 
 
 def bvh_text(frames: list[dict[str, dict[str, float]]], order: str = CMU_ORDER,
-             root_channels: list[str] | None = None, frame_time: float = 1 / 120) -> str:
-    """A BVH file of CMU_JOINTS; each frame gives {joint: {channel: value}}, zeros elsewhere."""
+             root_channels: list[str] | None = None, frame_time: float = 1 / 120,
+             spec: dict | None = None) -> str:
+    """A BVH file of CMU_JOINTS; each frame gives {joint: {channel: value}}, zeros elsewhere.
+    `spec` replaces the (offset, End Site) of the joints it names."""
     root_channels = root_channels or ROOT_POSITIONS + rotation_channels(order)
     channels = {name: root_channels if parent is None else rotation_channels(order)
                 for name, parent, *_ in CMU_JOINTS}
     children = {name: [c for c, p, *_ in CMU_JOINTS if p == name] for name, *_ in CMU_JOINTS}
-    spec = {name: (offset, end) for name, _, offset, end in CMU_JOINTS}
+    spec = {name: (offset, end) for name, _, offset, end in CMU_JOINTS} | (spec or {})
 
     def joint(name: str, depth: int) -> list[str]:
         pad = "\t" * depth
@@ -395,3 +397,208 @@ def test_cli_builds_poses_from_bvh(tmp_path, fake_template, capsys):
     np.testing.assert_allclose(stored["quats"][~stored["mirrored"]], expected.numpy(), atol=1e-6)
     assert set(stored["clip"]) == {"wave"}
 
+
+
+# --- any rest convention: a reference frame, the degenerate zero pose, invariance -------------
+
+NAMES = [name for name, *_ in CMU_JOINTS]
+PARENT = {name: parent for name, parent, *_ in CMU_JOINTS}
+CHILDREN = {name: [c for c, p, *_ in CMU_JOINTS if p == name] for name in NAMES}
+
+
+def random_rotations(count: int, seed: int) -> torch.Tensor:
+    quats = torch.randn(count, 4, generator=torch.Generator().manual_seed(seed),
+                        dtype=torch.float64)
+    return quat_to_matrix(quats / quats.norm(dim=-1, keepdim=True))
+
+
+def random_motion(frames: int, seed: int, degrees: float = 35.0) -> torch.Tensor:
+    """(F, J, 3, 3) local rotations of CMU_JOINTS: frame 0 the T-pose (identity), then random
+    turns up to about `degrees` per joint."""
+    generator = torch.Generator().manual_seed(seed)
+    rotvec = (torch.rand(frames, len(NAMES), 3, generator=generator, dtype=torch.float64) * 2
+              - 1) * np.radians(degrees)
+    rotvec[0] = 0.0
+    return roma.rotvec_to_rotmat(rotvec)
+
+
+def world_positions(local: torch.Tensor, offsets: dict) -> torch.Tensor:
+    world, heads = {}, {}
+    for j, name in enumerate(NAMES):
+        parent = PARENT[name]
+        offset = torch.as_tensor(offsets[name], dtype=torch.float64)
+        world[name] = local[:, j] if parent is None else world[parent] @ local[:, j]
+        heads[name] = (offset.expand(len(local), 3) if parent is None
+                       else heads[parent] + world[parent] @ offset)
+    return torch.stack([heads[n] for n in NAMES], dim=1)
+
+
+def rotated_frames(local: torch.Tensor, frames_of: dict[str, torch.Tensor]):
+    """The same motion with joint j's frame turned by Q_j: offsets o' = Q_parent^T o, End Sites
+    e' = Q_j^T e, channels L' = Q_parent^T L Q_j; world positions are unchanged."""
+    eye = torch.eye(3, dtype=torch.float64)
+    spec, rotated = {}, []
+    for j, (name, parent, offset, end) in enumerate(CMU_JOINTS):
+        q_parent = frames_of[parent] if parent else eye
+        q = frames_of[name]
+        offset = q_parent.T @ torch.tensor(offset, dtype=torch.float64)
+        end = None if end is None else q.T @ torch.tensor(end, dtype=torch.float64)
+        spec[name] = (offset.tolist(), None if end is None else end.tolist())
+        rotated.append(q_parent.T @ local[:, j] @ q)
+    return torch.stack(rotated, dim=1), spec
+
+
+def channel_frames(local: torch.Tensor, order: str = CMU_ORDER) -> list[dict]:
+    angles = roma.rotmat_to_euler(order, local, degrees=True)  # (F, J, 3)
+    return [{name: {f"{axis}rotation": float(angles[f, j, k]) for k, axis in enumerate(order)}
+             for j, name in enumerate(NAMES)} for f in range(len(local))]
+
+
+REFERENCE = '[reference]\nframe = 0\npose = "t-pose"\n'
+
+
+def with_reference(tmp_path: Path, text: str = REFERENCE) -> Path:
+    return write(tmp_path / "reference.toml", CMU_MAPPING.read_text() + "\n" + text)
+
+
+def angle_deg(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """The angle between rotations, from the chord |p - q| = 2 sin(angle / 4) (acos of the dot
+    product would turn float32 rounding into 0.04 degrees)."""
+    p, q = p.double(), q.double()
+    q = torch.where((p * q).sum(-1, keepdim=True) < 0, -q, q)
+    return torch.rad2deg(4 * torch.arcsin(((p - q).norm(dim=-1) / 2).clamp(max=1.0)))
+
+
+def test_randomly_rotated_joint_frames_import_to_the_same_poses(tmp_path, fake_template):
+    """The invariance test of issue 11: each joint's frame turned at random (offsets, End Sites
+    and channels re-expressed so that every world position is unchanged), imported with the
+    mapping's reference frame, gives the canonical poses of the world-aligned file within 0.1
+    degree (measured: at most 2e-4 over ten seeds of 40 frames)."""
+    local = random_motion(40, seed=1)
+    frames_of = dict(zip(NAMES, random_rotations(len(NAMES), seed=2)))
+    rotated, spec = rotated_frames(local, frames_of)
+    offsets = {name: offset for name, _, offset, _ in CMU_JOINTS}
+    np.testing.assert_allclose(world_positions(rotated, {n: spec[n][0] for n in NAMES}),
+                               world_positions(local, offsets), atol=1e-9)
+    mapping = with_reference(tmp_path)
+    plain = write(tmp_path / "plain.bvh", bvh_text(channel_frames(local)))
+    turned = write(tmp_path / "turned.bvh", bvh_text(channel_frames(rotated), spec=spec))
+    [(_, expected)] = bvh_clips(plain, mapping, fake_template)
+    [(_, found)] = bvh_clips(turned, mapping, fake_template)
+    error = angle_deg(found, expected)
+    assert error.max() <= 0.1, f"largest error {error.max():.4f} degrees"
+    # The poses move: a test of equal identities would prove nothing.
+    assert angle_deg(expected[1:], expected[:1]).mean() > 10.0
+    # On a world-aligned T-pose file the reference frame and the rest offsets agree (the feet
+    # apart: the T-pose keeps Anny's rest foot, the rest offsets turn it onto the source toes).
+    [(_, from_rest)] = bvh_clips(plain, CMU_MAPPING, fake_template)
+    feet = [CANONICAL_JOINTS.index(f) for f in ("foot.L", "foot.R")]
+    others = [j for j in range(len(CANONICAL_JOINTS)) if j not in feet]
+    assert angle_deg(from_rest[:, others], expected[:, others]).max() <= 0.1
+
+
+def local_axis_export(local: torch.Tensor, seed: int):
+    """The game-engine convention: every joint's frame has its main child's offset along +X (a
+    random twist about it), head and hand End Sites of zero length."""
+    twists = random_rotations(len(NAMES), seed)
+    rest = world_positions(torch.eye(3, dtype=torch.float64).expand(1, len(NAMES), 3, 3),
+                           {name: offset for name, _, offset, _ in CMU_JOINTS})[0]
+    frames_of = {}
+    for j, name in enumerate(NAMES):
+        moving = [c for c in CHILDREN[name] if rest[NAMES.index(c)].sub(rest[j]).norm() > 1e-6]
+        if moving:
+            along = rest[NAMES.index(moving[0])] - rest[j]
+            turn = roma.rotvec_to_rotmat(torch.tensor([1.0, 0, 0], dtype=torch.float64)
+                                         * float(torch.rand(1, generator=torch.Generator()
+                                                            .manual_seed(seed + j)) * 6))
+            frames_of[name] = rotation_between(torch.tensor([1.0, 0, 0], dtype=torch.float64),
+                                               along) @ turn
+        else:
+            frames_of[name] = twists[j]
+    rotated, spec = rotated_frames(local, frames_of)
+    for name in ("Head", "LeftHandIndex1", "RightHandIndex1", "LThumb", "RThumb"):
+        spec[name] = (spec[name][0], [0.0, 0.0, 0.0])
+    return rotated, spec
+
+
+def test_a_local_axis_skeleton_is_refused_without_a_reference(tmp_path, fake_template):
+    local = random_motion(5, seed=3)
+    rotated, spec = local_axis_export(local, seed=4)
+    export = write(tmp_path / "export.bvh", bvh_text(channel_frames(rotated), spec=spec))
+    with pytest.raises(ValueError) as error:
+        bvh_clips(export, CMU_MAPPING, fake_template)
+    message = str(error.value)
+    assert "[reference]" in message and 'pose = "t-pose"' in message
+    assert str(export) in message and "\n" not in message
+    # With the reference frame it imports, and right.
+    [(_, found)] = bvh_clips(export, with_reference(tmp_path), fake_template)
+    plain = write(tmp_path / "plain.bvh", bvh_text(channel_frames(local)))
+    [(_, expected)] = bvh_clips(plain, with_reference(tmp_path), fake_template)
+    assert angle_deg(found, expected).max() <= 0.1
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"Head": ((0, 1.5, 0), (0, 0, 0))}, "zero length in the rest pose (Head)"),
+    ({name: ((abs(sum(offset)) or 0.0, 0, 0), None if end is None else (1.0, 0, 0))
+      for name, _, offset, end in CMU_JOINTS}, "lie along one line"),
+])
+def test_degenerate_zero_poses_name_the_option(tmp_path, fake_template, spec, message):
+    bvh = write(tmp_path / "degenerate.bvh", bvh_text([{}], spec=spec))
+    with pytest.raises(ValueError) as error:
+        bvh_clips(bvh, CMU_MAPPING, fake_template)
+    assert message in str(error.value) and "[reference]" in str(error.value)
+
+
+def test_a_lying_zero_pose_is_refused(tmp_path, fake_template):
+    # The right skeleton with the wrong up axis: the spine lies along the forward axis.
+    mapping = write(tmp_path / "lying.toml", CMU_MAPPING.read_text().replace(
+        'up = "y"\nforward = "z"', 'up = "z"\nforward = "-y"'))
+    with pytest.raises(ValueError, match="not upright"):
+        bvh_clips(write(tmp_path / "clip.bvh", GOOD), mapping, fake_template)
+
+
+def test_reference_poses_and_the_heading_of_the_reference_frame(tmp_path, fake_template):
+    """An A-pose reference frame: its arms come out 45 degrees down (the fake template's own
+    rest), and a character turned 90 degrees at the reference frame changes nothing."""
+    local = random_motion(6, seed=5)
+    a_pose = {"LeftArm": -45.0, "RightArm": 45.0}  # about the source's forward axis (Z)
+    for name, degrees in a_pose.items():
+        local[0, NAMES.index(name)] = roma.rotvec_to_rotmat(
+            torch.tensor([0, 0, np.radians(degrees)], dtype=torch.float64))
+    mapping = with_reference(tmp_path, '[reference]\npose = "a-pose"\n')
+    plain = write(tmp_path / "apose.bvh", bvh_text(channel_frames(local)))
+    [(_, quats)] = bvh_clips(plain, mapping, fake_template)
+    for joint in ("upperarm01.L", "lowerarm01.R", "spine03", "head"):
+        same_rotation(quats[0, CANONICAL_JOINTS.index(joint)], torch.tensor([1.0, 0, 0, 0]))
+    turned = local.clone()
+    turned[:, 0] = roma.rotvec_to_rotmat(torch.tensor([0, np.pi / 2, 0],
+                                                      dtype=torch.float64)) @ local[:, 0]
+    [(_, from_turned)] = bvh_clips(write(tmp_path / "turned.bvh",
+                                         bvh_text(channel_frames(turned))), mapping, fake_template)
+    assert angle_deg(from_turned, quats).max() <= 0.1
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[reference]\npose = "y-pose"\n', "reference pose must be one of"),
+    ('[reference]\nframe = -1\n', "frame number >= 0"),
+    ('[reference]\nframes = 0\n', "takes pose, frame and clip"),
+    ('[reference]\nframe = 9\n', "frame 9 is past the end"),
+    ('[reference]\nclip = "nope"\n', "clip 'nope' is not among"),
+])
+def test_bad_reference_is_a_clear_error(tmp_path, fake_template, text, message):
+    with pytest.raises(ValueError, match=message):
+        bvh_clips(write(tmp_path / "clip.bvh", GOOD), with_reference(tmp_path, text),
+                  fake_template)
+
+
+def test_reference_clip_serves_every_clip(tmp_path, fake_template):
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    local = random_motion(4, seed=6)
+    write(folder / "tpose.bvh", bvh_text(channel_frames(local[:1])))
+    write(folder / "moves.bvh", bvh_text(channel_frames(local[1:])))
+    mapping = with_reference(tmp_path, '[reference]\nclip = "tpose"\n')
+    clips = dict(bvh_clips(folder, mapping, fake_template))
+    [(_, whole)] = bvh_clips(write(tmp_path / "whole.bvh", bvh_text(channel_frames(local))),
+                             with_reference(tmp_path), fake_template)
+    assert angle_deg(clips["moves"], whole[1:]).max() <= 0.1

@@ -1,11 +1,14 @@
 """BVH motion capture: a small parser, joint-name mapping files, and retargeting onto Anny.
 
 A BVH file has a HIERARCHY (joints with rest OFFSETs and CHANNELS, leaf ends as `End Site`) and a
-MOTION block (`Frames:`, `Frame Time:`, one line of channel values per frame). Rest frames are
-world-aligned, so zero channels give the rest pose; a joint's local rotation is the product of its
-rotation channels in the order listed (intrinsic Euler angles in degrees: channels `Zrotation
-Xrotation Yrotation` give Rz @ Rx @ Ry). A mapping file (TOML, see docs/bvh.md and
-mappings/cmu.toml) names the source axes and sends source joints to canonical Anny joints.
+MOTION block (`Frames:`, `Frame Time:`, one line of channel values per frame). A joint's local
+rotation is the product of its rotation channels in the order listed (intrinsic Euler angles in
+degrees: channels `Zrotation Xrotation Yrotation` give Rz @ Rx @ Ry). Where the rest frames are
+world-aligned, zero channels give the pose the offsets draw; where they are not (game-engine
+exports: the joint orientations folded into the channels, every offset along its own local axis),
+the mapping names a reference frame and the pose it shows, and the importer refuses such a file
+without one. A mapping file (TOML, see docs/bvh.md and mappings/cmu.toml) names the source axes
+and sends source joints to canonical Anny joints.
 """
 
 import tomllib
@@ -15,7 +18,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.data.retarget import Retargeter, RetargetError, SourceSkeleton, axes_matrix
+from model.data.retarget import (
+    Motion,
+    Reference,
+    Retargeter,
+    RetargetError,
+    SourceSkeleton,
+    axes_matrix,
+    check_rest,
+)
 from model.rotations import euler_to_quat
 
 CHANNELS = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
@@ -27,14 +38,7 @@ class BvhError(ValueError):
     pass
 
 
-@dataclass
-class BvhMotion:
-    """A parsed BVH file: the skeleton, (F, J, 4) local quaternions (w, x, y, z) and timing."""
-
-    skeleton: SourceSkeleton
-    local_quats: torch.Tensor  # (F, J, 4) float64, joints in skeleton order
-    frame_time: float  # seconds per frame
-    root_positions: np.ndarray  # (F, 3) root position channels (zeros where absent)
+BvhMotion = Motion  # a parsed BVH file
 
 
 @dataclass
@@ -45,6 +49,8 @@ class Mapping:
     forward: str
     joints: dict[str, list[str]]
     scale: float = 1.0  # metres per source unit; rotations do not use it
+    reference: Reference | None = None  # a frame showing a known pose (any rest convention)
+    frame_rate: float | None = None  # frames per second where the format does not say (AMC)
 
 
 @dataclass
@@ -338,10 +344,22 @@ def read_mapping(path: Path | str) -> Mapping:
             raise ValueError(f"{path}: joint {source!r} must map to a canonical joint name or a "
                              f"non-empty list of them, not {target!r}")
         chains[source] = chain
-    scale = data.get("scale", 1.0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
-        raise ValueError(f"{path}: scale must be a positive number, not {scale!r}")
-    return Mapping(axes["up"], axes["forward"], chains, float(scale))
+    scale, frame_rate = data.get("scale", 1.0), data.get("frame_rate")
+    for key, value in (("scale", scale), ("frame_rate", frame_rate)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or not value > 0):
+            raise ValueError(f"{path}: {key} must be a positive number, not {value!r}")
+    reference = data.get("reference")
+    if reference is not None:
+        if not isinstance(reference, dict) or set(reference) - {"pose", "frame", "clip"}:
+            raise ValueError(f"{path}: [reference] takes pose, frame and clip, e.g. "
+                             '[reference] frame = 0, pose = "t-pose"')
+        try:
+            reference = Reference(**reference)
+        except (RetargetError, TypeError) as error:
+            raise ValueError(f"{path}: [reference]: {error}") from None
+    return Mapping(axes["up"], axes["forward"], chains, float(scale), reference,
+                   None if frame_rate is None else float(frame_rate))
 
 
 def bvh_paths(path: Path | str) -> list[Path]:
@@ -366,19 +384,52 @@ def bvh_paths(path: Path | str) -> list[Path]:
 def bvh_clips(path: Path | str, mapping_path: Path | str,
               template: dict) -> list[tuple[str, torch.Tensor]]:
     """Retarget BVH clips: a file or a folder of them -> [(file stem, (F, 20, 4) quats)]."""
-    mapping = read_mapping(mapping_path)
+    motions = [(bvh.stem, bvh, read_bvh(bvh)) for bvh in bvh_paths(path)]
+    return [(name, quats) for name, quats, _ in
+            retarget_motions(motions, read_mapping(mapping_path), mapping_path, template)]
+
+
+def retarget_motions(motions: list[tuple[str, Path, Motion]], mapping: Mapping,
+                     mapping_path: Path | str,
+                     template: dict) -> list[tuple[str, torch.Tensor, float]]:
+    """[(clip name, file, motion)] -> [(clip name, (F, 20, 4) canonical quats, frame time)].
+
+    Without a [reference], every skeleton's zero pose must be a rest pose (`check_rest`); with
+    one, each clip's corrections come from its reference frame (or the named clip's)."""
     try:
         axes = axes_matrix(mapping.up, mapping.forward)
     except RetargetError as error:
         raise RetargetError(f"{mapping_path}: {error}") from None
+    up = np.linalg.inv(axes) @ np.array([0.0, 0.0, 1.0])  # the up axis in source axes
+    reference = mapping.reference
+    shared = None
+    if reference is not None and reference.clip is not None:
+        found = [motion for name, _, motion in motions if name == reference.clip]
+        if not found:
+            raise RetargetError(f"{mapping_path}: [reference] clip {reference.clip!r} is not "
+                                f"among the clips ({', '.join(n for n, _, _ in motions)})")
+        shared = found[0]
     clips = []
-    for bvh in bvh_paths(path):
-        motion = read_bvh(bvh)
+    for name, file, motion in motions:
         try:
+            source = shared if shared is not None else motion
+            reference_quats = None
+            if reference is not None:
+                if shared is not None and shared.skeleton.names != motion.skeleton.names:
+                    raise RetargetError(f"the reference clip {reference.clip!r} has another "
+                                        "skeleton (joint names differ)")
+                if reference.frame >= len(source.local_quats):
+                    raise RetargetError(f"[reference] frame {reference.frame} is past the end "
+                                        f"of the clip ({len(source.local_quats)} frames)")
+                reference_quats = source.local_quats[reference.frame]
             retarget = Retargeter(motion.skeleton, mapping.joints, axes,
                                   list(template["bone_names"]), template["bone_parents"],
-                                  template["template_bone_heads"])
+                                  template["template_bone_heads"],
+                                  reference=None if reference is None else reference.pose,
+                                  reference_quats=reference_quats)
+            if reference is None:
+                check_rest(motion.skeleton, mapping.joints, up)
         except RetargetError as error:
-            raise RetargetError(f"{mapping_path} (for {bvh}): {error}") from None
-        clips.append((bvh.stem, retarget(motion.local_quats)))
+            raise RetargetError(f"{mapping_path} (for {file}): {error}") from None
+        clips.append((name, retarget(motion.local_quats), motion.frame_time))
     return clips
