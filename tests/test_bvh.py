@@ -389,7 +389,7 @@ def test_cli_builds_poses_from_bvh(tmp_path, fake_template, capsys):
     bvh = write(tmp_path / "wave.bvh", GOOD)
     out = tmp_path / "poses"
     code = main(["poses", "--bvh", str(bvh), "--mapping", str(CMU_MAPPING), "--shapes",
-                 str(shapes), "--out", str(out)])
+                 str(shapes), "--out", str(out), "--fps", "0"])  # 0: keep the 120 fps
     assert code == 0, capsys.readouterr().err
     stored = np.load(out / "poses.npz")
     assert stored["quats"].shape == (4, 20, 4)  # two frames and their mirror images

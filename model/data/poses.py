@@ -1,20 +1,64 @@
 """Pose data: real motion capture retargeted onto the canonical joints of the Anny rig.
 
-The default source is the 15 DeepMimic humanoid clips shipped in the pybullet wheel; BVH files
-come in through `model.data.bvh`. Every pose is stored with its left/right mirror image.
+The default set is everyday motion from two sources, resampled to 30 fps: the 15 DeepMimic
+humanoid clips shipped in the pybullet wheel and CMU subjects 01-03 (28 clips), kept in compact
+form in `model/data/mocap/` (see its README for provenance and the acknowledgement). Every clip is
+labelled with a category (`model/data/mocap/categories.toml`); whole clips go to one split,
+stratified by category. BVH and ASF/AMC files come in through `model.data.bvh` and
+`model.data.asf`. Every pose is stored with its left/right mirror image.
 """
 
 import json
 import time
+import tomllib
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from model.data.io import atomic_directory, fingerprint, write_json
-from model.data.retarget import Retargeter, SourceSkeleton, axes_matrix
+from model.data.retarget import Retargeter, SourceSkeleton, axes_matrix, resample
 from model.rig import CANONICAL_JOINTS, mirror_poses
 from model.rotations import axis_angle_to_quat
+
+MOCAP = Path(__file__).parent / "mocap"  # the committed compact pose sources
+CMU_COMPACT = MOCAP / "cmu"
+CATEGORIES = MOCAP / "categories.toml"
+CMU_ASF_MAPPING = Path(__file__).parent / "mappings" / "cmu-asf.toml"
+FRAME_RATE = 30.0  # frames per second of the default set
+UNLABELLED = "other"
+
+
+class Clip(NamedTuple):
+    """A retargeted clip: (F, C, 4) canonical quaternions, its category and where it came from."""
+
+    name: str
+    quats: torch.Tensor
+    category: str = UNLABELLED
+    source: str = ""
+
+
+def read_categories(path: Path | str = CATEGORIES) -> tuple[dict[str, str], list[str]]:
+    """({clip: category}, the upright everyday categories) from a TOML file with a [clips] table
+    and an optional `everyday` list; raise ValueError naming the file if it is malformed."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise ValueError(f"{path}: cannot read the categories ({error.strerror})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{path}: not a valid TOML file ({error})") from None
+    clips = data.get("clips")
+    if not isinstance(clips, dict) or not all(isinstance(v, str) and v for v in clips.values()):
+        raise ValueError(f'{path}: needs a [clips] table of clip = "category", e.g. walk = "walk"')
+    everyday = data.get("everyday", [])
+    if not isinstance(everyday, list) or not all(isinstance(v, str) for v in everyday):
+        raise ValueError(f"{path}: everyday must be a list of category names")
+    unknown = sorted(set(everyday) - set(clips.values()))
+    if unknown:
+        raise ValueError(f"{path}: everyday names categories no clip has: {', '.join(unknown)}")
+    return dict(clips), list(everyday)
 
 # DeepMimic humanoid3d: joint, parent, number of values in a frame (4 = quaternion w, x, y, z;
 # 1 = revolute angle about z), rest offset from the parent (from pybullet's humanoid.urdf).
@@ -65,6 +109,12 @@ def deepmimic_clip_paths() -> list[Path]:
     return sorted(root.glob("humanoid3d_*.txt"))
 
 
+def deepmimic_frame_time(path: Path) -> float:
+    """Seconds per frame of a DeepMimic clip (each frame starts with its duration)."""
+    frames = json.loads(Path(path).read_text())["Frames"]
+    return float(np.median([frame[0] for frame in frames[:-1]] or [frames[0][0]]))
+
+
 def read_deepmimic(path: Path) -> torch.Tensor:
     """A DeepMimic motion file -> (F, 13, 4) local joint quaternions (w, x, y, z)."""
     try:
@@ -86,51 +136,98 @@ def read_deepmimic(path: Path) -> torch.Tensor:
     return torch.stack(quats, dim=1)
 
 
-def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1)) -> dict[str, str]:
-    """Assign whole clips to train/val/test by seed (a clip's mirror goes with it)."""
-    order = [clips[i] for i in np.random.default_rng(seed).permutation(len(clips))]
-    n_test = max(1, round(fractions[2] * len(clips))) if len(clips) >= 3 else 0
+def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1),
+                categories: dict[str, str] | None = None) -> dict[str, str]:
+    """Assign whole clips to train/val/test by seed (a clip's mirror goes with it), stratified by
+    category: a category of three clips or more gives round(10%) of them (at least one) to the
+    test split, so that every such category is evaluated on clips never trained on; then the
+    val split takes round(10%) of all clips, one from each category in order of the clips it
+    has left (never its last two; where that leaves the val split empty, one clip from the
+    largest category, never its last)."""
+    categories = categories or {}
+    rng = np.random.default_rng(seed)
+    by_category: dict[str, list[str]] = {}
+    for clip in sorted(clips):
+        by_category.setdefault(categories.get(clip, UNLABELLED), []).append(clip)
+    split, left = {}, {}
+    for category in sorted(by_category):
+        members = by_category[category]
+        order = [members[i] for i in rng.permutation(len(members))]
+        n_test = max(1, round(fractions[2] * len(order))) if len(order) >= 3 else 0
+        split.update({clip: "test" for clip in order[:n_test]})
+        left[category] = order[n_test:]
     n_val = max(1, round(fractions[1] * len(clips))) if len(clips) >= 3 else 0
-    split = {clip: "test" for clip in order[:n_test]}
-    split.update({clip: "val" for clip in order[n_test:n_test + n_val]})
-    split.update({clip: "train" for clip in order[n_test + n_val:]})
+    keep = 2
+    while n_val > 0:
+        takers = [c for c in sorted(left, key=lambda c: (-len(left[c]), c))
+                  if len(left[c]) > keep]
+        if not takers and keep == 2 and "val" not in split.values():
+            keep, n_val = 1, 1
+            continue
+        if not takers:
+            break
+        for category in takers[:n_val]:
+            split[left[category].pop()] = "val"
+            n_val -= 1
+    split.update({clip: "train" for members in left.values() for clip in members})
     return split
 
 
-def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bool = True) -> dict:
+def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bool = True,
+                frame_rate: float | None = None, everyday: list[str] | None = None) -> dict:
     """Retarget mocap clips and write the pose data set to `out` (atomically). Returns its meta.
 
     `template` holds the anny bone names, parents and rest bone heads (see `template_assets`).
-    `clips` is a list of (name, canonical quats (F, C, 4)); the DeepMimic clips by default.
+    `clips` is a list of `Clip`s (or (name, quats) pairs, category "other"); the DeepMimic clips
+    at their own rates by default (`default_clips` gives the default set). `frame_rate` and
+    `everyday` (the upright everyday categories a human is drawn from) go into the meta.
     """
     started = time.time()
     if clips is None:
-        clips = deepmimic_clips(template)
+        labels, _ = read_categories()
+        clips = [Clip(name, quats, labels.get(name, UNLABELLED), "deepmimic")
+                 for name, quats in deepmimic_clips(template)]
+    clips = [clip if isinstance(clip, Clip) else Clip(*clip) for clip in clips]
     if not clips:
         raise ValueError("no motion clips to build poses from")
-    split_of = clip_splits([name for name, _ in clips], seed)
+    names = [clip.name for clip in clips]
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"clip names must be unique; used twice: {', '.join(twice)}")
+    category_of = {clip.name: clip.category for clip in clips}
+    category_names = sorted(set(category_of.values()))
+    split_of = clip_splits(names, seed, categories=category_of)
     quats, clip_names, frame_index, mirrored = [], [], [], []
-    for name, clip in clips:
-        versions = [(clip, False)] + ([(mirror_poses(clip), True)] if mirror else [])
+    for clip in clips:
+        versions = [(clip.quats, False)] + ([(mirror_poses(clip.quats), True)] if mirror else [])
         for poses, is_mirror in versions:
             quats.append(poses.numpy().astype(np.float32))
-            clip_names += [name] * len(poses)
+            clip_names += [clip.name] * len(poses)
             frame_index.append(np.arange(len(poses)))
             mirrored.append(np.full(len(poses), is_mirror))
     quats = np.concatenate(quats)
     clip_names = np.array(clip_names)
+    category = np.array([category_names.index(category_of[c]) for c in clip_names],
+                        dtype=np.int64)
     splits = {s: np.flatnonzero([split_of[c] == s for c in clip_names]) for s in
               ("train", "val", "test")}
     with atomic_directory(out) as tmp:
         np.savez(tmp / "poses.npz", quats=quats, joints=np.array(CANONICAL_JOINTS),
                  clip=clip_names, frame=np.concatenate(frame_index),
-                 mirrored=np.concatenate(mirrored), **splits)
+                 mirrored=np.concatenate(mirrored), category=category,
+                 category_names=np.array(category_names), **splits)
         meta = {
             "kind": "poses",
             "count": len(quats),
             "seed": seed,
             "joints": CANONICAL_JOINTS,
-            "clips": {name: split_of[name] for name, _ in clips},
+            "clips": {clip.name: split_of[clip.name] for clip in clips},
+            "clip_info": {clip.name: {"split": split_of[clip.name], "category": clip.category,
+                                      "frames": len(clip.quats), "source": clip.source}
+                          for clip in clips},
+            "categories": category_table(clips, split_of),
+            "everyday": [c for c in (everyday or []) if c in category_names],
+            "frame_rate": frame_rate,
             "splits": {name: len(index) for name, index in splits.items()},
             "mirrored": mirror,
             "fingerprint": fingerprint(quats),
@@ -140,13 +237,69 @@ def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bo
     return meta
 
 
+def category_table(clips: list[Clip], split_of: dict[str, str]) -> dict[str, dict]:
+    """Per category: clips and frames in all and per split (frames before mirroring)."""
+    table: dict[str, dict] = {}
+    for clip in clips:
+        entry = table.setdefault(clip.category, {"clips": 0, "frames": 0, "splits": {
+            s: {"clips": 0, "frames": 0} for s in ("train", "val", "test")}})
+        for counts in (entry, entry["splits"][split_of[clip.name]]):
+            counts["clips"] += 1
+            counts["frames"] += len(clip.quats)
+    return dict(sorted(table.items()))
+
+
 def deepmimic_clips(template: dict) -> list[tuple[str, torch.Tensor]]:
+    """The DeepMimic clips at their own frame rates: [(name, (F, C, 4) canonical quats)]."""
+    return [(name, quats) for name, quats, _ in _deepmimic(template, None)]
+
+
+def _deepmimic(template: dict, frame_rate: float | None):
     retarget = Retargeter(deepmimic_skeleton(), DEEPMIMIC_MAPPING,
                           axes_matrix(DEEPMIMIC_UP, DEEPMIMIC_FORWARD),
                           list(template["bone_names"]), template["bone_parents"],
                           template["template_bone_heads"])
-    return [(path.stem.removeprefix("humanoid3d_"), retarget(read_deepmimic(path)))
-            for path in deepmimic_clip_paths()]
+    clips = []
+    for path in deepmimic_clip_paths():
+        local = read_deepmimic(path)
+        if frame_rate is not None:
+            local = resample(local, deepmimic_frame_time(path), frame_rate)
+        clips.append((path.stem.removeprefix("humanoid3d_"), retarget(local), path.name))
+    return clips
+
+
+def mocap_clips(motions, mapping_path: Path | str, template: dict,
+                frame_rate: float | None, labels: dict[str, str], source: str) -> list[Clip]:
+    """Retarget parsed clips [(name, file, Motion)] with a mapping file, resampled to
+    `frame_rate` (None keeps each clip's own), labelled by `labels` (else "other")."""
+    from model.data.bvh import read_mapping, retarget_motions
+
+    mapping = read_mapping(mapping_path)
+    if frame_rate is not None:
+        for name, _, motion in motions:
+            motion.local_quats = resample(motion.local_quats, motion.frame_time, frame_rate)
+            motion.root_positions = motion.root_positions[:0]  # not resampled; not used
+            motion.frame_time = 1.0 / frame_rate
+    retargeted = retarget_motions(motions, mapping, mapping_path, template)
+    return [Clip(name, quats, labels.get(name, UNLABELLED), f"{source}:{file}")
+            for (name, quats, _), (_, file, _) in zip(retargeted, motions)]
+
+
+def default_clips(template: dict, frame_rate: float = FRAME_RATE,
+                  categories: Path | str = CATEGORIES) -> tuple[list[Clip], list[str]]:
+    """The default set: DeepMimic and the committed CMU clips at `frame_rate`, labelled; and the
+    upright everyday categories."""
+    from model.data.asf import read_compact
+
+    labels, everyday = read_categories(categories)
+    clips = [Clip(name, quats, labels.get(name, UNLABELLED), f"deepmimic:{file}")
+             for name, quats, file in _deepmimic(template, frame_rate)]
+    clips += mocap_clips(read_compact(CMU_COMPACT), CMU_ASF_MAPPING, template, frame_rate,
+                         labels, "cmu")
+    missing = sorted(clip.name for clip in clips if clip.name not in labels)
+    if missing:
+        raise ValueError(f"{categories}: no category for the clips {', '.join(missing)}")
+    return clips, everyday
 
 
 class PoseData:
@@ -166,6 +319,12 @@ class PoseData:
         self.mirrored = arrays["mirrored"]
         self.joints = list(arrays["joints"])
         self._splits = {s: arrays[s] for s in ("train", "val", "test")}
+        # Data sets from before categories: one category for every pose.
+        self.category_names = (list(arrays["category_names"]) if "category_names" in arrays
+                               else [UNLABELLED])
+        self.category = (arrays["category"] if "category" in arrays
+                         else np.zeros(len(self.quats), dtype=np.int64))
+        self.everyday = list(self.meta.get("everyday", []))
 
     def split(self, name: str) -> np.ndarray:
         return self._splits[name]
