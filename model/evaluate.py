@@ -415,6 +415,197 @@ def evaluate(args) -> dict:
     return results
 
 
+# --- poses by category, on held-out clips (issue 11) ---------------------------------------
+
+POSE_SAMPLES = 10_000
+HELD_OUT_CAP = 2_000  # held-out frames per category, drawn at random, to bound the k-NN cost
+
+
+def knn_radii_chunked(points: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
+    """`realism.knn_radii` in row chunks: 10,000 points would need an 800 MB distance matrix."""
+    return torch.cat([torch.cdist(part, points).kthvalue(k + 1, dim=1).values
+                      for part in points.split(chunk)])
+
+
+def coverage_recall(real: torch.Tensor, fake: torch.Tensor, k: int) -> tuple[float, float]:
+    """Coverage (the fraction of real k-NN balls holding a generated point) and recall (the
+    fraction of real points inside the generated set's k-NN balls) of (N, D) real features by
+    (M, D) generated ones, as in model/realism.py, without an (M, M) matrix."""
+    real, fake = real.double(), fake.double()
+    real_radii, fake_radii = knn_radii_chunked(real, k), knn_radii_chunked(fake, k)
+    covered = torch.zeros(len(real), dtype=torch.bool)
+    recalled = torch.zeros(len(real), dtype=torch.bool)
+    for part, radii in zip(fake.split(1024), fake_radii.split(1024), strict=True):
+        distances = torch.cdist(part, real)  # (m, N)
+        covered |= (distances <= real_radii[None]).any(0)
+        recalled |= (distances <= radii[:, None]).any(0)
+    return covered.double().mean().item(), recalled.double().mean().item()
+
+
+class PoseSpace:
+    """Poses on a bundle's mean body: joint-position features (m, root at the origin, no
+    heading: the canonical poses carry none), rotation vectors and capsule penetration."""
+
+    def __init__(self, bundle):
+        from model.humans import HumanModel
+
+        self.humans = HumanModel(bundle)
+        mean = self.humans.mean_shape
+        self.rig = self.humans.rig
+        self.heads = mean.bone_heads[0]
+        names = list(bundle.manifest["bone_names"])
+        self.feature_bones = torch.tensor([names.index(b) for b in POSE_FEATURE_BONES])
+        self.capsules = realism.build_capsules(names, self.heads, mean.rest_vertices[0])
+
+    def posed_heads(self, rotations: torch.Tensor) -> torch.Tensor:
+        quats = matrix_to_quat(rotations)
+        heads = self.heads.expand(len(quats), -1, -1)
+        return torch.cat([self.rig.forward_kinematics(h, self.rig.bone_rotations(q))[1]
+                          for h, q in zip(heads.split(2048), quats.split(2048), strict=True)])
+
+    def features(self, heads: torch.Tensor) -> torch.Tensor:
+        return (heads[:, self.feature_bones] - heads[:, :1]).flatten(1)
+
+
+def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
+                             samples: int = POSE_SAMPLES, k: int = 5, seed: int = 0) -> dict:
+    """Per category of the pose data set: reconstruction of its held-out (test) clips through
+    the pose auto-encoder (degrees per joint; mm of joint positions on the mean body), and the
+    coverage and recall of those clips by `samples` samples of the whole prior (each sample's
+    category drawn in proportion to the training frames, for a bundle with categories); for a
+    bundle with categories also by `samples` samples of that category alone, with their share
+    beyond the category's learned rotation limits and their capsule penetration next to the
+    category's training rate."""
+    from model.data.poses import PoseData
+
+    bundle = load_bundle(bundle_dir)
+    poses = PoseData(poses_dir or bundle.manifest["training"]["config"]["train"]["poses"])
+    space = PoseSpace(bundle)
+    net = space.humans.net
+    conditional = space.humans.conditional
+    bundle_names = space.humans.categories.names if conditional else []
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+
+    def draw(count: int, label: int | None, labels=None) -> torch.Tensor:
+        z = torch.randn(count, net.config.pose_noise, generator=generator)
+        with torch.no_grad():
+            if not conditional:
+                return net.pose_ae.decode(net.pose_gen(z))
+            if labels is None:
+                labels = torch.full((count,), label, dtype=torch.long)
+            return net.pose_ae.decode(net.pose_gen(z, labels))
+
+    train_index, test_index = poses.split("train"), poses.split("test")
+    rotations = quat_to_matrix(torch.from_numpy(poses.quats))
+    category = poses.category
+    names = poses.category_names
+    train_frames = np.array([(category[train_index] == c).sum() for c in range(len(names))])
+    if conditional:
+        weights = np.array([train_frames[names.index(n)] if n in names else 0
+                            for n in bundle_names], dtype=float)
+        labels = torch.from_numpy(rng.choice(len(bundle_names), samples, p=weights / weights.sum()))
+        mixture = draw(samples, None, labels)
+    else:
+        mixture = draw(samples, None)
+    mixture_heads = space.posed_heads(mixture)
+    mixture_features = space.features(mixture_heads)
+    train_rot = rotations[train_index]
+    train_heads = space.posed_heads(train_rot)
+    limits = realism.rotation_limits(Reference.rotvecs(train_rot), LIMIT_MARGIN_RAD)
+    overall = {
+        "beyond_limits": realism.beyond_limits(Reference.rotvecs(mixture), *limits)
+        .double().mean().item(),
+        "penetration": space.capsules.penetrating(mixture_heads).double().mean().item(),
+        "train_penetration": space.capsules.penetrating(train_heads).double().mean().item(),
+    }
+    rows = {}
+    for c, name in enumerate(names):
+        held = test_index[category[test_index] == c]
+        row = {"test_clips": len(set(poses.clip[held])), "test_poses": len(held),
+               "train_poses": int(train_frames[c])}
+        if len(held) > HELD_OUT_CAP:
+            held = np.sort(rng.choice(held, HELD_OUT_CAP, replace=False))
+        if len(held) > k:
+            real = rotations[held]
+            with torch.no_grad():
+                decoded = net.pose_ae.decode(net.pose_ae.encode(real))
+            real_heads = space.posed_heads(real)
+            real_features = space.features(real_heads)
+            row["rec_deg"] = geodesic_deg(decoded, real).mean().item()
+            row["rec_mm"] = ((space.posed_heads(decoded) - real_heads)[:, space.feature_bones]
+                             .norm(dim=-1).mean().item() * 1000.0)
+            row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
+        if conditional and name in bundle_names:
+            own = draw(samples, bundle_names.index(name))
+            own_heads = space.posed_heads(own)
+            if len(held) > k:
+                row["coverage_own"], row["recall_own"] = coverage_recall(
+                    real_features, space.features(own_heads), k)
+            cat_train = train_index[category[train_index] == c]
+            if len(cat_train):
+                cat_limits = realism.rotation_limits(Reference.rotvecs(rotations[cat_train]),
+                                                     LIMIT_MARGIN_RAD)
+                row["beyond_own_limits"] = realism.beyond_limits(
+                    Reference.rotvecs(own), *cat_limits).double().mean().item()
+                row["beyond_limits"] = realism.beyond_limits(
+                    Reference.rotvecs(own), *limits).double().mean().item()
+                row["penetration"] = space.capsules.penetrating(own_heads).double().mean().item()
+                row["train_penetration"] = space.capsules.penetrating(
+                    train_heads[np.isin(train_index, cat_train)]).double().mean().item()
+        rows[name] = row
+    held = test_index if len(test_index) <= HELD_OUT_CAP * 4 else np.sort(
+        rng.choice(test_index, HELD_OUT_CAP * 4, replace=False))
+    overall["coverage"], overall["recall"] = coverage_recall(
+        space.features(space.posed_heads(rotations[held])), mixture_features, k)
+    return {"bundle": str(bundle_dir), "bundle_id": bundle.bundle_id, "poses": str(poses.root),
+            "conditional": conditional, "samples": samples, "k": k, "seed": seed,
+            "overall": overall, "categories": rows}
+
+
+POSE_CATEGORY_COLUMNS = [
+    ("test_clips", "test clips", 0), ("test_poses", "test poses", 0),
+    ("rec_deg", "rec. (deg)", 1), ("rec_mm", "rec. (mm)", 1),
+    ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
+    ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
+    ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
+    ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3)]
+
+
+def pose_category_report(result: dict) -> str:
+    """Markdown: the overall numbers and one row per category (blank where not measured)."""
+    o = result["overall"]
+    lines = [f"# Poses by category: {result['bundle_id']}", "",
+             f"Pose set `{result['poses']}`; {result['samples']:,} samples per set, k = "
+             f"{result['k']}, seed {result['seed']}; "
+             + ("a bundle with pose categories." if result["conditional"]
+                else "a bundle without pose categories (prior samples only)."), "",
+             (f"Whole prior: coverage {o['coverage']:.3f}, recall {o['recall']:.3f} of all "
+              f"held-out poses; {o['beyond_limits']:.1%} beyond the learned rotation limits; "
+              f"penetration {o['penetration']:.1%} (training data "
+              f"{o['train_penetration']:.1%})."), ""]
+    used = [c for c in POSE_CATEGORY_COLUMNS
+            if any(c[0] in row for row in result["categories"].values())]
+    lines.append("| category | " + " | ".join(label for _, label, _ in used) + " |")
+    lines.append("| --- |" + " ---: |" * len(used))
+    for name, row in result["categories"].items():
+        cells = [("" if key not in row else f"{row[key]:,.{digits}f}") for key, _, digits in used]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_pose_categories(args) -> int:
+    """--pose-categories: only the per-category pose evaluation, into args.out."""
+    result = pose_category_evaluation(args.bundle, Path(args.poses) if args.poses else None,
+                                      samples=args.pose_samples, k=args.k, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "poses_by_category.json", result)
+    report = pose_category_report(result)
+    (args.out / "poses_by_category.md").write_text(report)
+    print(report)
+    return 0
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__,
@@ -436,8 +627,18 @@ def main(argv=None) -> int:
                                                   "(default: the bundle's)")
     parser.add_argument("--quick", action="store_true",
                         help="a smoke run: 200 samples, baselines trained for 20 steps")
+    parser.add_argument("--pose-categories", action="store_true",
+                        help="only the poses per category on held-out clips (reconstruction, "
+                             "coverage and recall, plausibility): poses_by_category.md")
+    parser.add_argument("--pose-samples", type=int, default=POSE_SAMPLES)
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.pose_categories:
+        try:
+            return run_pose_categories(args)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     if args.quick:
         args.samples, args.steps = min(args.samples, 200), args.steps or 20
     args.work = args.work or Path("runs") / f"eval-{args.out.name}"
@@ -459,3 +660,4 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+

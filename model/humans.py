@@ -3,6 +3,11 @@
 Noise is drawn on the CPU from a generator seeded per sample (sample i of a request with seed s
 uses seed s + i), so a seed gives the same human alone or in a batch (to float rounding: batched
 matrix products may differ in the last bit), on any device.
+
+A bundle trained with pose categories (`ModelConfig.pose_categories` > 0) draws a pose for a
+category; asked for several, each sample's category is drawn from its own seed's stream, after
+its shape and pose noise, in proportion to the categories' training frames. Unasked, poses come
+from the bundle's upright everyday categories (`everyday` in its manifest).
 """
 
 import contextlib
@@ -38,6 +43,32 @@ class Poses:
     quats: torch.Tensor  # (B, C, 4) unit quaternions (w, x, y, z), w >= 0
 
 
+class CategoryError(ValueError):
+    """A pose category the bundle does not know, or categories asked of a bundle without them."""
+
+
+@dataclass
+class PoseCategories:
+    """The pose categories of a bundle (manifest `pose_categories`): names in label order, the
+    upright everyday ones, and clip/frame counts per category and split."""
+
+    names: list[str]
+    everyday: list[str]
+    counts: dict[str, dict]
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> "PoseCategories":
+        entry = manifest.get("pose_categories") or {}
+        return cls(list(entry.get("names", [])), list(entry.get("everyday", [])),
+                   dict(entry.get("counts", {})))
+
+    def weights(self, names: list[str]) -> torch.Tensor:
+        """Sampling weights of the named categories: their training frames (1 where unknown)."""
+        frames = [self.counts.get(n, {}).get("splits", {}).get("train", {}).get("frames", 1)
+                  for n in names]
+        return torch.tensor([max(f, 1) for f in frames], dtype=torch.float64)
+
+
 class HumanModel:
     def __init__(self, bundle: Bundle, device: str | torch.device = "cpu", timer: Timer = no_timer):
         self.bundle = bundle
@@ -51,6 +82,8 @@ class HumanModel:
         self.timer = timer
         self.joints = list(CANONICAL_JOINTS)
         self.head_mean, self.head_basis = self._compose_head_regressor()
+        self.categories = PoseCategories.from_manifest(bundle.manifest)
+        self.conditional = getattr(self.config, "pose_categories", 0) > 0
 
     def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
@@ -84,12 +117,53 @@ class HumanModel:
         with self.timer("shape", "sample"):
             return self.net.shape_gen(z)
 
+    def resolve_categories(self, names: list[str] | None) -> list[str] | None:
+        """The categories a request draws poses from: the named ones (checked), or the everyday
+        ones when none are named; None for a bundle without categories (asked for none)."""
+        if not self.conditional:
+            if names:
+                raise CategoryError(f"this bundle ({self.bundle.bundle_id}) was trained without "
+                                    "pose categories, so pose_category cannot be honoured")
+            return None
+        known = self.categories.names
+        if not names:
+            return list(self.categories.everyday or known)
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise CategoryError(f"unknown pose categor{'y' if len(unknown) == 1 else 'ies'} "
+                                f"{', '.join(map(repr, unknown))}; this bundle has "
+                                f"{', '.join(known)}")
+        return list(dict.fromkeys(names))
+
+    def category_labels(self, seeds: list[int], names: list[str]) -> list[str]:
+        """One category per seed: the only one, or drawn from the seed's own stream after its
+        shape and pose noise, in proportion to the categories' training frames."""
+        if len(names) == 1:
+            return names * len(seeds)
+        cumulative = torch.cumsum(self.categories.weights(names), 0)
+        cumulative = cumulative / cumulative[-1]
+        labels = []
+        skip = self.config.shape_noise + self.config.pose_noise
+        for seed in seeds:
+            generator = torch.Generator().manual_seed(seed)
+            torch.randn(skip, generator=generator)
+            u = torch.rand(1, generator=generator, dtype=torch.float64)
+            labels.append(names[int(torch.searchsorted(cumulative, u).clamp(max=len(names) - 1))])
+        return labels
+
     @torch.no_grad()
-    def pose_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0) -> torch.Tensor:
+    def pose_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0,
+                              categories: list[str] | None = None) -> torch.Tensor:
+        """(B, pose_latent) codes. `categories`: the pose categories to draw from (a
+        conditional bundle; the everyday ones when None); see `category_labels`."""
         # The pose noise follows the shape noise in each seed's stream.
         z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
+        names = self.resolve_categories(categories)
         with self.timer("pose", "sample"):
-            return self.net.pose_gen(z)
+            if names is None:
+                return self.net.pose_gen(z)
+            labels = [self.categories.names.index(n) for n in self.category_labels(seeds, names)]
+            return self.net.pose_gen(z, torch.tensor(labels, device=self.device))
 
     # --- decoding --------------------------------------------------------------------------
 

@@ -7,6 +7,17 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Seed = Annotated[int, Field(ge=0, le=2**63 - 1, description="non-negative integer")]
 Format = Literal["glb", "json"]
+CategoryName = Annotated[str, Field(min_length=1, max_length=64)]
+PoseCategory = Annotated[
+    CategoryName | Annotated[list[CategoryName], Field(min_length=1, max_length=32)] | None,
+    Field(description="pose categories to draw poses from (a name or a list; see /v1/models); "
+                      "a sample's category is drawn from its seed in proportion to the "
+                      "categories' training frames; default: the upright everyday categories "
+                      "(a bundle trained with categories)")]
+
+
+def category_list(value: str | list[str] | None) -> list[str] | None:
+    return [value] if isinstance(value, str) else value
 
 
 class Strict(BaseModel):
@@ -22,9 +33,11 @@ class SampleRequest(Strict):
                                   "without it the Accept header decides")
     with_body: bool = Field(False, description="pose only: also return the mean body in the "
                             "sampled pose")
+    pose_category: PoseCategory = None
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"}]})
+        "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"},
+                     {"what": "pose", "count": 4, "seed": 1, "pose_category": ["walk", "run"]}]})
 
 
 class ShapeInput(Strict):
@@ -64,6 +77,7 @@ class InterpolateRequest(Strict):
     method: Literal["linear", "slerp"] = "linear"
     truncation: float = Field(1.0, gt=0.0, le=4.0)
     format: Format = "json"
+    pose_category: PoseCategory = None
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "steps": 8,

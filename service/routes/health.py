@@ -34,11 +34,20 @@ def metrics() -> Response:
 
 @router.get("/v1/models", tags=["model"], responses=NOT_READY)
 def models(state: ReadyState) -> dict:
-    """The loaded bundle's manifest: id, sizes, joints, metrics, device."""
+    """The loaded bundle's manifest: id, sizes, joints, metrics, device, and the pose categories
+    a request can name (`pose_category`), with their clips and frames per split, and the
+    everyday ones a human is drawn from by default (empty for a bundle without categories)."""
     manifest = state.bundle.manifest
     keys = ("bundle_id", "format_version", "created", "git_commit", "latent", "counts", "joints",
             "metrics", "training", "data", "model")
-    return {**{k: manifest.get(k) for k in keys}, "device": str(state.humans.device)}
+    categories = state.humans.categories if state.humans.conditional else None
+    pose_categories = {
+        "names": categories.names if categories else [],
+        "everyday": categories.everyday if categories else [],
+        "counts": categories.counts if categories else {},
+    }
+    return {**{k: manifest.get(k) for k in keys}, "pose_categories": pose_categories,
+            "device": str(state.humans.device)}
 
 
 def topology_bytes(state: ServiceState) -> tuple[bytes, str]:

@@ -9,20 +9,22 @@ from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
 from service.errors import ApiError
 from service.gltf import encode_morph_sequence
 from service.metrics import BATCH_SIZE, encode_timer
-from service.routes.sample import glb_response, json_response
-from service.schemas import Endpoint, ErrorResponse, InterpolateRequest
+from service.routes.sample import check_categories, glb_response, json_response, pose_codes
+from service.schemas import Endpoint, ErrorResponse, InterpolateRequest, category_list
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 RESPONSES = {
     200: {"description": "JSON frames, or one GLB whose morph targets and animation play the "
                          "sequence"},
-    422: {"model": ErrorResponse, "description": "invalid request or latent of the wrong size"},
+    422: {"model": ErrorResponse, "description": "invalid request, latent of the wrong size or "
+                                                 "unknown pose category"},
     503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
 }
 
 
-def endpoint_code(state: ServiceState, end: Endpoint, domain: str, truncation: float):
+def endpoint_code(state: ServiceState, end: Endpoint, domain: str, truncation: float,
+                  categories: list[str] | None = None):
     humans = state.humans
     size = humans.config.shape_latent if domain == "shape" else humans.config.pose_latent
     if end.latent is not None:
@@ -30,9 +32,9 @@ def endpoint_code(state: ServiceState, end: Endpoint, domain: str, truncation: f
             raise ApiError(422, "invalid_latent", f"A {domain} latent has {size} numbers, "
                            f"got {len(end.latent)}.")
         return torch.tensor(end.latent, dtype=torch.float32, device=humans.device)
-    from_seeds = (humans.shape_codes_from_seeds if domain == "shape"
-                  else humans.pose_codes_from_seeds)
-    return from_seeds([end.seed], truncation)[0]
+    if domain == "shape":
+        return humans.shape_codes_from_seeds([end.seed], truncation)[0]
+    return pose_codes(humans, [end.seed], truncation, categories)[0]
 
 
 @torch.inference_mode()
@@ -41,9 +43,11 @@ def run_interpolate(state: ServiceState, body: InterpolateRequest) -> Response:
     if body.what == "human" and (body.start.latent is not None or body.end.latent is not None):
         raise ApiError(422, "invalid_request", "what=human interpolates between seeds; give "
                        "latents with what=shape or what=pose.")
+    check_categories(humans, body)
+    categories = category_list(body.pose_category)
     domains = {"shape": ["shape"], "pose": ["pose"], "human": ["shape", "pose"]}[body.what]
-    codes = {d: interpolate_codes(endpoint_code(state, body.start, d, body.truncation),
-                                  endpoint_code(state, body.end, d, body.truncation),
+    codes = {d: interpolate_codes(endpoint_code(state, body.start, d, body.truncation, categories),
+                                  endpoint_code(state, body.end, d, body.truncation, categories),
                                   body.steps, body.method) for d in domains}
     BATCH_SIZE.observe(body.steps)
     shapes = humans.decode_shapes(codes["shape"]) if "shape" in codes else humans.mean_shape
@@ -81,7 +85,8 @@ def interpolate(body: InterpolateRequest,
                 state: ReadyState) -> Response:
     """A sequence of `steps` frames from `start` to `end` (each a seed or a latent code),
     `linear` or `slerp` in the latent space. Shapes are rest bodies, poses are shown on the mean
-    body, humans interpolate shape and pose together; JSON vertices are in Anny axes."""
+    body, humans interpolate shape and pose together; JSON vertices are in Anny axes. Seed
+    endpoints of a pose draw from `pose_category` (as /v1/sample does)."""
     return run_interpolate(state, body)
 
 

@@ -6,7 +6,7 @@ import torch
 from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
-from model.humans import Poses, Shapes
+from model.humans import CategoryError, Poses, Shapes
 from service.encode import (
     GLB_TYPE,
     JSON_TYPE,
@@ -18,7 +18,7 @@ from service.encode import (
 from service.errors import ApiError
 from service.gltf import HumanGeometry, encode_humans, encode_shapes
 from service.metrics import BATCH_SIZE, encode_timer
-from service.schemas import ErrorResponse, SampleRequest, SampleResponse
+from service.schemas import ErrorResponse, SampleRequest, SampleResponse, category_list
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
@@ -28,7 +28,8 @@ RESPONSES = {
                       JSON_TYPE: {"schema": SampleResponse.model_json_schema()}},
           "description": "GLB (one scene, humans side by side) or JSON samples"},
     406: {"model": ErrorResponse, "description": "Accept admits neither GLB nor JSON"},
-    422: {"model": ErrorResponse, "description": "unknown field or out-of-range value"},
+    422: {"model": ErrorResponse, "description": "unknown field, out-of-range value or unknown "
+                                                 "pose category"},
     503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
 }
 
@@ -53,6 +54,25 @@ def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGe
             for i, seed in enumerate(seeds)]
 
 
+def pose_codes(humans, seeds: list[int], truncation: float,
+               categories: list[str] | None) -> torch.Tensor:
+    try:
+        return humans.pose_codes_from_seeds(seeds, truncation, categories)
+    except CategoryError as error:
+        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
+
+
+def check_categories(humans, body) -> None:
+    """Reject a bad pose_category before any work (and before a shape-only request ignores it)."""
+    names = category_list(body.pose_category)
+    if names and body.what == "shape":
+        raise ApiError(422, "invalid_request", "pose_category applies to what=human or pose.")
+    try:
+        humans.resolve_categories(names)
+    except CategoryError as error:
+        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
+
+
 @torch.inference_mode()  # cheaper per tensor operation than no_grad
 def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     humans = state.humans
@@ -63,7 +83,8 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     if body.what in ("human", "shape"):
         shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds, body.truncation))
     if body.what in ("human", "pose"):
-        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, body.truncation))
+        codes = pose_codes(humans, seeds, body.truncation, category_list(body.pose_category))
+        poses = humans.decode_poses(codes)
     with_body = body.what == "pose" and (body.with_body or fmt == "glb")
     if with_body:
         shapes = humans.mean_shape
@@ -106,6 +127,7 @@ async def sample(body: SampleRequest, request: Request,
     Anny axes (Z-up, metres): posed and standing on z = 0 for humans, rest pose for shapes.
     """
     default = "json" if body.what == "pose" else "glb"
+    check_categories(state.humans, body)
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
         raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
