@@ -594,12 +594,34 @@ def pose_category_report(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def category_contact_sheet(bundle_dir: Path, out: Path, per_row: int = 8, seed: int = 0) -> Path:
+    """One row per pose category of a bundle with categories: `per_row` samples of that
+    category on the bundle's mean body (seeds 0, 1, ...: as the service draws them)."""
+    from model.data.preview import contact_sheet
+    from model.humans import HumanModel
+
+    humans = HumanModel(load_bundle(bundle_dir))
+    if not humans.conditional:
+        raise ValueError(f"{bundle_dir}: a bundle without pose categories")
+    bodies, titles = [], []
+    seeds = list(range(seed, seed + per_row))
+    for name in humans.categories.names:
+        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, categories=[name]))
+        bodies.append(humans.pose_vertices(humans.mean_shape, poses))
+        titles += [f"{name}, seed {s}" for s in seeds]
+    contact_sheet(torch.cat(bodies).numpy(), humans.faces.numpy(), titles, out, columns=per_row,
+                  title=f"samples per pose category on the mean body, bundle {humans.bundle.bundle_id}")
+    return out
+
+
 def run_pose_categories(args) -> int:
     """--pose-categories: only the per-category pose evaluation, into args.out."""
     result = pose_category_evaluation(args.bundle, Path(args.poses) if args.poses else None,
                                       samples=args.pose_samples, k=args.k, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "poses_by_category.json", result)
+    if result["conditional"]:
+        category_contact_sheet(args.bundle, args.out / "samples_by_category.png")
     report = pose_category_report(result)
     (args.out / "poses_by_category.md").write_text(report)
     print(report)

@@ -602,3 +602,22 @@ def test_reference_clip_serves_every_clip(tmp_path, fake_template):
     [(_, whole)] = bvh_clips(write(tmp_path / "whole.bvh", bvh_text(channel_frames(local))),
                              with_reference(tmp_path), fake_template)
     assert angle_deg(clips["moves"], whole[1:]).max() <= 0.1
+
+
+def test_resampling_slerps_each_joint_and_keeps_whole_ratios_exact():
+    """A joint turning at a constant 90 degrees a second, at 60 fps: 30 fps keeps every other
+    frame exactly, 45 fps lands between frames on the same constant turn."""
+    from model.data.retarget import resample
+    from model.rotations import axis_angle_to_quat
+
+    times = torch.arange(61, dtype=torch.float64) / 60
+    axis = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
+    axis = axis / axis.norm()
+    quats = axis_angle_to_quat(times[:, None] * np.radians(90) * axis)[:, None].repeat(1, 2, 1)
+    half = resample(quats, 1 / 60, 30)
+    assert torch.equal(half, quats[::2])
+    other = resample(quats, 1 / 60, 45)
+    assert other.shape == (46, 2, 4)
+    expected = axis_angle_to_quat((torch.arange(46, dtype=torch.float64) / 45)[:, None]
+                                  * np.radians(90) * axis)[:, None]
+    assert angle_deg(other, expected.expand_as(other)).max() < 1e-6

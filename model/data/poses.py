@@ -184,7 +184,8 @@ def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bo
     """
     started = time.time()
     if clips is None:
-        labels, _ = read_categories()
+        labels, known_everyday = read_categories()
+        everyday = known_everyday if everyday is None else everyday
         clips = [Clip(name, quats, labels.get(name, UNLABELLED), "deepmimic")
                  for name, quats in deepmimic_clips(template)]
     clips = [clip if isinstance(clip, Clip) else Clip(*clip) for clip in clips]
