@@ -475,7 +475,8 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     category drawn in proportion to the training frames, for a bundle with categories); for a
     bundle with categories also by `samples` samples of that category alone, with their share
     beyond the category's learned rotation limits and their capsule penetration next to the
-    category's training rate."""
+    category's training rate. As a ceiling, as many random training poses as samples stand in
+    for the samples ("training data" columns)."""
     from model.data.poses import PoseData
 
     bundle = load_bundle(bundle_dir)
@@ -512,6 +513,10 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     mixture_features = space.features(mixture_heads)
     train_rot = rotations[train_index]
     train_heads = space.posed_heads(train_rot)
+    # The ceiling: as many training poses as samples, drawn at random, as if they were samples.
+    ceiling = torch.from_numpy(rng.choice(len(train_index), min(samples, len(train_index)),
+                                          replace=False))
+    ceiling_features = space.features(train_heads[ceiling])
     limits = realism.rotation_limits(Reference.rotvecs(train_rot), LIMIT_MARGIN_RAD)
     overall = {
         "beyond_limits": realism.beyond_limits(Reference.rotvecs(mixture), *limits)
@@ -536,6 +541,8 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
             row["rec_mm"] = ((space.posed_heads(decoded) - real_heads)[:, space.feature_bones]
                              .norm(dim=-1).mean().item() * 1000.0)
             row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
+            row["coverage_train"], row["recall_train"] = coverage_recall(
+                real_features, ceiling_features, k)
         if conditional and name in bundle_names:
             own = draw(samples, bundle_names.index(name))
             own_heads = space.posed_heads(own)
@@ -556,8 +563,10 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
         rows[name] = row
     held = test_index if len(test_index) <= HELD_OUT_CAP * 4 else np.sort(
         rng.choice(test_index, HELD_OUT_CAP * 4, replace=False))
-    overall["coverage"], overall["recall"] = coverage_recall(
-        space.features(space.posed_heads(rotations[held])), mixture_features, k)
+    held_features = space.features(space.posed_heads(rotations[held]))
+    overall["coverage"], overall["recall"] = coverage_recall(held_features, mixture_features, k)
+    overall["coverage_train"], overall["recall_train"] = coverage_recall(
+        held_features, ceiling_features, k)
     return {"bundle": str(bundle_dir), "bundle_id": bundle.bundle_id, "poses": str(poses.root),
             "conditional": conditional, "samples": samples, "k": k, "seed": seed,
             "overall": overall, "categories": rows}
@@ -567,6 +576,7 @@ POSE_CATEGORY_COLUMNS = [
     ("test_clips", "test clips", 0), ("test_poses", "test poses", 0),
     ("rec_deg", "rec. (deg)", 1), ("rec_mm", "rec. (mm)", 1),
     ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
+    ("coverage_train", "coverage (training data)", 3), ("recall_train", "recall (training data)", 3),
     ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
     ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
     ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3)]
@@ -581,7 +591,9 @@ def pose_category_report(result: dict) -> str:
              + ("a bundle with pose categories." if result["conditional"]
                 else "a bundle without pose categories (prior samples only)."), "",
              (f"Whole prior: coverage {o['coverage']:.3f}, recall {o['recall']:.3f} of all "
-              f"held-out poses; {o['beyond_limits']:.1%} beyond the learned rotation limits; "
+              f"held-out poses (as many training poses: {o['coverage_train']:.3f}, "
+              f"{o['recall_train']:.3f}); {o['beyond_limits']:.1%} beyond the learned rotation "
+              "limits; "
               f"penetration {o['penetration']:.1%} (training data "
               f"{o['train_penetration']:.1%})."), ""]
     used = [c for c in POSE_CATEGORY_COLUMNS
