@@ -83,8 +83,8 @@ class GanPrior(LatentPrior):
                                               generator=generator))
 
     def pose_codes(self, count, generator):
-        return self.net.pose_gen(torch.randn(count, self.net.config.pose_noise,
-                                             generator=generator))
+        z = torch.randn(count, self.net.config.pose_noise, generator=generator)
+        return self.net.sample_pose_codes(z, generator=generator)  # labels, when conditioned
 
 
 class CodeGaussianPrior(LatentPrior):

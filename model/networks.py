@@ -32,6 +32,12 @@ class ModelConfig:
     shape_linear_path: bool = True  # the shape AE is PCA plus a learned correction
     generator_skip: bool = True  # a linear path z -> code beside the generator's MLP
     minibatch_std: bool = True  # the discriminators see the batch's spread as one more input
+    # Pose categories the pose GAN is conditioned on (an extension of the paper; 0: none, as
+    # in the paper). Training sets it from the pose data set (TrainConfig.pose_conditioning);
+    # a label embedding of `category_embedding` numbers joins the pose generator's noise and
+    # the pose discriminator's code. The shape networks are never conditioned.
+    pose_categories: int = 0
+    category_embedding: int = 8
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -137,19 +143,49 @@ class PoseAutoEncoder(nn.Module):
         return sixd_to_matrix(self.decoder(code).unflatten(1, (-1, 6)))
 
 
-class Generator(nn.Module):
-    """phi: noise z ~ N(0, I) -> a code of the auto-encoder's latent space. With `skip`, a
-    linear map of z is added to the MLP's output, so that any Gaussian over the codes is one
-    layer away and the MLP shapes what is not Gaussian."""
+class LabelInput(nn.Module):
+    """Appends a learned embedding of an integer label to a (B, D) input: (B, D + E). Without
+    classes it passes the input through and holds no weights, so unconditional networks keep
+    their weights' names and shapes (and old bundles load)."""
 
-    def __init__(self, noise: int, code: int, hidden: int, skip: bool = False):
+    def __init__(self, classes: int = 0, size: int = 8):
         super().__init__()
-        self.net = mlp([noise, hidden, hidden, code])
-        self.skip = nn.Linear(noise, code) if skip else None
+        self.classes = classes
+        self.embedding = nn.Embedding(classes, size) if classes else None
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = self.net(z)
-        return out if self.skip is None else out + self.skip(z)
+    @property
+    def size(self) -> int:
+        return 0 if self.embedding is None else self.embedding.embedding_dim
+
+    def forward(self, x: torch.Tensor, labels: torch.Tensor | None) -> torch.Tensor:
+        if self.embedding is None:
+            if labels is not None:
+                raise ValueError("this network is not conditioned on categories")
+            return x
+        if labels is None:
+            raise ValueError(f"this network is conditioned on {self.classes} categories: "
+                             "give one label per row")
+        return torch.cat([x, self.embedding(labels.to(x.device).long())], dim=1)
+
+
+class Generator(nn.Module):
+    """phi: noise z ~ N(0, I) (and a category label, when conditioned) -> a code of the
+    auto-encoder's latent space. With `skip`, a linear map of the input is added to the MLP's
+    output, so that any Gaussian over the codes (one per category) is one layer away and the
+    MLP shapes what is not Gaussian."""
+
+    def __init__(self, noise: int, code: int, hidden: int, skip: bool = False,
+                 classes: int = 0, embedding: int = 8):
+        super().__init__()
+        self.label = LabelInput(classes, embedding)
+        size = noise + self.label.size
+        self.net = mlp([size, hidden, hidden, code])
+        self.skip = nn.Linear(size, code) if skip else None
+
+    def forward(self, z: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.label(z, labels)
+        out = self.net(x)
+        return out if self.skip is None else out + self.skip(x)
 
 
 class Discriminator(nn.Module):
@@ -162,10 +198,12 @@ class Discriminator(nn.Module):
     """
 
     def __init__(self, size: int, hidden: int, momentum: float = 0.01,
-                 minibatch_std: bool = False):
+                 minibatch_std: bool = False, classes: int = 0, embedding: int = 8):
         super().__init__()
         self.minibatch_std = minibatch_std
-        self.net = mlp([size + minibatch_std, hidden, hidden, 1], spectral=True)
+        self.label = LabelInput(classes, embedding)
+        self.net = mlp([size + minibatch_std + self.label.size, hidden, hidden, 1],
+                       spectral=True)
         self.momentum = momentum
         self.register_buffer("code_mean", torch.zeros(size))
         self.register_buffer("code_std", torch.ones(size))
@@ -189,7 +227,8 @@ class Discriminator(nn.Module):
             self.code_std.lerp_(std, self.momentum)
         self.observed += 1
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits of (B, ...) inputs; `labels` (B,): their categories, when conditioned."""
         x = (x.flatten(1) - self.code_mean) / self.code_std
         if self.minibatch_std:
             # The batch's mean spread as one more input (StyleGAN's minibatch standard
@@ -197,7 +236,7 @@ class Discriminator(nn.Module):
             # epsilon keeps the gradient finite where an input never varies (mocap wrists).
             spread = (x.var(0) + 1e-8).sqrt().mean() if len(x) > 1 else x.new_ones(())
             x = torch.cat([x, spread.expand(len(x), 1)], 1)
-        return self.net(x)[:, 0]
+        return self.net(self.label(x, labels))[:, 0]
 
 
 class DSPP(nn.Module):
@@ -210,11 +249,18 @@ class DSPP(nn.Module):
         self.shape_ae = ShapeAutoEncoder(c)
         self.pose_ae = PoseAutoEncoder(c)
         self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden, c.generator_skip)
-        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden, c.generator_skip)
+        labels = {"classes": c.pose_categories, "embedding": c.category_embedding}
+        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden, c.generator_skip,
+                                  **labels)
+        if c.pose_categories:
+            # Each category's share of the training poses: the labels of draws that name none.
+            self.register_buffer("pose_label_prior",
+                                 torch.full((c.pose_categories,), 1.0 / c.pose_categories))
         if c.discriminator == "code":
             self.shape_disc = Discriminator(c.shape_latent, c.hidden,
                                             minibatch_std=c.minibatch_std)
-            self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std)
+            self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std,
+                                           **labels)
         elif c.discriminator == "geometry":
             # The same discriminator in the original spaces: the xyz of a fixed, random subset
             # of vertices (a PointNet over all of them costs 100x more per step on a CPU) and
@@ -224,20 +270,32 @@ class DSPP(nn.Module):
             self.register_buffer("geometry_index", index[:points].sort().values)
             self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std)
             self.pose_disc = Discriminator(c.joint_count * 9, c.hidden,
-                                           minibatch_std=c.minibatch_std)
+                                           minibatch_std=c.minibatch_std, **labels)
         else:
             raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
 
     def sample_shape_codes(self, z: torch.Tensor) -> torch.Tensor:
         return self.shape_gen(z)
 
-    def sample_pose_codes(self, z: torch.Tensor) -> torch.Tensor:
-        return self.pose_gen(z)
+    def pose_labels(self, count: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(count,) categories drawn in proportion to their training poses; without a generator,
+        from a fixed seed, so that the same call gives the same labels."""
+        generator = generator or torch.Generator().manual_seed(0)
+        return torch.multinomial(self.pose_label_prior.cpu(), count, replacement=True,
+                                 generator=generator)
+
+    def sample_pose_codes(self, z: torch.Tensor, labels: torch.Tensor | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, pose_noise) -> codes; a conditioned generator given no labels draws them from the
+        training shares (`pose_labels`)."""
+        if self.config.pose_categories and labels is None:
+            labels = self.pose_labels(len(z), generator)
+        return self.pose_gen(z, labels)
 
     def sample_shapes(self, z: torch.Tensor) -> torch.Tensor:
         """(B, shape_noise) -> (B, V, 3) rest-pose vertices in metres."""
         return self.shape_ae.decode(self.shape_gen(z))
 
-    def sample_poses(self, z: torch.Tensor) -> torch.Tensor:
-        """(B, pose_noise) -> (B, J, 3, 3) joint rotations."""
-        return self.pose_ae.decode(self.pose_gen(z))
+    def sample_poses(self, z: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, pose_noise) -> (B, J, 3, 3) joint rotations (of the `labels`' categories)."""
+        return self.pose_ae.decode(self.sample_pose_codes(z, labels))

@@ -18,7 +18,7 @@ import os
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,11 @@ class TrainConfig:
     ema_decay: float = 0.999  # samples come from a moving average of the generator (0: off)
     r1_gamma: float = 1.0  # gradient penalty on real codes, in standardised units (0: off)
     pose_loss_weight: float = 1.0
+    # The pose GAN conditioned on the pose data set's categories (an extension of the paper;
+    # ModelConfig.pose_categories is set from the data), and training poses drawn with weights
+    # n_category^-pose_balance (0: every pose alike; 1: every category alike).
+    pose_conditioning: bool = True
+    pose_balance: float = 0.5
     save_every: int = 2000
     log_every: int = 50
     pca_bodies: int = 3000
@@ -108,8 +113,14 @@ class TrainingData:
         raw = self._project(vertices, train)
         self.coeff_std = raw.std(0).clamp_min(1e-8) if len(raw) > 1 else torch.ones(basis_size)
         self.shape_coeffs = raw / self.coeff_std
-        self.pose_rotations = quat_to_matrix(torch.from_numpy(
-            self.poses.quats[self.poses.split("train")]))
+        train_poses = self.poses.split("train")
+        self.pose_rotations = quat_to_matrix(torch.from_numpy(self.poses.quats[train_poses]))
+        self.pose_labels = torch.from_numpy(self.poses.category[train_poses]).long()
+        counts = torch.bincount(self.pose_labels, minlength=len(self.poses.category_names))
+        self.pose_label_prior = counts.double() / counts.sum().clamp_min(1)
+        self.pose_balance = config.pose_balance
+        self.pose_weights = counts.double().clamp_min(1).pow(-config.pose_balance)[
+            self.pose_labels]
         self.fingerprint = {"shapes": self.shapes.meta["fingerprint"],
                             "poses": self.poses.meta["fingerprint"]}
 
@@ -118,10 +129,21 @@ class TrainingData:
                  @ self.basis.T for i in range(0, len(index), chunk)]
         return torch.cat(parts)
 
-    def batch(self, size: int, generator: torch.Generator, device):
+    def batch(self, size: int, generator: torch.Generator, device, with_labels: bool = False):
+        """Random training shapes and poses (and the poses' category labels)."""
         s = torch.randint(len(self.shape_coeffs), (size,), generator=generator)
-        p = torch.randint(len(self.pose_rotations), (size,), generator=generator)
-        return self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
+        if self.pose_balance:
+            p = torch.multinomial(self.pose_weights, size, replacement=True, generator=generator)
+        else:
+            p = torch.randint(len(self.pose_rotations), (size,), generator=generator)
+        batch = self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
+        return (*batch, self.pose_labels[p].to(device)) if with_labels else batch
+
+    def pose_category_info(self) -> dict:
+        """The manifest's `pose_categories`: names in label order, the upright everyday ones,
+        and the clips and frames of each, in all and per split (before mirroring)."""
+        return {"names": list(self.poses.category_names), "everyday": self.poses.everyday,
+                "counts": self.poses.meta.get("categories", {})}
 
 
 # --- one training cycle ----------------------------------------------------------------------
@@ -139,10 +161,10 @@ def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
     return (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
 
 
-def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose):
+def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None):
     """Real and generated inputs of both discriminators: codes, or geometry for the baseline."""
     fake_shape_code = model.shape_gen(z_shape)
-    fake_pose_code = model.pose_gen(z_pose)
+    fake_pose_code = model.pose_gen(z_pose, labels)  # the real poses' categories, if conditioned
     if model.config.discriminator == "code":
         return ((model.shape_ae.encoder(coeffs), fake_shape_code),
                 (model.pose_ae.encode(rotations), fake_pose_code))
@@ -186,17 +208,18 @@ def update(optimiser: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     optimiser.step()
 
 
-def discriminator_loss(disc, real: torch.Tensor, fake: torch.Tensor, r1_gamma: float):
+def discriminator_loss(disc, real: torch.Tensor, fake: torch.Tensor, r1_gamma: float,
+                       labels: torch.Tensor | None = None):
     """-log psi(real) - log(1 - psi(fake)), plus R1 (Mescheder et al. 2018): gamma / 2 times the
     squared gradient norm of the logit at real inputs, taken in the discriminator's standardised
     units so that one gamma suits both domains whatever their code scale."""
     if r1_gamma <= 0:
-        return F.softplus(-disc(real)).mean() + F.softplus(disc(fake)).mean()
+        return F.softplus(-disc(real, labels)).mean() + F.softplus(disc(fake, labels)).mean()
     real = real.detach().requires_grad_(True)
-    logits = disc(real)
+    logits = disc(real, labels)
     (grad,) = torch.autograd.grad(logits.sum(), real, create_graph=True)
     penalty = (grad.flatten(1) * disc.code_std).pow(2).sum(1).mean()
-    return (F.softplus(-logits).mean() + F.softplus(disc(fake)).mean()
+    return (F.softplus(-logits).mean() + F.softplus(disc(fake, labels)).mean()
             + 0.5 * r1_gamma * penalty)
 
 
@@ -253,7 +276,8 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
                generator: torch.Generator, device, average: GeneratorAverage | None = None,
                train_ae: bool = True) -> dict[str, float]:
     c = model.config
-    coeffs, rotations = data.batch(config.batch_size, generator, device)
+    coeffs, rotations, labels = data.batch(config.batch_size, generator, device, with_labels=True)
+    labels = labels if c.pose_categories else None
     # 1. auto-encoders on real data (only during their first `ae_steps`: longer, the shape
     # auto-encoder overfits and ends worse than PCA on held-out bodies)
     with torch.set_grad_enabled(train_ae):
@@ -267,18 +291,19 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     z_pose = torch.randn(config.batch_size, c.pose_noise, generator=generator).to(device)
     with torch.no_grad():
         (real_s, fake_s), (real_p, fake_p) = discriminator_inputs(
-            model, coeffs, rotations, z_shape, z_pose)
+            model, coeffs, rotations, z_shape, z_pose, labels)
         model.shape_disc.observe(real_s)
         model.pose_disc.observe(real_p)
     # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit), plus the R1 penalty
     d_shape = discriminator_loss(model.shape_disc, real_s, fake_s, config.r1_gamma)
-    d_pose = discriminator_loss(model.pose_disc, real_p, fake_p, config.r1_gamma)
+    d_pose = discriminator_loss(model.pose_disc, real_p, fake_p, config.r1_gamma, labels)
     update(optimisers.d, d_shape + d_pose)
 
     # 3. generators, non-saturating: -log psi(phi(z))
-    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose)
+    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose,
+                                                    labels)
     g_shape = F.softplus(-model.shape_disc(fake_s)).mean()
-    g_pose = F.softplus(-model.pose_disc(fake_p)).mean()
+    g_pose = F.softplus(-model.pose_disc(fake_p, labels)).mean()
     update(optimisers.g, g_shape + g_pose)
     if average is not None:
         average.update(model)
@@ -326,9 +351,11 @@ class LatentMonitor:
     fitted to a small set are biased towards its own extremes.)"""
 
     def __init__(self, coeffs: torch.Tensor, rotations: torch.Tensor, config: ModelConfig,
-                 seed: int = 0):
+                 seed: int = 0, labels: torch.Tensor | None = None):
+        """`labels`: the real poses' categories, given to the generated ones (conditioned)."""
         generator = torch.Generator().manual_seed(seed)
         self.coeffs, self.rotations = coeffs, rotations
+        self.labels = labels if config.pose_categories else None
         self.z_shape = torch.randn(len(coeffs), config.shape_noise, generator=generator)
         self.z_pose = torch.randn(len(rotations), config.pose_noise, generator=generator)
 
@@ -338,7 +365,7 @@ class LatentMonitor:
         real_shape = model.shape_ae.encoder(self.coeffs.to(device))
         real_pose = model.pose_ae.encode(self.rotations.to(device))
         fake_shape = model.shape_gen(self.z_shape.to(device))
-        fake_pose = model.pose_gen(self.z_pose.to(device))
+        fake_pose = model.pose_gen(self.z_pose.to(device), self.labels)
         return {"shape": realism.spread_along_directions(real_shape, fake_shape, MATCH_DIRECTIONS),
                 "pose": realism.spread_along_directions(real_pose, fake_pose, MATCH_DIRECTIONS)}
 
@@ -409,7 +436,8 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
     with average.swapped_in(model) if average else contextlib.nullcontext(model) as sampler:
         metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
                    for split in ("test", "val")}
-        match = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config).report(sampler)
+        match = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                              labels=data.pose_labels).report(sampler)
         plots = plot_losses(run_dir / "train_log.csv", run_dir)
         info = {
             "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
@@ -417,6 +445,7 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
                          "config": {"model": model_config.to_dict(),
                                     "train": asdict(train_config)}},
             "data": data.fingerprint,
+            "pose_categories": data.pose_category_info(),
             "metrics": {"reconstruction": metrics, "latent_match": match},
             "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
         }
@@ -453,12 +482,17 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     data = TrainingData(config, model_config.shape_basis)
+    if config.pose_conditioning:
+        model_config = replace(model_config, pose_categories=len(data.poses.category_names))
     model = DSPP(model_config)
     model.shape_ae.set_basis(data.mean, data.basis, data.coeff_std)
+    if model_config.pose_categories:
+        model.pose_label_prior.copy_(data.pose_label_prior)
     model.to(device).train()
     optimisers = Optimisers(model, config)
     average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
-    monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config)
+    monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                            labels=data.pose_labels)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     step, wall = 0, 0.0
     run_dir.mkdir(parents=True, exist_ok=True)
