@@ -538,6 +538,13 @@ POSE_SAMPLES = 10_000
 HELD_OUT_CAP = 2_000  # held-out frames per category, drawn at random, to bound the k-NN cost
 
 
+def nearest_labels(points: torch.Tensor, reference: torch.Tensor, labels: torch.Tensor,
+                   chunk: int = 1024) -> torch.Tensor:
+    """(N,) label of each point's nearest reference point."""
+    return torch.cat([labels[torch.cdist(part, reference).argmin(1)]
+                      for part in points.split(chunk)])
+
+
 def knn_radii_chunked(points: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
     """`realism.knn_radii` in row chunks: 10,000 points would need an 800 MB distance matrix."""
     return torch.cat([torch.cdist(part, points).kthvalue(k + 1, dim=1).values
@@ -634,6 +641,7 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     ceiling = torch.from_numpy(rng.choice(len(train_index), min(samples, len(train_index)),
                                           replace=False))
     ceiling_features = space.features(train_heads[ceiling])
+    ceiling_labels = torch.from_numpy(category[train_index][ceiling.numpy()])
     limits = realism.rotation_limits(Reference.rotvecs(train_rot), LIMIT_MARGIN_RAD)
     overall = {
         "beyond_limits": realism.beyond_limits(Reference.rotvecs(mixture), *limits)
@@ -663,6 +671,11 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
         if conditional and name in bundle_names:
             own = draw(samples, bundle_names.index(name))
             own_heads = space.posed_heads(own)
+            # Does the label steer the sample? The share whose nearest training pose is of the
+            # asked category (by chance: the category's share of the training poses).
+            row["nearest_own"] = (nearest_labels(space.features(own_heads), ceiling_features,
+                                                 ceiling_labels) == c).double().mean().item()
+            row["train_share"] = float(train_frames[c] / train_frames.sum())
             if len(held) > k:
                 row["coverage_own"], row["recall_own"] = coverage_recall(
                     real_features, space.features(own_heads), k)
@@ -695,6 +708,7 @@ POSE_CATEGORY_COLUMNS = [
     ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
     ("coverage_train", "coverage (training data)", 3), ("recall_train", "recall (training data)", 3),
     ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
+    ("nearest_own", "nearest is own", 3), ("train_share", "training share", 3),
     ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
     ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3)]
 

@@ -34,8 +34,9 @@ class ModelConfig:
     minibatch_std: bool = True  # the discriminators see the batch's spread as one more input
     # Pose categories the pose GAN is conditioned on (an extension of the paper; 0: none, as
     # in the paper). Training sets it from the pose data set (TrainConfig.pose_conditioning);
-    # a label embedding of `category_embedding` numbers joins the pose generator's noise and
-    # the pose discriminator's code. The shape networks are never conditioned.
+    # a label embedding of `category_embedding` numbers joins the pose generator's noise, and
+    # the pose discriminator projects its last hidden layer on an embedding of the label. The
+    # shape networks are never conditioned.
     pose_categories: int = 0
     category_embedding: int = 8
 
@@ -198,12 +199,16 @@ class Discriminator(nn.Module):
     """
 
     def __init__(self, size: int, hidden: int, momentum: float = 0.01,
-                 minibatch_std: bool = False, classes: int = 0, embedding: int = 8):
+                 minibatch_std: bool = False, classes: int = 0):
         super().__init__()
         self.minibatch_std = minibatch_std
-        self.label = LabelInput(classes, embedding)
-        self.net = mlp([size + minibatch_std + self.label.size, hidden, hidden, 1],
-                       spectral=True)
+        self.net = mlp([size + minibatch_std, hidden, hidden, 1], spectral=True)
+        # Conditioned: a projection discriminator (Miyato and Koyama 2018), logit + <e_y, h>
+        # with h the last hidden layer. A label embedding appended to the input instead was
+        # ignored: after 2,000 steps every category drew the same pose from the same noise.
+        self.projection = nn.Embedding(classes, hidden) if classes else None
+        if self.projection is not None:
+            nn.init.zeros_(self.projection.weight)
         self.momentum = momentum
         self.register_buffer("code_mean", torch.zeros(size))
         self.register_buffer("code_std", torch.ones(size))
@@ -236,7 +241,15 @@ class Discriminator(nn.Module):
             # epsilon keeps the gradient finite where an input never varies (mocap wrists).
             spread = (x.var(0) + 1e-8).sqrt().mean() if len(x) > 1 else x.new_ones(())
             x = torch.cat([x, spread.expand(len(x), 1)], 1)
-        return self.net(self.label(x, labels))[:, 0]
+        if self.projection is None:
+            if labels is not None:
+                raise ValueError("this discriminator is not conditioned on categories")
+            return self.net(x)[:, 0]
+        if labels is None:
+            raise ValueError("this discriminator is conditioned on categories: give one label "
+                             "per row")
+        hidden = self.net[:-1](x)
+        return self.net[-1](hidden)[:, 0] + (self.projection(labels.long()) * hidden).sum(1)
 
 
 class DSPP(nn.Module):
@@ -260,7 +273,7 @@ class DSPP(nn.Module):
             self.shape_disc = Discriminator(c.shape_latent, c.hidden,
                                             minibatch_std=c.minibatch_std)
             self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std,
-                                           **labels)
+                                           classes=c.pose_categories)
         elif c.discriminator == "geometry":
             # The same discriminator in the original spaces: the xyz of a fixed, random subset
             # of vertices (a PointNet over all of them costs 100x more per step on a CPU) and
@@ -270,7 +283,8 @@ class DSPP(nn.Module):
             self.register_buffer("geometry_index", index[:points].sort().values)
             self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std)
             self.pose_disc = Discriminator(c.joint_count * 9, c.hidden,
-                                           minibatch_std=c.minibatch_std, **labels)
+                                           minibatch_std=c.minibatch_std,
+                                           classes=c.pose_categories)
         else:
             raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
 
