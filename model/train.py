@@ -46,7 +46,7 @@ class TrainConfig:
     seed: int = 0
     shapes: str = "data/shapes"
     poses: str = "data/poses"
-    steps: int = 12000
+    steps: int = 16000
     batch_size: int = 64
     lr: float = 1e-3  # auto-encoders
     beta1: float = 0.9
