@@ -21,6 +21,7 @@ from safetensors.torch import save_file
 from model.data.io import atomic_directory, write_json
 from model.networks import DSPP, ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig
+from model.skinning import refit_influences
 
 FORMAT_VERSION = 1
 MANIFEST, WEIGHTS, ASSETS = "manifest.json", "weights.safetensors", "assets.safetensors"
@@ -30,8 +31,13 @@ class BundleError(ValueError):
     pass
 
 
-def make_assets(template: dict, regressor: np.ndarray) -> dict[str, torch.Tensor]:
-    """The template data a bundle carries; the (J, V) regressor is stored sparse, per bone."""
+def make_assets(template: dict, regressor: np.ndarray,
+                train_poses: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The template data a bundle carries; the (J, V) regressor is stored sparse, per bone.
+
+    With `train_poses` (P, C, 4), also the 4-influence skin re-fitted over them
+    (`model.skinning.refit_influences`: about 7 s for 2,398 poses, too slow for load time).
+    """
     support = max(int((row != 0).sum()) for row in regressor)
     indices = np.zeros((len(regressor), support), dtype=np.int32)
     weights = np.zeros((len(regressor), support), dtype=np.float32)
@@ -51,6 +57,13 @@ def make_assets(template: dict, regressor: np.ndarray) -> dict[str, torch.Tensor
         "regressor_indices": indices,
         "regressor_weights": weights,
     }
+    if train_poses is not None:
+        bones, fitted = refit_influences(
+            template["template_vertices"], template["template_bone_heads"],
+            [str(n) for n in template["bone_names"]], template["bone_parents"],
+            template["skin_indices"], template["skin_weights"], np.asarray(train_poses))
+        arrays["skin4_indices"] = bones.astype(np.int32)
+        arrays["skin4_weights"] = fitted.astype(np.float32)
     return {name: torch.from_numpy(np.ascontiguousarray(a)) for name, a in arrays.items()}
 
 

@@ -312,7 +312,8 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers, generato
     }
     template = data.shapes.template
     regressor = np.load(Path(train_config.shapes) / "regressor.npy")
-    return save_bundle(out, model, make_assets(template, regressor),
+    train_poses = data.poses.quats[data.poses.split("train")]
+    return save_bundle(out, model, make_assets(template, regressor, train_poses),
                        list(template["bone_names"]), info)
 
 

@@ -5,10 +5,16 @@ convert once, on export, with the proper rotation M = [[1, 0, 0], [0, 0, 1], [0,
 (x, y, z) -> (x, z, -y); a quaternion (w, v) becomes (w, M v), stored (x, y, z, w) in glTF.
 
 A `GlbTemplate` is built once per bundle and pre-encodes what every file of that topology shares
-(triangle indices, JOINTS_0/1, WEIGHTS_0/1); a request encodes only its bodies' positions, normals,
-skeleton nodes and inverse bind matrices. A human is one skinned mesh whose skin joints are its own
-skeleton nodes: the mesh carries the rest body (the bind pose) and the nodes carry the pose, so an
-engine shows the posed body and can re-animate it.
+(triangle indices, texture coordinates, JOINTS/WEIGHTS); a request encodes only its bodies'
+positions, normals, skeleton nodes and inverse bind matrices. A human is one skinned mesh whose
+skin joints are its own skeleton nodes: the mesh carries the rest body (the bind pose) and the
+nodes carry the pose, so an engine shows the posed body and can re-animate it.
+
+Vertices: the template's UV seams are split (engines take one UV per vertex), so a GLB has more
+vertices than the template (14,898 for Anny's 13,718). The first ones are the template's, in its
+order; each seam copy follows, and the custom attribute `_TEMPLATE_INDEX` (FLOAT SCALAR: the glTF
+spec forbids UNSIGNED_INT for custom attributes; floats are exact below 2^24) gives every vertex
+its template index, in every variant (meshopt and Draco reorder the vertices).
 """
 
 import math
@@ -20,23 +26,61 @@ import orjson
 import scipy.sparse
 
 from model.rig import CANONICAL_JOINTS
+from model.skinning import dense_weights, humanoid_map, humanoid_skeleton
 
 GENERATOR = "dspp-humans"
-SPACING_M = 0.8  # distance between neighbours when a file holds several bodies, along +X
+SPACING_M = 0.8  # distance between neighbours of a morph-free file of rest shapes, along +X
+# Crowds: the bodies' posed bounding boxes are kept this far apart along X (and Z between grid
+# rows), so no two meshes come closer than 5 cm; the extra centimetre covers Draco's 14-bit
+# positions (0.1 mm) and any float rounding.
+CLEARANCE_M = 0.06
 FPS = 10.0  # keyframes per second of a morph sequence
 MAX_INFLUENCES = 8  # glTF takes joints in sets of 4; two sets keep 8 of anny's up to 9
+TEMPLATE_INDEX = "_TEMPLATE_INDEX"
+
+INFLUENCES = (4, 8)
+SKELETONS = ("full", "humanoid")
+LAYOUTS = ("row", "grid")
+COMPRESSIONS = ("none", "quantize", "meshopt", "draco")
 
 ANNY_TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float32)
 
 _MAGIC, _VERSION = 0x46546C67, 2
 _CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
-_UNSIGNED_BYTE, _UNSIGNED_SHORT, _UNSIGNED_INT, _FLOAT = 5121, 5123, 5125, 5126
-_COMPONENT_TYPES = {np.dtype(np.uint8): _UNSIGNED_BYTE, np.dtype(np.uint16): _UNSIGNED_SHORT,
-                    np.dtype(np.uint32): _UNSIGNED_INT, np.dtype(np.float32): _FLOAT}
-_TYPES = {1: "SCALAR", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
+_BYTE, _UNSIGNED_BYTE, _UNSIGNED_SHORT, _UNSIGNED_INT, _FLOAT = 5120, 5121, 5123, 5125, 5126
+_COMPONENT_TYPES = {np.dtype(np.int8): _BYTE, np.dtype(np.uint8): _UNSIGNED_BYTE,
+                    np.dtype(np.uint16): _UNSIGNED_SHORT, np.dtype(np.uint32): _UNSIGNED_INT,
+                    np.dtype(np.float32): _FLOAT}
+_TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
 _MATERIAL = {"name": "skin", "pbrMetallicRoughness": {
     "baseColorFactor": [0.8, 0.62, 0.52, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.7}}
+_QUANTIZATION, _MESHOPT, _DRACO = ("KHR_mesh_quantization", "EXT_meshopt_compression",
+                                   "KHR_draco_mesh_compression")
+
+
+@dataclass(frozen=True)
+class GlbOptions:
+    """How to write a file: skin influences (4 or 8), skeleton (`full`: the 104-bone rig;
+    `humanoid`: only the humanoid bones, the others' weights merged into them), layout of several
+    bodies (`row` along +X, `grid` of rows), compression (`none`, `quantize`:
+    KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
+    KHR_draco_mesh_compression)."""
+
+    influences: int = 8
+    skeleton: str = "full"
+    layout: str = "row"
+    compress: str = "none"
+
+    def __post_init__(self):
+        for name, allowed in (("influences", INFLUENCES), ("skeleton", SKELETONS),
+                              ("layout", LAYOUTS), ("compress", COMPRESSIONS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
+
+
+DEFAULT_OPTIONS = GlbOptions()
 
 
 @dataclass
@@ -75,15 +119,89 @@ def quats_to_gltf(quats: np.ndarray) -> np.ndarray:
     return np.stack([q[..., 1], q[..., 3], -q[..., 2], q[..., 0]], axis=-1)
 
 
+# ---- the template: vertices, skins --------------------------------------------------------
+
+@dataclass
+class VertexOrder:
+    """glTF vertices over the template: `vertex` (N,) the template vertex of each, `texcoords`
+    (N, 2) float32 glTF UVs (origin top left) or None, `indices` (3F,) the corners."""
+
+    vertex: np.ndarray
+    texcoords: np.ndarray | None
+    indices: np.ndarray
+    template_index: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        self.template_index = np.ascontiguousarray(self.vertex.astype(np.float32))
+
+
+def split_seams(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> VertexOrder:
+    """One glTF vertex per distinct (template vertex, UV) pair of the faces' corners.
+
+    Template vertex i stays vertex i (with the UV of its smallest UV index); the other pairs, seam
+    copies, follow in (vertex, UV index) order. The UVs are flipped to glTF's top-left origin
+    (Anny's are MakeHuman's OBJ UVs, origin bottom left).
+    """
+    vertex_count = int(faces.max()) + 1
+    keys = faces.reshape(-1).astype(np.int64) * len(uvs) + face_uvs.reshape(-1)
+    pairs, corner_pair = np.unique(keys, return_inverse=True)
+    vertex, uv = pairs // len(uvs), pairs % len(uvs)
+    first = np.r_[True, vertex[1:] != vertex[:-1]]
+    if first.sum() != vertex_count:
+        raise ValueError("the template has vertices in no face")
+    glb_index = np.empty(len(pairs), dtype=np.int64)
+    glb_index[first] = vertex[first]
+    glb_index[~first] = vertex_count + np.arange((~first).sum())
+    order = np.empty(len(pairs), dtype=np.int64)
+    order[glb_index] = np.arange(len(pairs))
+    texcoords = uvs[uv[order]].astype(np.float32)
+    texcoords[:, 1] = 1.0 - texcoords[:, 1]
+    return VertexOrder(vertex[order], texcoords, glb_index[corner_pair])
+
+
+def _index_array(indices: np.ndarray, count: int) -> np.ndarray:
+    return np.ascontiguousarray(indices.astype(np.uint16 if count < 2**16 else np.uint32))
+
+
+@dataclass
+class Skin:
+    """One exported skeleton and its weights.
+
+    `bones` (B,) are the rig bones exported as joints, `names` their node names, `parents`
+    (B,) positions in `bones` (-1 for the root), `canonical` (C,) the position of each canonical
+    joint; `joints`/`weights` (V, influences) per template vertex (joints index `bones`);
+    `skin_matrix` (V, J) the same weights over the rig's bones, for posing in numpy.
+    """
+
+    bones: np.ndarray
+    names: list[str]
+    parents: np.ndarray
+    canonical: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    skin_matrix: scipy.sparse.csr_matrix
+    humanoid: list[dict]
+    fit: str
+    children: list[list[int]] = field(init=False)
+    root: int = field(init=False)
+
+    def __post_init__(self):
+        self.children = [np.flatnonzero(self.parents == j).tolist() for j in range(len(self.bones))]
+        self.root = int(np.flatnonzero(self.parents < 0)[0])
+
+
 class GlbTemplate:
     """What every GLB of one template topology shares, encoded once.
 
-    Of anny's up to 9 influences per vertex it keeps the largest 8 (JOINTS_0/WEIGHTS_0 and
-    JOINTS_1/WEIGHTS_1), renormalised so that each vertex's float32 weights sum to one; unused
-    slots get joint 0 and weight 0, as the validator asks.
+    Skins: with 8 influences, the largest 8 of anny's up to 9 (JOINTS_0/WEIGHTS_0 and
+    JOINTS_1/WEIGHTS_1), renormalised; with 4, the bundle's re-fitted 4-influence weights
+    (`skin4_*` assets, see `model.skinning.refit_influences`) or, for older bundles, the largest
+    4 renormalised. float32 weights sum to one per vertex; unused slots get joint 0 and weight 0,
+    as the validator asks.
     """
 
-    def __init__(self, faces, skin_indices, skin_weights, bone_parents, bone_names):
+    def __init__(self, faces, skin_indices, skin_weights, bone_parents, bone_names, uvs=None,
+                 face_uvs=None, skin4=None):
         faces = _numpy(faces).astype(np.int64)
         skin_indices = _numpy(skin_indices).astype(np.int64)
         skin_weights = _numpy(skin_weights).astype(np.float64)
@@ -102,27 +220,31 @@ class GlbTemplate:
         self.children = [np.flatnonzero(self.parents == j).tolist() for j in range(self.bone_count)]
         self.corners = np.ascontiguousarray(faces.T)  # (3, F) for normals
         self.incidence = corner_incidence(self.corners, self.vertex_count)
+        self.dense_weights = dense_weights(skin_indices, skin_weights, self.bone_count)
+        self.dense_weights /= self.dense_weights.sum(1, keepdims=True)
+        self.skin4 = None if skin4 is None else dense_weights(
+            _numpy(skin4[0]).astype(np.int64), _numpy(skin4[1]), self.bone_count)
         self.joints, self.weights = truncate_influences(skin_indices, skin_weights, self.bone_count)
-        # The truncated weights as a sparse (V, J) matrix, for the ground height of a posed body.
-        vertex, slot = np.nonzero(self.weights > 0)
-        self.skin_matrix = scipy.sparse.csr_matrix(
-            (self.weights[vertex, slot], (vertex, self.joints[vertex, slot])),
-            shape=(self.vertex_count, self.bone_count))
         self._kinematics()
-        index_dtype = np.uint16 if self.vertex_count < 2**16 else np.uint32
-        joint_dtype = np.uint8 if self.bone_count <= 2**8 else np.uint16
-        self.indices = np.ascontiguousarray(faces.reshape(-1).astype(index_dtype))
-        self.joint_sets = [np.ascontiguousarray(self.joints[:, k:k + 4].astype(joint_dtype))
-                           for k in range(0, MAX_INFLUENCES, 4)]
-        self.weight_sets = [np.ascontiguousarray(self.weights[:, k:k + 4])
-                            for k in range(0, MAX_INFLUENCES, 4)]
-        self._rigs = None
+        self.humanoid_bones = humanoid_map(self.bone_names)
+        if uvs is not None and face_uvs is not None:
+            self.order = split_seams(faces, _numpy(uvs), _numpy(face_uvs).astype(np.int64))
+        else:
+            self.order = VertexOrder(np.arange(self.vertex_count), None, faces.reshape(-1))
+        self.glb_vertex_count = len(self.order.vertex)
+        self.indices = _index_array(self.order.indices, self.glb_vertex_count)
+        self._skins, self._orders, self._shared, self._rigs = {}, {}, {}, None
+        self.default_skin = self.skin(8, "full")
+        self.skin_matrix = self.default_skin.skin_matrix
 
     @classmethod
     def from_assets(cls, assets: dict, bone_names) -> "GlbTemplate":
         """From a bundle's assets (or a shape data set's template dict) and its bone names."""
+        skin4 = ((assets["skin4_indices"], assets["skin4_weights"])
+                 if "skin4_indices" in assets else None)
         return cls(assets["faces"], assets["skin_indices"], assets["skin_weights"],
-                   assets["bone_parents"], bone_names)
+                   assets["bone_parents"], bone_names, assets.get("uvs"), assets.get("face_uvs"),
+                   skin4)
 
     @classmethod
     def from_bundle(cls, bundle) -> "GlbTemplate":
@@ -161,6 +283,60 @@ class GlbTemplate:
                                  for d in range(1, depth.max() + 1)]
         self.canonical_roots = np.flatnonzero(depth == 0)
 
+    def skin(self, influences: int = 8, skeleton: str = "full") -> Skin:
+        """The skin for these options, built on first use."""
+        key = (influences, skeleton)
+        if key not in self._skins:
+            self._skins[key] = self._build_skin(influences, skeleton)
+        return self._skins[key]
+
+    def _build_skin(self, influences: int, skeleton: str) -> Skin:
+        fit = "largest"
+        if influences == 4 and self.skin4 is not None:
+            dense, fit = self.skin4, "refit"
+        else:
+            dense = self.dense_weights
+        bones_rig, weights = _largest(dense, influences)
+        rig_dense = np.zeros_like(dense)
+        np.put_along_axis(rig_dense, bones_rig, weights, axis=1)
+        vertex, slot = np.nonzero(weights > 0)
+        skin_matrix = scipy.sparse.csr_matrix(
+            (weights[vertex, slot], (vertex, bones_rig[vertex, slot])),
+            shape=(self.vertex_count, self.bone_count))
+        if skeleton == "humanoid":
+            kept, parents, merge_into, names = humanoid_skeleton(self.bone_names, self.parents)
+            merged = np.zeros((self.vertex_count, len(kept)))
+            np.add.at(merged.T, merge_into, rig_dense.T)  # every bone's column onto its keeper
+            bones = kept
+            joints, weights = _float32_slots(*_largest(merged, influences))
+            rows = {row["bone"]: row for row in self.humanoid_bones}
+            humanoid = [{**rows[self.bone_names[j]], "node": names[k]} for k, j in enumerate(kept)]
+        else:
+            bones, parents, names = np.arange(self.bone_count), self.parents, self.bone_names
+            joints, weights = _float32_slots(bones_rig, weights)
+            humanoid = [{**row, "node": row["bone"]} for row in self.humanoid_bones]
+        position = {int(j): k for k, j in enumerate(bones)}
+        canonical = np.array([position[int(j)] for j in self.canonical_bones])
+        return Skin(np.asarray(bones), list(names), np.asarray(parents), canonical, joints,
+                    weights, skin_matrix, humanoid, fit)
+
+    def vertex_order(self, compress: str = "none") -> VertexOrder:
+        """The glTF vertices: template-first, or reordered for meshopt's codecs (vertex cache
+        and fetch order: the attribute and index streams then compress by about 2x more)."""
+        if compress != "meshopt":
+            return self.order
+        if "meshopt" not in self._orders:
+            import meshopt
+
+            indices, remap, unique = meshopt.reorder_mesh(
+                self.order.indices.astype(np.uint32), triangles=True, optsize=False)
+            source = np.argsort(remap)[:unique]  # the old vertex at each new place
+            base = self.order
+            self._orders["meshopt"] = VertexOrder(
+                base.vertex[source], None if base.texcoords is None else base.texcoords[source],
+                indices.astype(np.int64))
+        return self._orders["meshopt"]
+
     def rigs(self):
         """`model.rig.Rig`s with the full and with the truncated weights (built on first use)."""
         if self._rigs is None:
@@ -173,6 +349,23 @@ class GlbTemplate:
         return self._rigs
 
 
+def _largest(dense: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray]:
+    """The `keep` largest of (V, J) dense weights per row, renormalised (float64)."""
+    bones = np.argsort(-dense, axis=1, kind="stable")[:, :keep]
+    kept = np.take_along_axis(dense, bones, axis=1)
+    return bones, kept / kept.sum(1, keepdims=True)
+
+
+def _float32_slots(bones: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 weights whose rows sum to one to float32 precision (the rounding residual goes to
+    the largest), joint 0 in unused slots."""
+    joints = np.where(weights > 0, bones, 0)
+    kept = weights.astype(np.float32)
+    residual = 1.0 - kept.sum(1, dtype=np.float64)
+    kept[:, 0] += residual.astype(np.float32)
+    return joints, kept
+
+
 def truncate_influences(indices: np.ndarray, weights: np.ndarray, bone_count: int,
                         keep: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
     """The `keep` largest influences per vertex: (V, keep) joints and float32 weights.
@@ -180,36 +373,33 @@ def truncate_influences(indices: np.ndarray, weights: np.ndarray, bone_count: in
     Duplicated bones are merged first. The float32 rounding residual of the renormalised weights
     is added to the largest one, so that each row sums to one to float32 precision.
     """
-    dense = np.zeros((len(indices), bone_count))
-    np.add.at(dense, (np.arange(len(indices))[:, None], indices), weights)
-    joints = np.argsort(-dense, axis=1, kind="stable")[:, :keep]
-    kept = np.take_along_axis(dense, joints, axis=1)
-    kept = kept / kept.sum(1, keepdims=True)
-    joints = np.where(kept > 0, joints, 0)
-    kept = kept.astype(np.float32)
-    residual = 1.0 - kept.sum(1, dtype=np.float64)
-    kept[:, 0] += residual.astype(np.float32)
-    return joints, kept
+    return _float32_slots(*_largest(dense_weights(indices, weights, bone_count), keep))
 
 
-def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_quats) -> dict:
-    """The skinning error of keeping 8 of the up to 9 influences per vertex.
+def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_quats,
+                        influences: int = 8) -> dict:
+    """The skinning error of the file's weights (`influences` 8 or 4) against anny's full ones.
 
     Poses (B, V, 3) rest bodies with (B, J, 3) rest heads and (B, C, 4) poses (or one body
-    without the batch axis) through `model.rig.Rig` with the full and with the truncated
-    weights; returns the max and mean vertex distance in mm.
+    without the batch axis) through `model.rig.Rig` with the full and with the file's weights;
+    returns the max and mean vertex distance in mm.
     """
     import torch
 
-    full, truncated = template.rigs()
+    from model.rig import Rig
+
+    full = template.rigs()[0]
+    skin = template.skin(influences, "full")
+    kept = Rig.from_sparse_weights(template.bone_names, template.parents, skin.bones[skin.joints],
+                                   skin.weights)
     tensors = [torch.as_tensor(np.asarray(_numpy(a), dtype=np.float32))
                for a in (rest_vertices, bone_heads, pose_quats)]
     if tensors[0].dim() == 2:
         tensors = [t[None] for t in tensors]
     with torch.no_grad():
         reference = full.skin(*tensors, on_ground=False)
-        kept = truncated.skin(*tensors, on_ground=False)
-    distance_mm = (reference - kept).norm(dim=-1) * 1000.0
+        posed = kept.skin(*tensors, on_ground=False)
+    distance_mm = (reference - posed).norm(dim=-1) * 1000.0
     return {"max_mm": float(distance_mm.max()), "mean_mm": float(distance_mm.mean())}
 
 
@@ -224,7 +414,8 @@ def corner_incidence(corners: np.ndarray, vertex_count: int) -> scipy.sparse.csr
 
 
 def vertex_normals(vertices: np.ndarray, template: GlbTemplate) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) float32; +Y where a vertex has no area.
+    """Area-weighted unit vertex normals (V, 3) float32 of the template topology (so seam
+    copies share their vertex's normal); +Y where a vertex has no area.
 
     Per-coordinate (3, F) planes of face normals, summed onto the vertices by the sparse
     incidence matrix in float64 (in face order, as np.bincount did: the same bits, faster).
@@ -256,14 +447,14 @@ def quat_matrices(q: np.ndarray) -> np.ndarray:
     ], axis=1).reshape(-1, 3, 3)
 
 
-def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
-                   rotations: np.ndarray) -> float:
-    """The lowest y of the skinned body (glTF axes, root left in place), with the truncated
-    weights the engines use. `rotations` are the (C, 3, 3) local rotations of the canonical
-    joints (every other bone keeps its rest orientation relative to its parent).
+def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
+                   rotations: np.ndarray, skin_matrix=None) -> np.ndarray:
+    """The skinned body (V, 3), glTF axes, root left in place, with the file's weights
+    (`skin_matrix`, default the 8 largest). `rotations` are the (C, 3, 3) local rotations of the
+    canonical joints (every other bone keeps its rest orientation relative to its parent).
 
-    Forward kinematics over the canonical joints only, then each vertex's blended vertical row
-    (x, y, z, 1) through the sparse (V, J) weights: ~2.5 influences per vertex, in C.
+    Forward kinematics over the canonical joints only, then each vertex's blended (3, 4)
+    transform through the sparse (V, J) weights: ~2.5 influences per vertex, in C.
     """
     world = np.empty((len(rotations) + 1, 3, 3))
     world[-1] = np.eye(3)
@@ -275,55 +466,178 @@ def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarra
                       heads - heads[np.maximum(template.parents, 0)])
     steps[template.root] = heads[template.root]
     posed = template.path @ steps
-    vertical = np.empty((template.bone_count, 4), dtype=np.float32)  # y = row . (x, y, z, 1)
-    vertical[:, :3] = bone_world[:, 1]
-    vertical[:, 3] = posed[:, 1] - np.einsum("ji,ji->j", bone_world[:, 1], heads)
-    rows = template.skin_matrix @ vertical  # (V, 4)
-    heights = (rows[:, 0] * vertices[:, 0] + rows[:, 1] * vertices[:, 1]
-               + rows[:, 2] * vertices[:, 2] + rows[:, 3])
-    return float(heights.min())
+    affine = np.empty((template.bone_count, 3, 4))  # x -> R_j x + (posed_j - R_j head_j)
+    affine[:, :, :3] = bone_world
+    affine[:, :, 3] = posed - np.einsum("jab,jb->ja", bone_world, heads)
+    rows = (template.skin_matrix if skin_matrix is None else skin_matrix) @ affine.reshape(-1, 12)
+    rows = rows.reshape(-1, 3, 4)
+    return np.einsum("vab,vb->va", rows[:, :, :3], vertices) + rows[:, :, 3]
+
+
+def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
+                   rotations: np.ndarray) -> float:
+    """The lowest y of the skinned body (glTF axes, root left in place), 8 largest weights."""
+    return float(posed_vertices(template, vertices, heads, rotations)[:, 1].min())
+
+
+def layout_offsets(bounds: np.ndarray, layout: str = "row",
+                   clearance: float = CLEARANCE_M) -> np.ndarray:
+    """(n, 2) X and Z offsets placing bodies by their (n, 4) footprints [x_min, x_max, z_min,
+    z_max] so that no two boxes come closer than `clearance`: `row`, side by side along +X;
+    `grid`, rows of ceil(sqrt(n)) bodies, each row behind the previous one (-Z). Centred on the
+    origin. Boxes apart by `clearance` along an axis keep the meshes inside them that far apart.
+    """
+    count = len(bounds)
+    per_row = count if layout == "row" else math.ceil(math.sqrt(count))
+    offsets = np.zeros((count, 2))
+    front = 0.0
+    for start in range(0, count, per_row):
+        row = slice(start, min(start + per_row, count))
+        widths = bounds[row, 1] - bounds[row, 0]
+        left = np.r_[0.0, np.cumsum(widths[:-1] + clearance)]
+        offsets[row, 0] = left - bounds[row, 0] - (left[-1] + widths[-1]) / 2.0  # centred
+        if layout == "grid":  # the row's front at z = front, the next row behind its back
+            offsets[row, 1] = front - bounds[row, 3].max()
+            front = bounds[row, 2].min() + offsets[start, 1] - clearance
+    if layout == "grid":
+        offsets[:, 1] -= (front + clearance) / 2.0  # centre the rows on z = 0
+    return offsets
+
+
+# ---- quantization (KHR_mesh_quantization) -------------------------------------------------
+
+def quantize_positions(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) float positions -> (N, 4) uint16 (padded to 8 bytes, as attributes align to 4)
+    and the (4, 4) dequantization matrix D (one scale for all axes, so normals stay normal):
+    position = D @ (q, 1). 16 bits over a 2 m body: 0.03 mm steps."""
+    low = positions.min(0).astype(np.float64)
+    extent = float((positions.max(0) - low).max()) or 1.0
+    scale = extent / 65535.0
+    quantized = np.zeros((len(positions), 4), dtype=np.uint16)
+    quantized[:, :3] = np.clip(np.rint((positions - low) / scale), 0, 65535)
+    dequantize = np.diag([scale, scale, scale, 1.0])
+    dequantize[:3, 3] = low
+    return quantized, dequantize
+
+
+def quantize_normals(normals: np.ndarray) -> np.ndarray:
+    """(N, 3) unit normals -> (N, 4) int8 normalized (padded to 4 bytes); 8 bits: < 0.5 degree."""
+    quantized = np.zeros((len(normals), 4), dtype=np.int8)
+    quantized[:, :3] = np.clip(np.rint(normals * 127.0), -127, 127)
+    return quantized
+
+
+def quantize_weights(weights: np.ndarray) -> np.ndarray:
+    """(N, K) weights summing to one -> uint8 normalized rows summing to exactly 255 (largest
+    remainders round up), as the validator asks of quantized weights."""
+    scaled = weights.astype(np.float64) * 255.0
+    low = np.floor(scaled)
+    deficit = (255 - low.sum(1)).astype(np.int64)
+    rank = np.argsort(np.argsort(-(scaled - low), axis=1, kind="stable"), axis=1)
+    return (low + (rank < deficit[:, None])).astype(np.uint8)
 
 
 # ---- the GLB container ----------------------------------------------------------------------
 
 class _Builder:
-    """Collects bufferViews and accessors over one buffer, every view 4-byte aligned."""
+    """Collects bufferViews and accessors over one buffer, every view 4-byte aligned.
 
-    def __init__(self):
+    With `meshopt`, vertex attribute and index views are stored EXT_meshopt_compression-encoded
+    (ATTRIBUTES and TRIANGLES modes) and point into a fallback buffer that holds no data.
+    """
+
+    def __init__(self, meshopt: bool = False):
         self.chunks, self.length = [], 0
         self.views, self.accessors = [], []
+        self.meshopt, self.fallback_length = meshopt, 0
+        self.extensions: set[str] = set()
 
-    def view(self, array: np.ndarray, target: int | None = None) -> int:
-        data = memoryview(np.ascontiguousarray(array)).cast("B")
-        view = {"buffer": 0, "byteOffset": self.length, "byteLength": data.nbytes}
-        if target is not None:
-            view["target"] = target
-        self.views.append(view)
+    def _append(self, data) -> int:
+        offset = self.length
         self.chunks.append(data)
-        self.length += data.nbytes
+        self.length += len(data)
         if self.length % 4:
             self.chunks.append(b"\0" * (-self.length % 4))
             self.length += -self.length % 4
+        return offset
+
+    def raw_view(self, data: bytes) -> int:
+        """A view over already-encoded bytes (a Draco stream)."""
+        self.views.append({"buffer": 0, "byteOffset": self._append(data), "byteLength": len(data)})
+        return len(self.views) - 1
+
+    def view(self, array: np.ndarray, target: int | None = None, stride: int | None = None) -> int:
+        array = np.ascontiguousarray(array)
+        data = memoryview(array).cast("B")
+        if self.meshopt and target is not None:
+            import meshopt
+
+            if target == _ARRAY_BUFFER:
+                rows = array.reshape(len(array), -1)
+                encoded = meshopt.encode_gltf_buffer(rows, "ATTRIBUTES")
+                mode, stride = "ATTRIBUTES", rows.nbytes // len(rows)
+            else:
+                encoded = meshopt.encode_gltf_buffer(array.astype(np.uint32), "TRIANGLES")
+                mode, stride = "TRIANGLES", array.itemsize
+            view = {"buffer": 1, "byteOffset": self.fallback_length, "byteLength": data.nbytes,
+                    "target": target, "extensions": {_MESHOPT: {
+                        "buffer": 0, "byteOffset": self._append(encoded),
+                        "byteLength": len(encoded), "byteStride": stride, "count": len(array),
+                        "mode": mode}}}
+            if target == _ARRAY_BUFFER:
+                view["byteStride"] = stride
+            self.fallback_length += data.nbytes + (-data.nbytes % 4)
+            self.extensions.add(_MESHOPT)
+        else:
+            view = {"buffer": 0, "byteOffset": self._append(data), "byteLength": data.nbytes}
+            if target is not None:
+                view["target"] = target
+            if stride is not None:
+                view["byteStride"] = stride
+        self.views.append(view)
         return len(self.views) - 1
 
     def accessor(self, array: np.ndarray, target: int | None = None, bounds: bool = False,
-                 view: int | None = None) -> int:
-        """An accessor over `array` (N, width) or (N,), in a new view unless one is given."""
-        width = math.prod(array.shape[1:])
-        accessor = {"bufferView": self.view(array, target) if view is None else view,
-                    "componentType": _COMPONENT_TYPES[array.dtype], "count": len(array),
-                    "type": _TYPES[width]}
+                 view: int | None = None, width: int | None = None,
+                 normalized: bool = False) -> int:
+        """An accessor over `array` (N, k) or (N,), in a new view unless one is given; `width`
+        below k reads the first `width` components of padded rows (the view's byteStride)."""
+        stored = math.prod(array.shape[1:])
+        width = width or stored
+        if view is None:
+            view = self.view(array, target, array.itemsize * stored if width != stored else None)
+        accessor = {"bufferView": view, "componentType": _COMPONENT_TYPES[array.dtype],
+                    "count": len(array), "type": _TYPES[width]}
+        if normalized:
+            accessor["normalized"] = True
         if bounds:  # per component, over contiguous planes: reducing axis 0 of (N, 3) is slow
-            planes = np.ascontiguousarray(array.reshape(len(array), width).T)
+            planes = np.ascontiguousarray(array.reshape(len(array), stored).T[:width])
             accessor["min"] = planes.min(1).tolist()
             accessor["max"] = planes.max(1).tolist()
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
+    def plain_accessor(self, dtype, count: int, width: int, normalized: bool = False,
+                       bounds: np.ndarray | None = None) -> int:
+        """An accessor without a bufferView (its data comes from a Draco stream)."""
+        accessor = {"componentType": _COMPONENT_TYPES[np.dtype(dtype)], "count": count,
+                    "type": _TYPES[width]}
+        if normalized:
+            accessor["normalized"] = True
+        if bounds is not None:
+            accessor["min"], accessor["max"] = bounds[0].tolist(), bounds[1].tolist()
+        self.accessors.append(accessor)
+        return len(self.accessors) - 1
+
     def glb(self, gltf: dict) -> bytes:
+        buffers = [{"byteLength": self.length}]
+        if self.fallback_length:
+            buffers.append({"byteLength": self.fallback_length,
+                            "extensions": {_MESHOPT: {"fallback": True}}})
         gltf = {"asset": {"version": "2.0", "generator": GENERATOR}, **gltf,
-                "buffers": [{"byteLength": self.length}],
-                "bufferViews": self.views, "accessors": self.accessors}
+                "buffers": buffers, "bufferViews": self.views, "accessors": self.accessors}
+        if self.extensions:
+            gltf["extensionsUsed"] = gltf["extensionsRequired"] = sorted(self.extensions)
         # orjson: twenty times faster than json.dumps on the 104 skeleton nodes
         text = orjson.dumps(gltf, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
         text += b" " * (-len(text) % 4)
@@ -362,98 +676,235 @@ def _check_count(bodies):
         raise ValueError("nothing to encode: no bodies given")
 
 
-def _offsets(count: int) -> np.ndarray:
-    """X positions of `count` bodies side by side, centred on x = 0."""
-    return (np.arange(count) - (count - 1) / 2.0) * SPACING_M
+# ---- primitives ---------------------------------------------------------------------------
+
+class _Primitives:
+    """Writes the mesh primitives of one file: the per-template attributes once (unless Draco,
+    which stores every primitive whole), positions and normals per body."""
+
+    def __init__(self, template: GlbTemplate, builder: _Builder, order: VertexOrder,
+                 compress: str, skin: Skin | None):
+        self.template, self.builder, self.order = template, builder, order
+        self.compress, self.skin = compress, skin
+        self.quantized = compress in ("quantize", "meshopt")
+        if self.quantized:
+            builder.extensions.add(_QUANTIZATION)
+        if compress == "draco":
+            builder.extensions.add(_DRACO)
+            self.shared = None
+            return
+        attributes = {}
+        if order.texcoords is not None:
+            if self.quantized:
+                uv = np.rint(np.clip(order.texcoords, 0, 1) * 65535).astype(np.uint16)
+                attributes["TEXCOORD_0"] = builder.accessor(uv, _ARRAY_BUFFER, normalized=True)
+            else:
+                attributes["TEXCOORD_0"] = builder.accessor(order.texcoords, _ARRAY_BUFFER)
+        attributes[TEMPLATE_INDEX] = builder.accessor(order.template_index, _ARRAY_BUFFER)
+        if skin is not None:
+            joints, weights = self._skin_arrays()
+            for k in range(0, joints.shape[1], 4):
+                attributes[f"JOINTS_{k // 4}"] = builder.accessor(
+                    np.ascontiguousarray(joints[:, k:k + 4]), _ARRAY_BUFFER)
+                attributes[f"WEIGHTS_{k // 4}"] = builder.accessor(
+                    np.ascontiguousarray(weights[:, k:k + 4]), _ARRAY_BUFFER,
+                    normalized=self.quantized)
+        self.shared = {"attributes": attributes,
+                       "indices": builder.accessor(_index_array(order.indices, len(order.vertex)),
+                                                   _ELEMENT_ARRAY_BUFFER)}
+
+    def _skin_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        skin, vertex = self.skin, self.order.vertex
+        joint_dtype = np.uint8 if len(skin.bones) <= 2**8 else np.uint16
+        joints, weights = skin.joints[vertex], skin.weights[vertex]
+        if self.quantized or self.compress == "draco":
+            weights = quantize_weights(weights)
+            joints = np.where(weights > 0, joints, 0)
+        return joints.astype(joint_dtype), weights
+
+    def add(self, rest: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray | None]:
+        """The primitive of one body from its (V, 3) glTF-axes rest vertices and normals (in
+        template order), and the dequantization matrix its positions need (None if float)."""
+        vertex = self.order.vertex
+        positions, normals = rest[vertex], normals[vertex]
+        if self.compress == "draco":
+            return self._draco(positions, normals), None
+        builder = self.builder
+        dequantize = None
+        if self.quantized:
+            quantized, dequantize = quantize_positions(positions)
+            position = builder.accessor(quantized, _ARRAY_BUFFER, bounds=True, width=3)
+            normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
+                                      normalized=True)
+        else:
+            position = builder.accessor(positions, _ARRAY_BUFFER, bounds=True)
+            normal = builder.accessor(normals, _ARRAY_BUFFER)
+        attributes = {"POSITION": position, "NORMAL": normal, **self.shared["attributes"]}
+        return {"attributes": attributes, "indices": self.shared["indices"],
+                "material": 0}, dequantize
+
+    def _draco(self, positions: np.ndarray, normals: np.ndarray) -> dict:
+        """One KHR_draco_mesh_compression primitive (DracoPy: 14-bit positions, 10-bit normals,
+        12-bit UVs, as gltf-transform's defaults; joints and uint8 weights and the template
+        index losslessly). Draco reorders and may split vertices; the accessors take the decoded
+        count, and the template index follows every vertex."""
+        import DracoPy
+
+        generic = {TEMPLATE_INDEX: self.order.template_index[:, None]}
+        if self.skin is not None:
+            joints, weights = self._skin_arrays()
+            for k in range(0, joints.shape[1], 4):
+                generic[f"JOINTS_{k // 4}"] = np.ascontiguousarray(joints[:, k:k + 4])
+                generic[f"WEIGHTS_{k // 4}"] = np.ascontiguousarray(weights[:, k:k + 4])
+        names = list(generic)
+        data = DracoPy.encode(
+            positions, self.order.indices.reshape(-1, 3).astype(np.uint32),
+            quantization_bits=14, compression_level=7, normals=normals.astype(np.float64),
+            normal_quantization_bits=10,
+            tex_coord=None if self.order.texcoords is None else
+            self.order.texcoords.astype(np.float64),
+            tex_coord_quantization_bits=12,
+            generic_attributes={k: generic[name] for k, name in enumerate(names)})
+        decoded = DracoPy.decode(data)
+        count = len(decoded.points)
+        builder = self.builder
+        ids, attributes = {}, {}
+        kinds = {0: "POSITION", 1: "NORMAL", 3: "TEXCOORD_0"}
+        for attribute in decoded.attributes:
+            uid = attribute["unique_id"]
+            name = kinds.get(attribute["attribute_type"]) if attribute["attribute_type"] != 4 \
+                else names[uid]
+            ids[name] = uid
+            values = attribute["data"]
+            if name == "POSITION":
+                bounds = np.stack([values.min(0), values.max(0)]).astype(np.float32)
+                attributes[name] = builder.plain_accessor(np.float32, count, 3, bounds=bounds)
+            elif name.startswith("JOINTS_"):
+                attributes[name] = builder.plain_accessor(generic[name].dtype, count, 4)
+            elif name.startswith("WEIGHTS_"):
+                attributes[name] = builder.plain_accessor(np.uint8, count, 4, normalized=True)
+            else:
+                attributes[name] = builder.plain_accessor(np.float32, count, values.shape[1])
+        indices = builder.plain_accessor(np.uint16 if count < 2**16 else np.uint32,
+                                         3 * len(decoded.faces), 1)
+        return {"attributes": attributes, "indices": indices, "material": 0,
+                "extensions": {_DRACO: {"bufferView": builder.raw_view(data),
+                                        "attributes": ids}}}
 
 
 # ---- files ----------------------------------------------------------------------------------
 
-def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry]) -> bytes:
-    """Posed, rigged humans side by side in one scene, each standing on y = 0.
+def _pose(template: GlbTemplate, skin: Skin, body: HumanGeometry):
+    """glTF-axes rest vertices, heads, per-exported-bone quaternions, and the posed body."""
+    rest = to_gltf_axes(_check(body.rest_vertices, (template.vertex_count, 3), "vertices"))
+    if body.bone_heads is None:
+        raise ValueError("a human needs its rest bone heads")
+    heads = to_gltf_axes(_check(body.bone_heads, (template.bone_count, 3),
+                                "bone_heads")).astype(np.float64)
+    quats = np.zeros((len(skin.bones), 4))
+    quats[:, 3] = 1.0
+    if body.pose_quats is not None:
+        pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
+        quats[skin.canonical] = quats_to_gltf(pose)
+    posed = posed_vertices(template, rest, heads, quat_matrices(quats[skin.canonical]),
+                           skin.skin_matrix)
+    return rest, heads, quats, posed
 
-    Each human is a scene root node holding its skinned mesh (extras on it) plus the root of its
-    own skeleton; the indices, joints and weights views are shared by all humans of the file.
+
+def _footprint(points: np.ndarray) -> list[float]:
+    return [points[:, 0].min(), points[:, 0].max(), points[:, 2].min(), points[:, 2].max()]
+
+
+def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
+                  options: GlbOptions = DEFAULT_OPTIONS) -> bytes:
+    """Posed, rigged humans in one scene, each standing on y = 0, placed by their posed
+    footprints (`options.layout`) so that no two come closer than 5 cm.
+
+    Each human is two scene root nodes: its skinned mesh (extras on it) and a `human_i_rig`
+    node holding the root of its own skeleton and the body's place (so Blender makes one
+    armature per body). With several bodies, node names get an `h{i}_` prefix. The per-template
+    arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
     """
     _check_count(bodies)
-    builder = _Builder()
-    shared = _shared_skin_attributes(template, builder)
+    skin = template.skin(options.influences, options.skeleton)
+    order = template.vertex_order(options.compress)
+    posed = [_pose(template, skin, body) for body in bodies]
+    bounds = np.array([_footprint(p[3]) for p in posed])
+    offsets = layout_offsets(bounds, options.layout)
+    builder = _Builder(meshopt=options.compress == "meshopt")
+    primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
-    for body, x_offset in zip(bodies, _offsets(len(bodies))):
-        _add_human(template, builder, shared, body, x_offset, nodes, meshes, skins, scene)
+    for i, (body, (rest, heads, quats, body_posed)) in enumerate(zip(bodies, posed)):
+        prefix = f"h{i}_" if len(bodies) > 1 else ""
+        placement = (offsets[i, 0], -float(body_posed[:, 1].min()), offsets[i, 1])
+        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
+        _add_human(builder, skin, body, prefix, placement, rest, heads, quats, primitive,
+                   dequantize, nodes, meshes, skins, scene)
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
                         "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
 
 
-def _shared_skin_attributes(template: GlbTemplate, builder: _Builder) -> dict:
-    attributes = {}
-    for k, (joints, weights) in enumerate(zip(template.joint_sets, template.weight_sets)):
-        attributes[f"JOINTS_{k}"] = builder.accessor(joints, _ARRAY_BUFFER)
-        attributes[f"WEIGHTS_{k}"] = builder.accessor(weights, _ARRAY_BUFFER)
-    return {"attributes": attributes,
-            "indices": builder.accessor(template.indices, _ELEMENT_ARRAY_BUFFER)}
-
-
-def _add_human(template, builder, shared, body, x_offset, nodes, meshes, skins, scene):
-    count, bones = template.vertex_count, template.bone_count
-    rest = to_gltf_axes(_check(body.rest_vertices, (count, 3), "vertices"))
-    if body.bone_heads is None:
-        raise ValueError("a human needs its rest bone heads")
-    heads = to_gltf_axes(_check(body.bone_heads, (bones, 3), "bone_heads")).astype(np.float64)
-    quats = np.zeros((bones, 4))
-    quats[:, 3] = 1.0
+def _add_human(builder, skin: Skin, body, prefix, placement, rest, heads, quats, primitive,
+               dequantize, nodes, meshes, skins, scene):
+    bones = skin.bones
+    holder = len(nodes)
+    base = holder + 1
+    index = len(meshes)
+    nodes.append({"name": f"human_{index}_rig", "translation": [float(v) for v in placement],
+                  "children": [base + skin.root]})
+    parents = np.maximum(skin.parents, 0)
+    translations = heads[bones] - heads[bones[parents]]
+    translations[skin.root] = heads[bones[skin.root]]
+    posed = np.zeros(len(bones), dtype=bool)
     if body.pose_quats is not None:
-        pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
-        quats[template.canonical_bones] = quats_to_gltf(pose)
-    lowest = posed_lowest_y(template, rest, heads, quat_matrices(quats[template.canonical_bones]))
-
-    base = len(nodes)
-    translations = heads - heads[np.maximum(template.parents, 0)]
-    translations[template.root] = heads[template.root] + (x_offset, -lowest, 0.0)
-    posed = np.zeros(bones, dtype=bool)
-    if body.pose_quats is not None:
-        posed[template.canonical_bones] = True
-    for j, name in enumerate(template.bone_names):
-        node = {"name": name, "translation": translations[j].tolist()}
+        posed[skin.canonical] = True
+    for j, name in enumerate(skin.names):
+        node = {"name": prefix + name, "translation": translations[j].tolist()}
         if posed[j]:
             node["rotation"] = quats[j].tolist()
-        if template.children[j]:
-            node["children"] = [base + c for c in template.children[j]]
+        if skin.children[j]:
+            node["children"] = [base + c for c in skin.children[j]]
         nodes.append(node)
 
-    inverse_bind = np.tile(np.eye(4, dtype=np.float32).reshape(16), (bones, 1))
-    inverse_bind[:, 12:15] = -heads  # column-major: the translation is the last column
-    skins.append({"joints": list(range(base, base + bones)),
-                  "skeleton": base + template.root,
-                  "inverseBindMatrices": builder.accessor(inverse_bind)})
-    attributes = {"POSITION": builder.accessor(rest, _ARRAY_BUFFER, bounds=True),
-                  "NORMAL": builder.accessor(vertex_normals(rest, template), _ARRAY_BUFFER),
-                  **shared["attributes"]}
-    name = f"human_{len(meshes)}"
-    meshes.append({"name": name, "primitives": [
-        {"attributes": attributes, "indices": shared["indices"], "material": 0}]})
-    nodes.append({"name": name, "mesh": len(meshes) - 1, "skin": len(skins) - 1,
+    inverse_bind = np.tile(np.eye(4, dtype=np.float64), (len(bones), 1, 1))
+    inverse_bind[:, :3, 3] = -heads[bones]
+    if dequantize is not None:  # quantized positions: the skin applies their dequantization
+        inverse_bind = inverse_bind @ dequantize
+    inverse_bind = inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns
+    humanoid = [{**row, "node": prefix + row["node"]} for row in skin.humanoid]
+    skins.append({"joints": list(range(base, base + len(bones))),
+                  "skeleton": base + skin.root,
+                  "inverseBindMatrices": builder.accessor(inverse_bind),
+                  "extras": {"humanoid_bones": humanoid, "weights": skin.fit}})
+    name = f"human_{index}"
+    meshes.append({"name": name, "primitives": [primitive]})
+    nodes.append({"name": name, "mesh": index, "skin": len(skins) - 1,
                   "extras": body.extras})
-    scene += [base + template.root, len(nodes) - 1]
+    scene += [holder, len(nodes) - 1]
 
 
-def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry]) -> bytes:
-    """Rest-pose bodies (no skin) side by side, each on y = 0 through its node's translation;
-    the mesh keeps the rest vertices in glTF axes."""
+def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
+                  options: GlbOptions = DEFAULT_OPTIONS) -> bytes:
+    """Rest-pose bodies (no skin), each on y = 0 through its node's translation, placed by
+    their footprints as humans are; the mesh keeps the rest vertices in glTF axes."""
     _check_count(bodies)
-    builder = _Builder()
-    indices = builder.accessor(template.indices, _ELEMENT_ARRAY_BUFFER)
+    order = template.vertex_order(options.compress)
+    rests = [to_gltf_axes(_check(body.rest_vertices, (template.vertex_count, 3), "vertices"))
+             for body in bodies]
+    offsets = layout_offsets(np.array([_footprint(rest) for rest in rests]), options.layout)
+    builder = _Builder(meshopt=options.compress == "meshopt")
+    primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
-    for body, x_offset in zip(bodies, _offsets(len(bodies))):
-        rest = to_gltf_axes(_check(body.rest_vertices, (template.vertex_count, 3), "vertices"))
-        attributes = {"POSITION": builder.accessor(rest, _ARRAY_BUFFER, bounds=True),
-                      "NORMAL": builder.accessor(vertex_normals(rest, template), _ARRAY_BUFFER)}
-        lowest = builder.accessors[attributes["POSITION"]]["min"][1]
+    for body, rest, (x_offset, z_offset) in zip(bodies, rests, offsets):
+        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
         name = f"shape_{len(meshes)}"
-        meshes.append({"name": name, "primitives": [
-            {"attributes": attributes, "indices": indices, "material": 0}]})
-        nodes.append({"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
-                      "translation": [float(x_offset), -lowest, 0.0]})
+        meshes.append({"name": name, "primitives": [primitive]})
+        node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
+                "translation": [float(x_offset), -float(rest[:, 1].min()), float(z_offset)]}
+        if dequantize is not None:
+            node["translation"] = (np.array(node["translation"]) + dequantize[:3, 3]).tolist()
+            node["scale"] = [float(dequantize[0, 0])] * 3
+        nodes.append(node)
     return builder.glb({"scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}],
                         "nodes": nodes, "meshes": meshes, "materials": [_MATERIAL]})
 
@@ -473,9 +924,14 @@ def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = N
     frames = to_gltf_axes(_check(frames, (len(frames), template.vertex_count, 3), "vertices"))
     frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
     normals = np.stack([vertex_normals(frame, template) for frame in frames])
+    vertex = template.order.vertex
+    frames, normals = frames[:, vertex], normals[:, vertex]
     builder = _Builder()
     attributes = {"POSITION": builder.accessor(frames[0], _ARRAY_BUFFER, bounds=True),
                   "NORMAL": builder.accessor(normals[0], _ARRAY_BUFFER)}
+    if template.order.texcoords is not None:
+        attributes["TEXCOORD_0"] = builder.accessor(template.order.texcoords, _ARRAY_BUFFER)
+    attributes[TEMPLATE_INDEX] = builder.accessor(template.order.template_index, _ARRAY_BUFFER)
     targets = [{"POSITION": builder.accessor(frames[k] - frames[0], _ARRAY_BUFFER, bounds=True),
                 "NORMAL": builder.accessor(normals[k] - normals[0], _ARRAY_BUFFER)}
                for k in range(1, len(frames))]

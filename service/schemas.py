@@ -22,6 +22,18 @@ class SampleRequest(Strict):
                                   "without it the Accept header decides")
     with_body: bool = Field(False, description="pose only: also return the mean body in the "
                             "sampled pose")
+    # GLB options (#13); JSON ignores them.
+    influences: Literal[4, 8] = Field(8, description="GLB skin influences per vertex: 8 (two "
+                                      "sets) or 4, re-fitted over the training poses")
+    skeleton: Literal["full", "humanoid"] = Field(
+        "full", description="GLB skeleton: the full rig, or only the humanoid bones (Unity "
+        "HumanBodyBones names) with the other bones' weights merged into them")
+    layout: Literal["row", "grid"] = Field(
+        "row", description="GLB placement of several bodies by their posed footprints, at "
+        "least 5 cm apart: one row along +X, or a grid of rows")
+    compress: Literal["none", "quantize", "meshopt", "draco"] = Field(
+        "none", description="GLB compression: KHR_mesh_quantization, EXT_meshopt_compression "
+        "(quantized), or KHR_draco_mesh_compression")
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"}]})

@@ -1,5 +1,6 @@
-"""GLB encoding: container layout, axes, skinning as an engine computes it, morph sequences, and
-the Khronos glTF validator."""
+"""GLB encoding: container layout, axes, skinning as an engine computes it, UV seams and the
+template index, 4-influence and humanoid skins, crowds, compression, morph sequences, and the
+Khronos glTF validator."""
 
 import json
 import struct
@@ -10,16 +11,26 @@ import pytest
 import torch
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
-from model.rig import Rig
+from model.rig import CANONICAL_JOINTS, Rig
+from model.skinning import (
+    HUMANOID_BONES,
+    dense_weights,
+    humanoid_map,
+    refit_influences,
+    skinning_error_mm,
+    truncate,
+)
 from service.gltf import (
     ANNY_TO_GLTF,
-    SPACING_M,
+    TEMPLATE_INDEX,
+    GlbOptions,
     GlbTemplate,
     HumanGeometry,
     corner_incidence,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
+    layout_offsets,
     posed_lowest_y,
     quat_matrices,
     quats_to_gltf,
@@ -30,7 +41,7 @@ from service.gltf import (
 )
 
 VERTICES, FACES, BONES = 13718, 27420, 104
-COMPONENTS = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 WIDTHS = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
@@ -49,13 +60,37 @@ def read_glb(data: bytes) -> tuple[dict, bytes]:
 
 
 def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    """An accessor's values as stored (padded rows cut to the accessor's width); meshopt views
+    decoded with the `meshopt` package."""
     accessor = gltf["accessors"][index]
     view = gltf["bufferViews"][accessor["bufferView"]]
-    assert "byteStride" not in view
     dtype, width = COMPONENTS[accessor["componentType"]], WIDTHS[accessor["type"]]
-    start = view["byteOffset"] + accessor.get("byteOffset", 0)
-    array = np.frombuffer(binary, dtype, accessor["count"] * width, start)
-    return array.reshape(accessor["count"], width) if width > 1 else array
+    count = accessor["count"]
+    stride = view.get("byteStride", np.dtype(dtype).itemsize * width)
+    compressed = view.get("extensions", {}).get("EXT_meshopt_compression")
+    if compressed:
+        import meshopt
+
+        data = binary[compressed["byteOffset"]:compressed["byteOffset"] + compressed["byteLength"]]
+        rows = meshopt.decode_gltf_buffer(data, compressed["count"], compressed["byteStride"],
+                                          compressed["mode"])
+        raw, start = np.ascontiguousarray(rows).view(np.uint8).reshape(-1).tobytes(), 0
+    else:
+        raw, start = binary, view["byteOffset"]
+    start += accessor.get("byteOffset", 0)
+    rows = np.frombuffer(raw, np.uint8, count * stride, start).reshape(count, stride)
+    array = np.ascontiguousarray(rows[:, :np.dtype(dtype).itemsize * width]).view(dtype)
+    return array.reshape(count, width) if width > 1 else array.reshape(count)
+
+
+def attribute_values(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    """Float values of an accessor, normalized integers mapped as the spec says."""
+    accessor = gltf["accessors"][index]
+    values = accessor_array(gltf, binary, index)
+    if accessor.get("normalized"):
+        info = np.iinfo(values.dtype)
+        return np.maximum(values.astype(np.float64) / info.max, -1.0)
+    return values.astype(np.float64)
 
 
 def node_matrix(node: dict) -> np.ndarray:
@@ -93,12 +128,12 @@ def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
     inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
     joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
                                for joint, ibm in zip(skin["joints"], inverse_bind)])
-    positions = accessor_array(gltf, binary, attributes["POSITION"]).astype(np.float64)
+    positions = attribute_values(gltf, binary, attributes["POSITION"])
     points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
     posed = np.zeros_like(positions)
-    for k in range(2):
+    for k in range(sum(name.startswith("JOINTS_") for name in attributes)):
         joints = accessor_array(gltf, binary, attributes[f"JOINTS_{k}"]).astype(np.int64)
-        weights = accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"]).astype(np.float64)
+        weights = attribute_values(gltf, binary, attributes[f"WEIGHTS_{k}"])
         for slot in range(4):
             moved = np.einsum("vij,vj->vi", joint_matrices[joints[:, slot]], points)[:, :3]
             posed += weights[:, slot, None] * moved
@@ -107,6 +142,20 @@ def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
 
 def human_mesh_nodes(gltf: dict) -> list[int]:
     return [i for i, node in enumerate(gltf["nodes"]) if "skin" in node]
+
+
+def template_index(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+    attributes = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]["attributes"]
+    values = accessor_array(gltf, binary, attributes[TEMPLATE_INDEX])
+    assert np.array_equal(values, np.round(values))
+    return values.astype(np.int64)
+
+
+def placement(gltf: dict, mesh_node: int) -> np.ndarray:
+    """The translation of the rig node that holds a human's skeleton (its place in the scene)."""
+    root = gltf["skins"][gltf["nodes"][mesh_node]["skin"]]["skeleton"]
+    (holder,) = [node for node in gltf["nodes"] if root in node.get("children", [])]
+    return np.array(holder["translation"])
 
 
 # ---- fixtures -------------------------------------------------------------------------------
@@ -172,7 +221,7 @@ def test_container_layout(template, bodies):
     # The template-constant arrays are stored once for both humans.
     first, second = (m["primitives"][0] for m in gltf["meshes"])
     assert first["indices"] == second["indices"]
-    for name in ("JOINTS_0", "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1"):
+    for name in ("JOINTS_0", "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1", "TEXCOORD_0", TEMPLATE_INDEX):
         assert first["attributes"][name] == second["attributes"][name]
     assert first["attributes"]["POSITION"] != second["attributes"]["POSITION"]
 
@@ -183,13 +232,16 @@ def test_human_accessors_and_skin(template, bodies):
     (mesh_node,) = human_mesh_nodes(gltf)
     primitive = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]
     attributes = primitive["attributes"]
-    assert set(attributes) == {"POSITION", "NORMAL", "JOINTS_0", "JOINTS_1", "WEIGHTS_0",
-                               "WEIGHTS_1"}
+    assert set(attributes) == {"POSITION", "NORMAL", "TEXCOORD_0", TEMPLATE_INDEX, "JOINTS_0",
+                               "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1"}
     for name in attributes:
-        assert gltf["accessors"][attributes[name]]["count"] == VERTICES
+        assert gltf["accessors"][attributes[name]]["count"] == template.glb_vertex_count
     indices = accessor_array(gltf, binary, primitive["indices"])
     assert indices.dtype == np.uint16 and len(indices) == FACES * 3
     assert np.array_equal(indices.reshape(-1, 3), template.indices.reshape(-1, 3))
+    # Through the template index, the corners are the template's faces.
+    index = template_index(gltf, binary, mesh_node)
+    assert np.array_equal(index[indices].reshape(-1, 3), template.corners.T)
 
     weights = np.concatenate([accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"])
                               for k in range(2)], axis=1)
@@ -222,13 +274,16 @@ def test_positions_round_trip_in_gltf_axes(template, bodies):
     attributes = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]["attributes"]
     positions = accessor_array(gltf, binary, attributes["POSITION"])
     rest = np.asarray(body.rest_vertices)
-    assert np.abs(positions - rest @ ANNY_TO_GLTF.T).max() < 1e-6
+    index = template_index(gltf, binary, mesh_node)
+    assert np.array_equal(index[:VERTICES], np.arange(VERTICES))  # the template's vertices first
+    assert np.abs(positions - rest[index] @ ANNY_TO_GLTF.T).max() < 1e-6
     accessor = gltf["accessors"][attributes["POSITION"]]
     assert accessor["min"] == positions.min(0).tolist()
     assert accessor["max"] == positions.max(0).tolist()
     # Y up, facing +Z, the body's left at +X.
     names = template.bone_names
     heads = to_gltf_axes(body.bone_heads)
+    positions = positions[:VERTICES]
     top = positions[positions[:, 1].argmax()]
     assert top[1] > heads[names.index("head")][1] > heads[names.index("root")][1]
     assert heads[names.index("eye.L")][2] > heads[names.index("head")][2]
@@ -245,19 +300,24 @@ def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
     gltf, binary = read_glb(encode_humans(template, bodies))
     mesh_nodes = human_mesh_nodes(gltf)
     assert len(mesh_nodes) == 3
-    for body, mesh_node, x_offset in zip(bodies, mesh_nodes, (-SPACING_M, 0.0, SPACING_M)):
+    x_offsets = []
+    for body, mesh_node in zip(bodies, mesh_nodes):
         node = gltf["nodes"][mesh_node]
         assert not {"translation", "rotation", "scale", "matrix"} & set(node)
         engine = engine_skinning(gltf, binary, mesh_node)
-        reference = rig_posed(rig_truncated, body)
+        reference = rig_posed(rig_truncated, body)[template_index(gltf, binary, mesh_node)]
         assert abs(engine[:, 1].min()) < 1e-5
         shift = engine - reference
+        x_offset, y_offset, z_offset = placement(gltf, mesh_node)
         assert np.allclose(shift[:, 0], x_offset, atol=1e-5)
         assert np.allclose(shift[:, 1], -reference[:, 1].min(), atol=1e-5)
-        assert np.allclose(shift[:, 2], 0.0, atol=1e-5)
+        assert y_offset == pytest.approx(-reference[:, 1].min(), abs=1e-5)
+        assert np.allclose(shift[:, 2], 0.0, atol=1e-5) and z_offset == 0.0
+        x_offsets.append(x_offset)
         # The pose is really applied: the posed body differs from the rest body.
-        rest = to_gltf_axes(body.rest_vertices)
+        rest = to_gltf_axes(body.rest_vertices)[template_index(gltf, binary, mesh_node)]
         assert np.abs(reference - rest).max() > 0.05
+    assert x_offsets == sorted(x_offsets)  # side by side along +X
 
 
 def test_rest_pose_human(template, bodies):
@@ -266,8 +326,9 @@ def test_rest_pose_human(template, bodies):
     (mesh_node,) = human_mesh_nodes(gltf)
     assert not any("rotation" in node for node in gltf["nodes"])
     engine = engine_skinning(gltf, binary, mesh_node)
-    rest = to_gltf_axes(body.rest_vertices)
-    assert np.allclose(engine, rest - [0, rest[:, 1].min(), 0], atol=1e-5)
+    rest = to_gltf_axes(body.rest_vertices)[template_index(gltf, binary, mesh_node)]
+    assert np.allclose(engine, rest + placement(gltf, mesh_node), atol=1e-5)
+    assert abs(engine[:, 1].min()) < 1e-6
 
 
 def test_posed_lowest_point_matches_the_rig(template, bodies, rig_truncated):
@@ -366,16 +427,19 @@ def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
     gltf, binary = read_glb(encode_shapes(template, bodies))
     assert "skins" not in gltf and len(gltf["meshes"]) == 3
     matrices = global_matrices(gltf)
-    for index, body, x_offset in zip(range(3), bodies, (-SPACING_M, 0.0, SPACING_M)):
+    right = -np.inf
+    for index, body in zip(range(3), bodies):
         node = gltf["nodes"][index]
         assert node["extras"]["index"] == int(body.extras["index"])
         primitive = gltf["meshes"][node["mesh"]]["primitives"][0]
-        assert set(primitive["attributes"]) == {"POSITION", "NORMAL"}
+        assert set(primitive["attributes"]) == {"POSITION", "NORMAL", "TEXCOORD_0", TEMPLATE_INDEX}
         positions = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
-        assert np.abs(positions - to_gltf_axes(body.rest_vertices)).max() < 1e-6
+        vertex = accessor_array(gltf, binary, primitive["attributes"][TEMPLATE_INDEX]).astype(int)
+        assert np.abs(positions - to_gltf_axes(body.rest_vertices)[vertex]).max() < 1e-6
         placed = positions @ matrices[index][:3, :3].T + matrices[index][:3, 3]
         assert abs(placed[:, 1].min()) < 1e-6
-        assert placed[:, 0].mean() == pytest.approx(x_offset + positions[:, 0].mean())
+        assert placed[:, 0].min() >= right + 0.05  # side by side, apart
+        right = placed[:, 0].max()
 
 
 def test_morph_sequence(template, tiny_shapes):
@@ -389,11 +453,13 @@ def test_morph_sequence(template, tiny_shapes):
     assert mesh["extras"]["targetNames"] == ["frame_1", "frame_2", "frame_3"]
     assert gltf["nodes"][0]["extras"]["steps"] == 4
     base = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
+    vertex = accessor_array(gltf, binary, primitive["attributes"][TEMPLATE_INDEX]).astype(int)
+    assert len(vertex) == template.glb_vertex_count
     for k, target in enumerate(targets, start=1):
         accessor = gltf["accessors"][target["POSITION"]]
         assert "min" in accessor and "max" in accessor
         frame = base + accessor_array(gltf, binary, target["POSITION"])
-        expected = to_gltf_axes(frames[k])
+        expected = to_gltf_axes(frames[k])[vertex]
         expected[:, 1] -= expected[:, 1].min()
         assert np.abs(frame - expected).max() < 1e-5
     (animation,) = gltf["animations"]

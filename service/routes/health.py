@@ -6,6 +6,7 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
+from model.skinning import humanoid_map
 from service.metrics import exposition
 from service.schemas import ErrorResponse
 from service.state import ReadyState, ServiceState
@@ -55,6 +56,8 @@ def topology_bytes(state: ServiceState) -> tuple[bytes, str]:
             "bones": manifest["bone_names"],
             "bone_parents": assets["bone_parents"].cpu().numpy(),
             "joints": manifest["joints"],
+            # Unity HumanBodyBones name, Mixamo name, rig bone (GLB skins carry it too)
+            "humanoid_bones": humanoid_map(manifest["bone_names"]),
         }, option=orjson.OPT_SERIALIZE_NUMPY)
         state.topology = body, '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
     return state.topology
@@ -62,7 +65,8 @@ def topology_bytes(state: ServiceState) -> tuple[bytes, str]:
 
 @router.get("/v1/topology", tags=["model"], responses=NOT_READY)
 def topology(request: Request, state: ReadyState) -> Response:
-    """Faces, UVs, bone names and parents of the template: static, cacheable (ETag)."""
+    """Faces, UVs, bone names and parents of the template, and its humanoid bone map (Unity
+    HumanBodyBones and Mixamo names for rig bones): static, cacheable (ETag)."""
     body, etag = topology_bytes(state)
     headers = {"ETag": etag, "Cache-Control": "public, max-age=3600"}
     if request.headers.get("if-none-match") == etag:

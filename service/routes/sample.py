@@ -16,7 +16,7 @@ from service.encode import (
     samples_document,
 )
 from service.errors import ApiError
-from service.gltf import HumanGeometry, encode_humans, encode_shapes
+from service.gltf import GlbOptions, HumanGeometry, encode_humans, encode_shapes
 from service.metrics import BATCH_SIZE, encode_timer
 from service.schemas import ErrorResponse, SampleRequest, SampleResponse
 from service.state import ReadyState, ServiceState
@@ -70,11 +70,12 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     name = f"{body.what}-{seed}" + (f"-x{body.count}" if body.count > 1 else "")
 
     if fmt == "glb":
+        options = GlbOptions(body.influences, body.skeleton, body.layout, body.compress)
         with encode_timer("glb"):
             if body.what == "shape":
-                data = encode_shapes(state.glb, human_geometries(shapes, None, seeds))
+                data = encode_shapes(state.glb, human_geometries(shapes, None, seeds), options)
             else:
-                data = encode_humans(state.glb, human_geometries(shapes, poses, seeds))
+                data = encode_humans(state.glb, human_geometries(shapes, poses, seeds), options)
         return glb_response(data, name)
 
     with encode_timer("json"):
