@@ -493,24 +493,42 @@ def test_vertex_count_mismatch_is_a_clear_error(template, bodies):
 
 # ---- the Khronos validator ------------------------------------------------------------------
 
+VARIANTS = {  # name: (what, count, options)
+    "human": ("human", 1, GlbOptions()),
+    "humans3": ("human", 3, GlbOptions()),
+    "human-4-humanoid": ("human", 1, GlbOptions(influences=4, skeleton="humanoid")),
+    "humans3-grid-humanoid": ("human", 3, GlbOptions(skeleton="humanoid", layout="grid")),
+    "shapes": ("shape", 2, GlbOptions()),
+}
+for _compress in ("quantize", "meshopt", "draco"):
+    VARIANTS[f"human-{_compress}"] = ("human", 1, GlbOptions(compress=_compress))
+    VARIANTS[f"humans3-4-{_compress}"] = ("human", 3, GlbOptions(influences=4,
+                                                                 compress=_compress))
+    VARIANTS[f"shapes-{_compress}"] = ("shape", 2, GlbOptions(compress=_compress))
+
+
+def encode_variant(template, bodies, name: str) -> bytes:
+    what, count, options = VARIANTS[name]
+    encode = encode_humans if what == "human" else encode_shapes
+    return encode(template, bodies[:count], options)
+
+
 @pytest.fixture(scope="module")
 def encodings(template, bodies, tiny_shapes):
-    return {
-        "human": encode_humans(template, bodies[:1]),
-        "humans3": encode_humans(template, bodies),
-        "shapes": encode_shapes(template, bodies[:2]),
-        "sequence": encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
-                                          {"steps": 3}),
-    }
+    encoded = {name: encode_variant(template, bodies, name) for name in VARIANTS}
+    encoded["sequence"] = encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
+                                                {"steps": 3})
+    return encoded
 
 
-@pytest.mark.parametrize("kind", ["human", "humans3", "shapes", "sequence"])
+@pytest.mark.parametrize("kind", [*VARIANTS, "sequence"])
 def test_khronos_validator_accepts(kind, encodings):
     report = validate_glb(encodings[kind])
     issues = report["issues"]
     print(f"{kind}: {issues['numWarnings']} warnings, {issues['numInfos']} infos\n"
           f"{summary(report)}")
     assert issues["numErrors"] == 0, summary(report)
+    assert issues["numWarnings"] == 0, summary(report)
     assert report["info"]["totalVertexCount"] > 0
 
 
@@ -525,3 +543,222 @@ def test_khronos_validator_sees_broken_data(template, bodies):
     report = validate_glb(bytes(data))
     assert report["issues"]["numErrors"] > 0
     assert "ACCESSOR_VECTOR3_NON_UNIT" in summary(report)
+
+
+# ---- UV seams, the template index ---------------------------------------------------------
+
+def test_seams_are_split_into_vertices_with_one_uv_each(template, tiny_shapes):
+    faces, uvs = tiny_shapes.template["faces"], tiny_shapes.template["uvs"]
+    face_uvs = tiny_shapes.template["face_uvs"]
+    order = template.order
+    pairs = np.unique(np.stack([faces.reshape(-1), face_uvs.reshape(-1)], 1), axis=0)
+    assert len(order.vertex) == len(pairs) > VERTICES
+    assert np.array_equal(order.vertex[:VERTICES], np.arange(VERTICES))
+    # Every corner keeps its template vertex and its UV (flipped to glTF's top-left origin).
+    corners = order.indices
+    assert np.array_equal(order.vertex[corners], faces.reshape(-1))
+    expected = uvs[face_uvs.reshape(-1)] * [1, -1] + [0, 1]
+    assert np.abs(order.texcoords[corners] - expected).max() < 1e-6
+
+
+def test_every_variant_keeps_the_template_order(template, bodies):
+    """Positions read back from each compression, put in template order by _TEMPLATE_INDEX,
+    are the rest body (to each codec's precision) and the faces are the template's."""
+    import DracoPy
+
+    rest = to_gltf_axes(bodies[0].rest_vertices).astype(np.float64)
+    tolerance = {"none": 1e-6, "quantize": 3e-5, "meshopt": 3e-5, "draco": 2e-4}
+    for compress, atol in tolerance.items():
+        gltf, binary = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
+        (mesh_node,) = human_mesh_nodes(gltf)
+        primitive = gltf["meshes"][0]["primitives"][0]
+        if compress == "draco":
+            draco = primitive["extensions"]["KHR_draco_mesh_compression"]
+            view = gltf["bufferViews"][draco["bufferView"]]
+            mesh = DracoPy.decode(binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+            index = mesh.get_attribute_by_unique_id(draco["attributes"][TEMPLATE_INDEX])["data"]
+            index = np.rint(index[:, 0]).astype(np.int64)
+            positions, faces = np.asarray(mesh.points, np.float64), np.asarray(mesh.faces)
+        else:
+            index = template_index(gltf, binary, mesh_node)
+            positions = attribute_values(gltf, binary, primitive["attributes"]["POSITION"])
+            faces = accessor_array(gltf, binary, primitive["indices"]).reshape(-1, 3)
+            if compress != "none":  # dequantization lives in the inverse bind matrices
+                skin = gltf["skins"][0]
+                ibm = accessor_array(gltf, binary, skin["inverseBindMatrices"])[0]
+                head = to_gltf_axes(bodies[0].bone_heads)[0]
+                matrix = ibm.reshape(4, 4).T.astype(np.float64)
+                matrix[:3, 3] += head  # undo the root's inverse bind translation
+                positions = positions @ matrix[:3, :3].T + matrix[:3, 3]
+        assert np.abs(positions - rest[index]).max() < atol, compress
+        assert set(np.unique(index)) == set(range(VERTICES)), compress
+        assert np.array_equal(np.sort(np.sort(index[faces], 1), 0),
+                              np.sort(np.sort(template.corners.T, 1), 0)), compress
+
+
+def test_compressed_humans_skin_like_the_plain_one(template, bodies):
+    """Engine skinning of the quantized and meshopt files is the plain file's to 1 mm: their
+    positions are 16-bit (0.03 mm) and their weights 8-bit (measured: 0.38 mm at most)."""
+    plain, binary = read_glb(encode_humans(template, bodies[:1]))
+    reference = engine_skinning(plain, binary, human_mesh_nodes(plain)[0])[:VERTICES]
+    for compress in ("quantize", "meshopt"):
+        gltf, data = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
+        (mesh_node,) = human_mesh_nodes(gltf)
+        index = template_index(gltf, data, mesh_node)
+        engine = engine_skinning(gltf, data, mesh_node)
+        distance = np.linalg.norm(engine - reference[index], axis=1)
+        assert distance.max() < 1e-3, (compress, distance.max())
+
+
+# ---- 4 influences -------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def refit4(tiny_shapes, tiny_poses):
+    t = tiny_shapes.template
+    train = tiny_poses.quats[tiny_poses.split("train")]
+    return refit_influences(t["template_vertices"], t["template_bone_heads"],
+                            [str(n) for n in t["bone_names"]], t["bone_parents"],
+                            t["skin_indices"], t["skin_weights"], train[::3])
+
+
+def test_four_refitted_influences_beat_the_largest_four(tiny_shapes, tiny_poses, refit4):
+    """Re-fitted 4-influence weights stay within a few mm of anny's full skin over the training
+    poses (measured on the full data: 1.8 mm train, 2.7 mm validation, against 34.5 and 39.8 mm
+    for the largest four, 0.34 mm for the largest eight)."""
+    t = tiny_shapes.template
+    names, parents = [str(n) for n in t["bone_names"]], t["bone_parents"]
+    bones, weights = refit4
+    assert bones.shape == weights.shape == (VERTICES, 4)
+    assert weights.min() >= 0 and np.abs(weights.sum(1) - 1).max() < 1e-9
+    full = Rig.from_sparse_weights(names, parents, t["skin_indices"], t["skin_weights"])
+    dense = dense_weights(t["skin_indices"], t["skin_weights"], BONES)
+    rigs = {"refit4": Rig.from_sparse_weights(names, parents, bones, weights)}
+    for keep in (4, 8):
+        rigs[keep] = Rig.from_sparse_weights(names, parents, *truncate(dense, keep))
+    train = tiny_poses.quats[tiny_poses.split("train")][::4]
+    body, heads = np.array(tiny_shapes.vertices[:2]), np.array(tiny_shapes.bone_heads[:2])
+    error = {name: skinning_error_mm(full, rig, body, heads, train)["max_mm"]
+             for name, rig in rigs.items()}
+    print(error)
+    assert error["refit4"] < 5.0 and error["refit4"] < error[4] / 4
+    assert error[8] < 1.0
+    # Vertices with at most 4 influences keep their own weights.
+    few = (dense > 0).sum(1) <= 4
+    refit_dense = dense_weights(bones, weights, BONES)
+    assert np.abs(refit_dense[few] - dense[few] / dense[few].sum(1, keepdims=True)).max() < 1e-9
+
+
+def test_four_influences_in_the_file(tiny_shapes, bodies, refit4):
+    assets = {**tiny_shapes.template, "skin4_indices": refit4[0], "skin4_weights": refit4[1]}
+    template4 = GlbTemplate.from_assets(assets, tiny_shapes.template["bone_names"])
+    gltf, binary = read_glb(encode_humans(template4, bodies[:1], GlbOptions(influences=4)))
+    attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert "JOINTS_1" not in attributes and "WEIGHTS_1" not in attributes
+    assert gltf["skins"][0]["extras"]["weights"] == "refit"
+    error = truncation_error_mm(template4, bodies[0].rest_vertices, bodies[0].bone_heads,
+                                bodies[0].pose_quats, influences=4)
+    assert error["max_mm"] < 5.0
+    engine = engine_skinning(gltf, binary, human_mesh_nodes(gltf)[0])
+    index = template_index(gltf, binary, human_mesh_nodes(gltf)[0])
+    rig = Rig.from_sparse_weights(template4.bone_names, template4.parents, *refit4)
+    reference = rig_posed(rig, bodies[0])[index] + placement(gltf, human_mesh_nodes(gltf)[0])
+    assert np.abs(engine - reference).max() < 1e-5
+
+
+# ---- the humanoid skeleton ----------------------------------------------------------------
+
+def test_humanoid_map_names_every_required_bone(template):
+    rows = humanoid_map(template.bone_names)
+    unity = [row["humanoid"] for row in rows]
+    assert len(set(unity)) == len(unity) == len(HUMANOID_BONES)
+    required = ["Hips", "Spine", "Chest", "UpperChest", "Neck", "Head"] + [
+        f"{side}{bone}" for side in ("Left", "Right") for bone in
+        ("Shoulder", "UpperArm", "LowerArm", "Hand", "UpperLeg", "LowerLeg", "Foot", "Toes")]
+    assert set(required) <= set(unity)
+    assert all(row["mixamo"].startswith("mixamorig:") for row in rows)
+    mapped = {row["bone"] for row in rows}
+    assert set(CANONICAL_JOINTS) <= mapped  # so merged skins pose exactly
+    by_name = {row["humanoid"]: row for row in rows}
+    assert by_name["LeftUpperArm"]["mixamo"] == "mixamorig:LeftArm"
+    assert by_name["LeftUpperArm"]["bone"] == "upperarm01.L"
+
+
+def test_humanoid_skeleton_poses_as_the_full_rig(template, bodies):
+    for influences in (8, 4):
+        full, full_binary = read_glb(encode_humans(template, bodies[:1],
+                                                   GlbOptions(influences=influences)))
+        humanoid, binary = read_glb(encode_humans(
+            template, bodies[:1], GlbOptions(influences=influences, skeleton="humanoid")))
+        skin = humanoid["skins"][0]
+        names = [humanoid["nodes"][j]["name"] for j in skin["joints"]]
+        assert names[0] == "Hips" and len(names) == len(HUMANOID_BONES)
+        assert {row["node"] for row in skin["extras"]["humanoid_bones"]} == set(names)
+        reference = engine_skinning(full, full_binary, human_mesh_nodes(full)[0])
+        engine = engine_skinning(humanoid, binary, human_mesh_nodes(humanoid)[0])
+        assert np.abs(engine - reference).max() < 1e-5
+
+
+# ---- crowds -------------------------------------------------------------------------------
+
+def test_layout_keeps_boxes_apart():
+    rng = np.random.default_rng(1)
+    low = rng.uniform(-0.9, -0.1, (20, 2))
+    boxes = np.stack([low[:, 0], low[:, 0] + rng.uniform(0.2, 1.8, 20),
+                      low[:, 1], low[:, 1] + rng.uniform(0.2, 1.5, 20)], axis=1)
+    for layout in ("row", "grid"):
+        offsets = layout_offsets(boxes, layout, clearance=0.05)
+        placed = boxes + np.repeat(offsets, 2, axis=1)
+        for i in range(20):
+            for j in range(i):
+                gap = max(placed[i, 0] - placed[j, 1], placed[j, 0] - placed[i, 1],
+                          placed[i, 2] - placed[j, 3], placed[j, 2] - placed[i, 3])
+                assert gap >= 0.05 - 1e-9
+        if layout == "row":
+            assert (offsets[:, 1] == 0).all()
+
+
+@pytest.mark.parametrize("layout", ["row", "grid"])
+def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout):
+    """64 bodies in 64 poses spread over the clips (the wide ones included): no two meshes
+    closer than 5 cm, unique node names, one skeleton under its own rig node per body."""
+    from scipy.spatial import cKDTree
+
+    picks = np.linspace(0, len(tiny_poses.quats) - 1, 64).astype(int)
+    crowd = [HumanGeometry(np.array(tiny_shapes.vertices[i % 48]), tiny_shapes.bone_heads[i % 48],
+                           tiny_poses.quats[p]) for i, p in enumerate(picks)]
+    gltf, binary = read_glb(encode_humans(template, crowd, GlbOptions(layout=layout)))
+    names = [node["name"] for node in gltf["nodes"]]
+    assert len(set(names)) == len(names)
+    assert len(gltf["skins"]) == 64
+    scene = set(gltf["scenes"][0]["nodes"])
+    holders = set()
+    for skin in gltf["skins"]:
+        (holder,) = [i for i, n in enumerate(gltf["nodes"]) if skin["skeleton"] in
+                     n.get("children", [])]
+        assert holder in scene and holder not in skin["joints"]
+        holders.add(holder)
+    assert len(holders) == 64
+    meshes = [engine_skinning(gltf, binary, node) for node in human_mesh_nodes(gltf)]
+    trees = [cKDTree(m) for m in meshes]
+    boxes = np.array([[m[:, 0].min(), m[:, 0].max(), m[:, 2].min(), m[:, 2].max()]
+                      for m in meshes])
+    closest = np.inf
+    for i in range(64):
+        for j in range(i):
+            gap = max(boxes[i, 0] - boxes[j, 1], boxes[j, 0] - boxes[i, 1],
+                      boxes[i, 2] - boxes[j, 3], boxes[j, 2] - boxes[i, 3])
+            assert gap >= 0.05, (i, j, gap)
+            if gap < 0.3:  # near neighbours: the vertices' own distance
+                closest = min(closest, float(trees[i].query(meshes[j])[0].min()))
+    print(f"{layout}: closest vertices of neighbours {closest * 100:.1f} cm")
+    assert closest >= 0.05
+    assert all(abs(m[:, 1].min()) < 1e-5 for m in meshes)
+
+
+# ---- options --------------------------------------------------------------------------------
+
+def test_bad_options_are_clear_errors():
+    for name, value in (("influences", 6), ("skeleton", "mixamo"), ("layout", "circle"),
+                        ("compress", "zip")):
+        with pytest.raises(ValueError, match=name):
+            GlbOptions(**{name: value})
