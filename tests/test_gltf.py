@@ -4,6 +4,8 @@ Khronos glTF validator."""
 
 import json
 import struct
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -762,3 +764,104 @@ def test_bad_options_are_clear_errors():
                         ("compress", "zip")):
         with pytest.raises(ValueError, match=name):
             GlbOptions(**{name: value})
+
+
+# ---- three.js in headless Chromium ----------------------------------------------------------
+
+def scene_box(template, bodies, name: str) -> np.ndarray:
+    """The (2, 3) box of a variant's bodies as placed and posed, from the plain file's engine
+    skinning (humans) or node transforms (shapes)."""
+    what, count, options = VARIANTS[name]
+    plain = GlbOptions(options.influences, options.skeleton, options.layout)
+    encode = encode_humans if what == "human" else encode_shapes
+    gltf, binary = read_glb(encode(template, bodies[:count], plain))
+    points = []
+    if what == "human":
+        points = [engine_skinning(gltf, binary, node) for node in human_mesh_nodes(gltf)]
+    else:
+        matrices = global_matrices(gltf)
+        for index, node in enumerate(gltf["nodes"]):
+            position = accessor_array(gltf, binary,
+                                      gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
+                                      ["POSITION"])
+            points.append(position @ matrices[index][:3, :3].T + matrices[index][:3, 3])
+    points = np.concatenate(points)
+    return np.stack([points.min(0), points.max(0)])
+
+
+@pytest.mark.slow
+def test_three_js_loads_every_variant(template, bodies, encodings):
+    """Each variant loads in three.js r170 (with its Draco and meshopt decoders), with its
+    meshes, UVs and bones, and three's skinned bounding box is the one numpy computes."""
+    from browser import viewer
+
+    with viewer() as page:
+        for name, (what, count, options) in VARIANTS.items():
+            report = page.load(encodings[name], f"{name}.glb")
+            assert report["meshes"] == count and report["uvs"] == count, (name, report)
+            assert report["vertices"] == count * template.glb_vertex_count, (name, report)
+            if what == "human":
+                bones = len(template.skin(options.influences, options.skeleton).bones)
+                assert report["skinned"] == count and report["bones"] == count * bones, name
+            box = np.array([[report[k][a] for a in "xyz"] for k in ("min", "max")])
+            expected = scene_box(template, bodies, name)
+            assert np.abs(box - expected).max() < 2e-3, (name, box, expected)
+
+
+# ---- through the service ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def client():
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    bundle = Path(__file__).parent.parent / "checkpoints" / "default"
+    with TestClient(create_app(Settings(bundle=bundle, device="cpu"))) as client:
+        deadline = time.time() + 120
+        while client.get("/readyz").status_code != 200:
+            assert time.time() < deadline, client.get("/readyz").json()
+            time.sleep(0.2)
+        yield client
+
+
+def test_sample_options_reach_the_file(client):
+    body = {"seed": 3, "count": 2, "influences": 4, "skeleton": "humanoid", "layout": "grid",
+            "compress": "quantize"}
+    response = client.post("/v1/sample", json=body)
+    assert response.status_code == 200, response.text
+    gltf, _ = read_glb(response.content)
+    assert gltf["extensionsRequired"] == ["KHR_mesh_quantization"]
+    attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert "JOINTS_1" not in attributes
+    names = [gltf["nodes"][j]["name"] for j in gltf["skins"][1]["joints"]]
+    assert names[0] == "h1_Hips" and len(names) == len(HUMANOID_BONES)
+    for field, value in (("influences", 6), ("skeleton", "x"), ("layout", "ring"),
+                         ("compress", "zip")):
+        response = client.post("/v1/sample", json={"seed": 1, field: value})
+        assert response.status_code == 422, (field, response.text)
+
+
+def test_topology_has_the_humanoid_map(client):
+    rows = client.get("/v1/topology").json()["humanoid_bones"]
+    assert {"humanoid": "Hips", "mixamo": "mixamorig:Hips", "bone": "root"} in rows
+    assert len(rows) == len(HUMANOID_BONES)
+
+
+@pytest.mark.xfail(reason="needs #12's reader of _TEMPLATE_INDEX in service/meshes.py: until "
+                   "both branches are merged, /v1/reconstruct rejects the seam copies", strict=False)
+@pytest.mark.parametrize("what", ["shape", "human"])
+def test_template_index_round_trip_through_reconstruct(client, what):
+    """A GLB from /v1/sample, posted back, reconstructs its rest body in template order."""
+    shape = client.post("/v1/sample", json={"what": "shape", "seed": 21, "format": "json"})
+    rest = np.array(shape.json()["samples"][0]["vertices"])
+    glb = client.post("/v1/sample", json={"what": what, "seed": 21}).content
+    response = client.post("/v1/reconstruct",
+                           files={"file": ("body.glb", glb, "model/gltf-binary")})
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert result["error"]["mean_mm"] < 5.0
+    # The encoder saw the rest body in template order: its input was `rest`.
+    direct = client.post("/v1/reconstruct", json={"what": "shape", "vertices": rest.tolist()})
+    assert np.allclose(result["latent"], direct.json()["latent"], atol=1e-4)

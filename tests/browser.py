@@ -1,0 +1,157 @@
+"""three.js in headless Chromium for tests: load GLBs with tools/glb_viewer.html and read back
+what three.js made of them (its title: the skinned bounding box and counts), or a screenshot.
+
+Needs Debian's `chromium` (`apt-get install chromium`) and npm (three@0.170 is installed once
+into `.cache/three` of the repository root, gitignored). Chromium is driven over the DevTools
+protocol with `websockets` (from uvicorn[standard]): `--dump-dom` with a virtual time budget
+returns before three's Draco worker answers. When something is missing, tests are skipped, or
+fail when the `CI` environment variable is set.
+"""
+
+import base64
+import http.server
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+import urllib.request
+from contextlib import contextmanager
+from functools import partial
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE = ROOT / ".cache" / "three"
+PACKAGE = "three@0.170"
+VIEWER = ROOT / "tools" / "glb_viewer.html"
+
+
+def _unavailable(reason: str):
+    if os.environ.get("CI"):
+        pytest.fail(f"three.js in Chromium unavailable: {reason}")
+    pytest.skip(f"three.js in Chromium unavailable: {reason}")
+
+
+def chromium() -> str:
+    for name in ("chromium", "chromium-browser"):
+        if shutil.which(name):
+            return shutil.which(name)
+    _unavailable("chromium is not installed (apt-get install chromium)")
+
+
+def three_modules() -> Path:
+    modules = CACHE / "node_modules"
+    if (modules / "three" / "package.json").exists():
+        return modules
+    if shutil.which("npm") is None:
+        _unavailable("npm is not installed")
+    CACHE.mkdir(parents=True, exist_ok=True)
+    result = subprocess.run(["npm", "install", "--prefix", str(CACHE), "--no-audit", "--no-fund",
+                             PACKAGE], check=False, capture_output=True, text=True, timeout=300)
+    if result.returncode != 0 or not (modules / "three" / "package.json").exists():
+        _unavailable(f"npm install failed: {result.stderr.strip()[-500:]}")
+    return modules
+
+
+class _Quiet(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+class _Page:
+    """One Chromium tab over the DevTools protocol."""
+
+    def __init__(self, socket):
+        self.socket, self.next_id = socket, 0
+
+    def call(self, method: str, **params) -> dict:
+        self.next_id += 1
+        self.socket.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            message = json.loads(self.socket.recv(timeout=60))
+            if message.get("id") == self.next_id:
+                if "error" in message:
+                    raise RuntimeError(f"{method}: {message['error']}")
+                return message["result"]
+
+    def title(self) -> str:
+        return self.call("Runtime.evaluate", expression="document.title")["result"]["value"]
+
+
+class Viewer:
+    """Serves a folder of GLBs beside the viewer and three.js; `load(name)` opens one."""
+
+    def __init__(self, folder: Path, page: _Page, port: int):
+        self.folder, self.page, self.port = folder, page, port
+
+    def load(self, data: bytes, name: str = "asset.glb", checker: bool = False,
+             seconds: float = 60.0) -> dict:
+        """three.js's report on a GLB: {"min", "max" (skinned box), "meshes", "skinned",
+        "vertices", "uvs", "bones"}; raises on a loader error."""
+        (self.folder / name).write_bytes(data)
+        query = f"f={name}" + ("&tex=checker" if checker else "")
+        self.page.call("Page.navigate", url=f"http://127.0.0.1:{self.port}/glb_viewer.html?{query}")
+        deadline = time.time() + seconds
+        while time.time() < deadline:
+            title = self.page.title()
+            if title.startswith("done "):
+                return json.loads(title[5:])
+            if title.startswith("error "):
+                raise AssertionError(f"three.js could not load {name}: {title[6:]}")
+            time.sleep(0.1)
+        raise AssertionError(f"three.js did not finish loading {name} in {seconds} s")
+
+    def screenshot(self, path: Path) -> None:
+        data = self.page.call("Page.captureScreenshot", format="png")["data"]
+        Path(path).write_bytes(base64.b64decode(data))
+
+
+@contextmanager
+def viewer():
+    """A Chromium tab on a local server of a temporary folder holding the viewer and three."""
+    from websockets.sync.client import connect
+
+    binary, modules = chromium(), three_modules()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "site"
+        folder.mkdir()
+        shutil.copy(VIEWER, folder / "glb_viewer.html")
+        (folder / "node_modules").symlink_to(modules)
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
+                                                 partial(_Quiet, directory=str(folder)))
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        process = subprocess.Popen(
+            [binary, "--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
+             "--use-angle=swiftshader", "--window-size=900,600", "--remote-debugging-port=0",
+             f"--user-data-dir={tmp}/profile", "about:blank"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            port = None
+            deadline = time.time() + 60
+            while port is None and time.time() < deadline:
+                line = process.stderr.readline()
+                found = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
+                if found:
+                    port = int(found.group(1))
+                elif not line and process.poll() is not None:
+                    break
+            if port is None:
+                raise RuntimeError("Chromium did not open its DevTools port")
+            threading.Thread(target=lambda: process.stderr.read(), daemon=True).start()
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as response:
+                target = next(t for t in json.load(response) if t["type"] == "page")
+            with connect(target["webSocketDebuggerUrl"], max_size=None) as socket:
+                yield Viewer(folder, _Page(socket), server.server_address[1])
+        finally:
+            process.terminate()
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+            server.shutdown()
+            server.server_close()
