@@ -146,7 +146,11 @@ def viewer():
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as response:
                 target = next(t for t in json.load(response) if t["type"] == "page")
             with connect(target["webSocketDebuggerUrl"], max_size=None) as socket:
-                yield Viewer(folder, _Page(socket), server.server_address[1])
+                page = _Page(socket)
+                # the viewer's 900 x 600 canvas: headless windows keep room for absent toolbars
+                page.call("Emulation.setDeviceMetricsOverride", width=900, height=600,
+                          deviceScaleFactor=1, mobile=False)
+                yield Viewer(folder, page, server.server_address[1])
         finally:
             process.terminate()
             try:
