@@ -469,9 +469,13 @@ def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarra
     affine = np.empty((template.bone_count, 3, 4))  # x -> R_j x + (posed_j - R_j head_j)
     affine[:, :, :3] = bone_world
     affine[:, :, 3] = posed - np.einsum("jab,jb->ja", bone_world, heads)
-    rows = (template.skin_matrix if skin_matrix is None else skin_matrix) @ affine.reshape(-1, 12)
-    rows = rows.reshape(-1, 3, 4)
-    return np.einsum("vab,vb->va", rows[:, :, :3], vertices) + rows[:, :, 3]
+    weights = template.skin_matrix if skin_matrix is None else skin_matrix
+    rows = np.ascontiguousarray((weights @ affine.reshape(-1, 12)).T)  # (12, V) planes
+    x, y, z = np.ascontiguousarray(vertices.T, dtype=np.float64)
+    out = np.empty((len(vertices), 3))
+    for a in range(3):  # planes, not einsum over (V, 3, 4): a third of the time
+        out[:, a] = rows[4 * a] * x + rows[4 * a + 1] * y + rows[4 * a + 2] * z + rows[4 * a + 3]
+    return out
 
 
 def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
@@ -714,13 +718,18 @@ class _Primitives:
                                                    _ELEMENT_ARRAY_BUFFER)}
 
     def _skin_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """JOINTS and WEIGHTS per glTF vertex, built once per template and options."""
         skin, vertex = self.skin, self.order.vertex
-        joint_dtype = np.uint8 if len(skin.bones) <= 2**8 else np.uint16
-        joints, weights = skin.joints[vertex], skin.weights[vertex]
-        if self.quantized or self.compress == "draco":
-            weights = quantize_weights(weights)
-            joints = np.where(weights > 0, joints, 0)
-        return joints.astype(joint_dtype), weights
+        key = (id(skin), id(self.order), self.quantized or self.compress == "draco")
+        cache = self.template._shared
+        if key not in cache:
+            joint_dtype = np.uint8 if len(skin.bones) <= 2**8 else np.uint16
+            joints, weights = skin.joints[vertex], skin.weights[vertex]
+            if key[2]:
+                weights = quantize_weights(weights)
+                joints = np.where(weights > 0, joints, 0)
+            cache[key] = joints.astype(joint_dtype), weights
+        return cache[key]
 
     def add(self, rest: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray | None]:
         """The primitive of one body from its (V, 3) glTF-axes rest vertices and normals (in

@@ -132,14 +132,14 @@ def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
                                for joint, ibm in zip(skin["joints"], inverse_bind)])
     positions = attribute_values(gltf, binary, attributes["POSITION"])
     points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
-    posed = np.zeros_like(positions)
+    blended = np.zeros((len(positions), 16))  # the weighted sum of the joint matrices
+    flat = joint_matrices.reshape(-1, 16)
     for k in range(sum(name.startswith("JOINTS_") for name in attributes)):
         joints = accessor_array(gltf, binary, attributes[f"JOINTS_{k}"]).astype(np.int64)
         weights = attribute_values(gltf, binary, attributes[f"WEIGHTS_{k}"])
         for slot in range(4):
-            moved = np.einsum("vij,vj->vi", joint_matrices[joints[:, slot]], points)[:, :3]
-            posed += weights[:, slot, None] * moved
-    return posed
+            blended += weights[:, slot, None] * flat[joints[:, slot]]
+    return np.einsum("vij,vj->vi", blended.reshape(-1, 4, 4), points)[:, :3]
 
 
 def human_mesh_nodes(gltf: dict) -> list[int]:

@@ -21,11 +21,11 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from model.bundle import load_bundle  # noqa: E402
-from model.humans import HumanModel  # noqa: E402
-from model.rig import Rig  # noqa: E402
-from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate  # noqa: E402
-from service.gltf import (  # noqa: E402
+from model.bundle import load_bundle
+from model.humans import HumanModel
+from model.rig import Rig
+from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate
+from service.gltf import (
     COMPRESSIONS,
     GlbOptions,
     GlbTemplate,
@@ -34,7 +34,7 @@ from service.gltf import (  # noqa: E402
     encode_humans,
     layout_offsets,
 )
-from service.routes.sample import human_geometries  # noqa: E402
+from service.routes.sample import human_geometries
 
 
 def bodies(humans: HumanModel, seed: int, count: int):
