@@ -120,13 +120,14 @@ def global_matrices(gltf: dict) -> dict[int, np.ndarray]:
     return matrices
 
 
-def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+def engine_skinning(gltf: dict, binary: bytes, mesh_node: int,
+                    matrices: dict | None = None) -> np.ndarray:
     """Posed vertices (V, 3) as the glTF spec says an engine computes them: per influence, the
     joint's global matrix times its inverse bind matrix, blended by the weights."""
     node = gltf["nodes"][mesh_node]
     skin = gltf["skins"][node["skin"]]
     attributes = gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
-    matrices = global_matrices(gltf)
+    matrices = global_matrices(gltf) if matrices is None else matrices
     inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
     joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
                                for joint, ibm in zip(skin["joints"], inverse_bind)])
@@ -632,13 +633,18 @@ def test_four_refitted_influences_beat_the_largest_four(tiny_shapes, tiny_poses,
     bones, weights = refit4
     assert bones.shape == weights.shape == (VERTICES, 4)
     assert weights.min() >= 0 and np.abs(weights.sum(1) - 1).max() < 1e-9
-    full = Rig.from_sparse_weights(names, parents, t["skin_indices"], t["skin_weights"])
     dense = dense_weights(t["skin_indices"], t["skin_weights"], BONES)
-    rigs = {"refit4": Rig.from_sparse_weights(names, parents, bones, weights)}
+    # Only vertices with more than 4 influences can move: pose just those.
+    many = (dense > 0).sum(1) > 4
+    full = Rig.from_sparse_weights(names, parents, t["skin_indices"][many],
+                                   t["skin_weights"][many])
+    rigs = {"refit4": Rig.from_sparse_weights(names, parents, bones[many], weights[many])}
     for keep in (4, 8):
-        rigs[keep] = Rig.from_sparse_weights(names, parents, *truncate(dense, keep))
-    train = tiny_poses.quats[tiny_poses.split("train")][::4]
-    body, heads = np.array(tiny_shapes.vertices[:2]), np.array(tiny_shapes.bone_heads[:2])
+        rigs[keep] = Rig.from_sparse_weights(names, parents,
+                                             *truncate(dense[many], keep))
+    train = tiny_poses.quats[tiny_poses.split("train")][::2]
+    body = np.array(tiny_shapes.vertices[:2])[:, many]
+    heads = np.array(tiny_shapes.bone_heads[:2])
     error = {name: skinning_error_mm(full, rig, body, heads, train)["max_mm"]
              for name, rig in rigs.items()}
     print(error)
@@ -740,7 +746,8 @@ def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout)
         assert holder in scene and holder not in skin["joints"]
         holders.add(holder)
     assert len(holders) == 64
-    meshes = [engine_skinning(gltf, binary, node) for node in human_mesh_nodes(gltf)]
+    matrices = global_matrices(gltf)
+    meshes = [engine_skinning(gltf, binary, node, matrices) for node in human_mesh_nodes(gltf)]
     trees = [cKDTree(m) for m in meshes]
     boxes = np.array([[m[:, 0].min(), m[:, 0].max(), m[:, 2].min(), m[:, 2].max()]
                       for m in meshes])
