@@ -673,6 +673,19 @@ def test_four_influences_in_the_file(tiny_shapes, bodies, refit4):
     assert np.abs(engine - reference).max() < 1e-5
 
 
+def test_bundle_assets_carry_the_refitted_skin(tiny_shapes, tiny_poses, tiny_data):
+    from model.bundle import make_assets
+
+    regressor = np.load(tiny_data / "shapes" / "regressor.npy")
+    train = tiny_poses.quats[tiny_poses.split("train")][::8]
+    assets = make_assets(tiny_shapes.template, regressor, train)
+    assert assets["skin4_indices"].shape == assets["skin4_weights"].shape == (VERTICES, 4)
+    assert "skin4_indices" not in make_assets(tiny_shapes.template, regressor)
+    template4 = GlbTemplate.from_assets({k: v.numpy() for k, v in assets.items()},
+                                        tiny_shapes.template["bone_names"])
+    assert template4.skin(4).fit == "refit" and template4.skin(8).fit == "largest"
+
+
 # ---- the humanoid skeleton ----------------------------------------------------------------
 
 def test_humanoid_map_names_every_required_bone(template):
