@@ -570,7 +570,8 @@ class _Builder:
         self.views.append({"buffer": 0, "byteOffset": self._append(data), "byteLength": len(data)})
         return len(self.views) - 1
 
-    def view(self, array: np.ndarray, target: int | None = None, stride: int | None = None) -> int:
+    def view(self, array: np.ndarray, target: int | None = None, stride: int | None = None,
+             filter: str | None = None) -> int:
         array = np.ascontiguousarray(array)
         data = memoryview(array).cast("B")
         if self.meshopt and target is not None:
@@ -588,6 +589,8 @@ class _Builder:
                         "buffer": 0, "byteOffset": self._append(encoded),
                         "byteLength": len(encoded), "byteStride": stride, "count": len(array),
                         "mode": mode}}}
+            if filter is not None:
+                view["extensions"][_MESHOPT]["filter"] = filter
             if target == _ARRAY_BUFFER:
                 view["byteStride"] = stride
             self.fallback_length += data.nbytes + (-data.nbytes % 4)
@@ -603,13 +606,14 @@ class _Builder:
 
     def accessor(self, array: np.ndarray, target: int | None = None, bounds: bool = False,
                  view: int | None = None, width: int | None = None,
-                 normalized: bool = False) -> int:
+                 normalized: bool = False, filter: str | None = None) -> int:
         """An accessor over `array` (N, k) or (N,), in a new view unless one is given; `width`
         below k reads the first `width` components of padded rows (the view's byteStride)."""
         stored = math.prod(array.shape[1:])
         width = width or stored
         if view is None:
-            view = self.view(array, target, array.itemsize * stored if width != stored else None)
+            view = self.view(array, target, array.itemsize * stored if width != stored else None,
+                             filter)
         accessor = {"bufferView": view, "componentType": _COMPONENT_TYPES[array.dtype],
                     "count": len(array), "type": _TYPES[width]}
         if normalized:
@@ -743,8 +747,17 @@ class _Primitives:
         if self.quantized:
             quantized, dequantize = quantize_positions(positions)
             position = builder.accessor(quantized, _ARRAY_BUFFER, bounds=True, width=3)
-            normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
-                                      normalized=True)
+            if self.compress == "meshopt":  # octahedral 8-bit normals: 44 -> 30 kB a body
+                import meshopt
+
+                padded = np.zeros((len(normals), 4), dtype=np.float32)
+                padded[:, :3] = normals
+                octahedral = meshopt.encode_filter_oct(padded, 4, 8).view(np.int8)
+                normal = builder.accessor(octahedral, _ARRAY_BUFFER, width=3, normalized=True,
+                                          filter="OCTAHEDRAL")
+            else:
+                normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
+                                          normalized=True)
         else:
             position = builder.accessor(positions, _ARRAY_BUFFER, bounds=True)
             normal = builder.accessor(normals, _ARRAY_BUFFER)

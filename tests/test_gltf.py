@@ -75,7 +75,7 @@ def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
 
         data = binary[compressed["byteOffset"]:compressed["byteOffset"] + compressed["byteLength"]]
         rows = meshopt.decode_gltf_buffer(data, compressed["count"], compressed["byteStride"],
-                                          compressed["mode"])
+                                          compressed["mode"], compressed.get("filter"))
         raw, start = np.ascontiguousarray(rows).view(np.uint8).reshape(-1).tobytes(), 0
     else:
         raw, start = binary, view["byteOffset"]
@@ -604,6 +604,8 @@ def test_compressed_humans_skin_like_the_plain_one(template, bodies):
     positions are 16-bit (0.03 mm) and their weights 8-bit (measured: 0.38 mm at most)."""
     plain, binary = read_glb(encode_humans(template, bodies[:1]))
     reference = engine_skinning(plain, binary, human_mesh_nodes(plain)[0])[:VERTICES]
+    plain_attributes = plain["meshes"][0]["primitives"][0]["attributes"]
+    plain_normals = accessor_array(plain, binary, plain_attributes["NORMAL"])[:VERTICES]
     for compress in ("quantize", "meshopt"):
         gltf, data = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
         (mesh_node,) = human_mesh_nodes(gltf)
@@ -611,6 +613,12 @@ def test_compressed_humans_skin_like_the_plain_one(template, bodies):
         engine = engine_skinning(gltf, data, mesh_node)
         distance = np.linalg.norm(engine - reference[index], axis=1)
         assert distance.max() < 1e-3, (compress, distance.max())
+        # 8-bit normals (octahedral under meshopt): within 2 degrees of the float ones
+        attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+        normals = attribute_values(gltf, data, attributes["NORMAL"])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        cosine = (normals * plain_normals[index]).sum(1)
+        assert np.degrees(np.arccos(np.clip(cosine, -1, 1))).max() < 2.0, compress
 
 
 # ---- 4 influences -------------------------------------------------------------------------
