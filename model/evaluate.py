@@ -23,7 +23,15 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from model import realism
-from model.baselines import GanPrior, LinearGaussian, PcaPrior, Prior, VaePrior, train_vae
+from model.baselines import (
+    CodeGaussianPrior,
+    GanPrior,
+    LinearGaussian,
+    PcaPrior,
+    Prior,
+    VaePrior,
+    train_vae,
+)
 from model.bundle import load_bundle
 from model.data.io import write_json
 from model.measure import BodyMeasure
@@ -35,6 +43,9 @@ from model.train import TrainConfig, TrainingData, train
 BASELINES = ("pca", "geometry", "vae")
 FEATURE_COMPONENTS = 64  # shape features: PCA coordinates in mm
 FEATURE_VERTEX_STRIDE = 4  # ... over every 4th vertex, which keeps the stored basis small
+WHITENED_COMPONENTS = 16  # the second shape space: the test bodies' leading directions, whitened
+SPREAD_DIRECTIONS = 32  # the test bodies' principal directions along which spreads are compared
+MEASURES = ("height_m", "waist_m", "mass_kg")
 POSE_FEATURE_BONES = [*CANONICAL_JOINTS, "finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R"]
 LIMIT_MARGIN_RAD = np.deg2rad(5.0)
 RANGE_QUANTILES = (0.01, 0.99)
@@ -86,6 +97,21 @@ class Reference:
                        for name, v in self.test_measures.items()}
         self.real_noise_mm = self.noise(self.test_vertices).mean().item()
         self.test_shape_features = self.shape_features(self.test_vertices)
+        # PCA-64 in mm is dominated by one direction (92% of its variance), where a dropped
+        # mode can hide: the second space scales the test bodies' 16 leading directions to
+        # unit variance, the third z-scores the measurements.
+        test_input = self._feature_input(self.test_vertices)
+        self.whitened = LinearGaussian.fit(test_input, min(WHITENED_COMPONENTS,
+                                                           len(test_input) - 1), settings.seed)
+        self.test_whitened = self.whitened_features(self.test_vertices)
+        self.measure_mean = {k: v.mean() for k, v in self.test_measures.items()}
+        self.measure_std = {k: v.std() for k, v in self.test_measures.items()}
+        self.test_measure_features = self.measure_features(self.test_measures)
+        self.spread_input = test_input
+        # Memorisation: distances to training bodies outside `pick`, as many as test bodies.
+        rest = np.setdiff1d(train_index, pick)[:len(self.test_vertices)]
+        self.memory_features = self.shape_features(torch.from_numpy(
+            np.array(shapes.vertices[np.sort(rest)]))) if len(rest) else None
         self.test_pose_features = self.pose_features(self.posed_heads(self.test_rotations))
         self.train_pose_features = self.pose_features(self.posed_heads(self.train_rotations))
 
@@ -94,6 +120,19 @@ class Reference:
 
     def shape_features(self, vertices: torch.Tensor) -> torch.Tensor:
         return self.features.project(self._feature_input(vertices))
+
+    def whitened_features(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.whitened.project(self._feature_input(vertices)) / self.whitened.std
+
+    def measure_features(self, measures: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.stack([(measures[k] - self.measure_mean[k]) / self.measure_std[k]
+                            for k in MEASURES], 1)
+
+    def spread(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(SPREAD_DIRECTIONS,) the bodies' spread over the test bodies' along the latter's
+        principal directions."""
+        return realism.spread_along_directions(self.spread_input, self._feature_input(vertices),
+                                               SPREAD_DIRECTIONS)["spread"]
 
     def noise(self, vertices: torch.Tensor) -> torch.Tensor:
         """(B,) mean surface noise per body, in mm, in chunks to bound memory."""
@@ -134,8 +173,20 @@ def reconstruction(prior: Prior, ref: Reference) -> dict[str, float]:
 
 
 def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref: Reference,
-                 settings: Settings) -> dict[str, float]:
-    result = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
+                 settings: Settings) -> dict[str, dict]:
+    """Distribution metrics in the three shape spaces, and the statistics of the measurements:
+    KS against the test bodies, tail fractions, memorisation, plausibility."""
+    features = ref.shape_features(vertices)
+    result = distribution(features, ref.test_shape_features, settings)
+    result.update({f"ks_{k.split('_')[0]}": realism.ks_statistic(measures[k], ref.test_measures[k])
+                   for k in MEASURES})
+    result.update(realism.tail_fractions(measures, ref.test_measures))
+    if ref.memory_features is not None:
+        # Median distance to the nearest training body over that to the nearest test body:
+        # near 1 when samples are no closer to what was trained on than to fresh bodies.
+        result["memorisation"] = (realism.nearest_distances(features, ref.memory_features)
+                                  .median() / realism.nearest_distances(
+                                      features, ref.test_shape_features).median()).item()
     result.update(
         noise_ratio=ref.noise(vertices).mean().item() / ref.real_noise_mm,
         asymmetry_mm=realism.asymmetry_mm(vertices, ref.mirror).mean().item(),
@@ -143,8 +194,14 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
         height_mean_m=measures["height_m"].mean().item(),
         height_std_m=measures["height_m"].std().item(),
         mass_mean_kg=measures["mass_kg"].mean().item(),
-        mass_std_kg=measures["mass_kg"].std().item())
-    return result
+        mass_std_kg=measures["mass_kg"].std().item(),
+        waist_mean_m=measures["waist_m"].mean().item())
+    return {"shapes": result,
+            "shapes_whitened16": distribution(ref.whitened_features(vertices), ref.test_whitened,
+                                              settings),
+            "shapes_measures": distribution(ref.measure_features(measures),
+                                            ref.test_measure_features, settings),
+            "shape_spread": [round(x, 4) for x in ref.spread(vertices).tolist()]}
 
 
 def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings,
@@ -193,12 +250,12 @@ class TrainingSet:
 
 def configs_of(bundle) -> tuple[ModelConfig, TrainConfig]:
     config = bundle.manifest["training"]["config"]
-    return ModelConfig(**config["model"]), TrainConfig(**config["train"])
+    return ModelConfig.from_dict(config["model"]), TrainConfig(**config["train"])
 
 
 def load_methods(args, bundle, data: TrainingData, model_config: ModelConfig,
                  train_config: TrainConfig) -> list[Prior]:
-    methods: list[Prior] = [GanPrior("dspp", bundle.model)]
+    methods: list[Prior] = [GanPrior("dspp", bundle.model), CodeGaussianPrior(bundle.model, data)]
     wanted = [b for b in args.baselines.split(",") if b]
     unknown = sorted(set(wanted) - set(BASELINES))
     if unknown:
@@ -286,6 +343,13 @@ SHAPE_COLUMNS = [("shape_mean_mm", "rec. mean (mm)", 2), ("shape_p95_mm", "rec. 
                  ("density", "density", 3), ("coverage", "coverage", 3), ("mmd", "MMD²", 4),
                  ("noise_ratio", "noise / real", 3), ("asymmetry_mm", "asym. (mm)", 2),
                  ("in_range", "in range", 3)]
+SPACE_COLUMNS = [("precision", "precision", 3), ("recall", "recall", 3), ("density", "density", 3),
+                 ("coverage", "coverage", 3), ("mmd", "MMD²", 4)]
+MEASURE_COLUMNS = [("height_mean_m", "height (m)", 3), ("waist_mean_m", "waist (m)", 3),
+                   ("mass_mean_kg", "mass (kg)", 1), ("ks_height", "KS height", 3),
+                   ("ks_waist", "KS waist", 3), ("ks_mass", "KS mass", 3),
+                   ("bmi_above_p95", "BMI > p95", 3), ("bmi_below_p5", "BMI < p5", 3),
+                   ("short_heavy", "short & heavy", 3), ("memorisation", "memorisation", 2)]
 POSE_COLUMNS = [("pose_mean_deg", "rec. (deg)", 2), ("precision", "precision", 3),
                 ("recall", "recall", 3), ("density", "density", 3), ("coverage", "coverage", 3),
                 ("mmd", "MMD²", 4), ("apd_mm", "APD (mm)", 1),
@@ -301,8 +365,34 @@ def table(rows: dict[str, dict], columns) -> str:
     return "\n".join(lines)
 
 
+def spread_plot(results: dict, out: Path) -> Path:
+    """Each method's spread over the test bodies' along their principal directions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    for name, r in results.items():
+        spread = r["shape_spread"]
+        ax.plot(range(1, len(spread) + 1), spread, marker="o", markersize=3, label=name,
+                linestyle="--" if name == TrainingSet.name else "-")
+    ax.axhspan(0.9, 1.1, color="0.9", zorder=0)
+    ax.axhline(1.0, color="0.5", linewidth=0.8)
+    ax.set(xlabel="principal direction of the test bodies", ylabel="spread / real spread",
+           title="Sample spread per principal direction (shaded: 0.9-1.1)")
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    path = out / "shape_spread.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def write_report(out: Path, results: dict, info: dict) -> Path:
     shape_rows = {name: {**r.get("reconstruction", {}), **r["shapes"]} for name, r in results.items()}
+    whitened_rows = {name: r["shapes_whitened16"] for name, r in results.items()}
+    measure_rows = {name: r["shapes_measures"] for name, r in results.items()}
     pose_rows = {name: {**r.get("reconstruction", {}), **r["poses"]} for name, r in results.items()}
     in_domain = {name: r["poses_vs_train"] for name, r in results.items() if "poses_vs_train" in r}
     text = f"""# Evaluation: {info['bundle_id']}
@@ -323,6 +413,28 @@ vertex, fitted on training bodies (`shape_features.safetensors`). Noise / real: 
 component of the uniform mesh Laplacian over that of the test bodies ({info['real_noise_mm']:.3f}
 mm). Asym.: mean distance between a vertex and its mirrored left/right twin. In range: the
 fraction whose height, waist and mass all lie inside the test set's 1st-99th percentiles.
+The first row is real: training bodies against the test bodies, the ceiling of every column.
+
+In that space one direction holds 92% of the variance, so a dropped mode can hide. The same
+metrics in the test bodies' first {info['whitened_components']} principal directions, each
+scaled to unit variance, where every direction counts:
+
+{table(whitened_rows, SPACE_COLUMNS)}
+
+And in height, waist and mass, z-scored by the test bodies:
+
+{table(measure_rows, SPACE_COLUMNS)}
+
+Measurements: means, two-sample Kolmogorov-Smirnov statistics against the test bodies, the
+fractions in the test bodies' tails (BMI above their 95th and below their 5th percentile; shorter
+than their 10th height percentile with a BMI above their 90th: a real set has 0.05, 0.05 and
+{info['real_short_heavy']:.3f}), and memorisation (median distance of a sample to the nearest of
+{info['memory_bodies']} training bodies over that to the nearest of the test bodies, in the
+PCA-64 space; near 1 means samples are no closer to what was trained on than to fresh bodies):
+
+{table(shape_rows, MEASURE_COLUMNS)}
+
+![spread per direction](shape_spread.png)
 
 ## Poses
 
@@ -392,12 +504,13 @@ def evaluate(args) -> dict:
         # The test clips are motions no method saw: methods are compared in-domain too.
         poses, in_domain = score_poses(rotations, ref, settings, against_training=prior is not None)
         results[name] = {"reconstruction": rec, "poses": poses,
-                         "shapes": score_shapes(vertices, body_measures, ref, settings)}
+                         **score_shapes(vertices, body_measures, ref, settings)}
         if in_domain is not None:
             results[name]["poses_vs_train"] = in_domain
     args.out.mkdir(parents=True, exist_ok=True)
     contact_sheets(drawn, ref, args.out, settings.sheet_columns)
     histograms(measures, args.out)
+    spread_plot(results, args.out)
     save_file({"mean_mm": ref.features.mean, "components": ref.features.components,
                "vertex_index": ref.feature_index}, args.out / "shape_features.safetensors")
     info = {"bundle": str(args.bundle), "bundle_id": bundle.bundle_id,
@@ -405,6 +518,10 @@ def evaluate(args) -> dict:
             "test_shapes": len(ref.test_vertices), "test_poses": len(ref.test_rotations),
             "samples": settings.samples, "seed": settings.seed, "k": settings.k,
             "feature_components": len(ref.features.components),
+            "whitened_components": len(ref.whitened.components),
+            "memory_bodies": 0 if ref.memory_features is None else len(ref.memory_features),
+            "real_short_heavy": realism.tail_fractions(ref.test_measures,
+                                                       ref.test_measures)["short_heavy"],
             "real_noise_mm": ref.real_noise_mm, "capsules": ref.capsules.names,
             "test_clips": ", ".join(sorted(set(data.poses.clip[data.poses.split("test")]))),
             "train_poses": len(ref.train_rotations),
@@ -413,6 +530,245 @@ def evaluate(args) -> dict:
     write_json(args.out / "metrics.json", {"info": info, "results": results})
     write_report(args.out, results, info)
     return results
+
+
+# --- poses by category, on held-out clips (issue 11) ---------------------------------------
+
+POSE_SAMPLES = 10_000
+HELD_OUT_CAP = 2_000  # held-out frames per category, drawn at random, to bound the k-NN cost
+
+
+def nearest_labels(points: torch.Tensor, reference: torch.Tensor, labels: torch.Tensor,
+                   chunk: int = 1024) -> torch.Tensor:
+    """(N,) label of each point's nearest reference point."""
+    return torch.cat([labels[torch.cdist(part, reference).argmin(1)]
+                      for part in points.split(chunk)])
+
+
+def knn_radii_chunked(points: torch.Tensor, k: int, chunk: int = 1024) -> torch.Tensor:
+    """`realism.knn_radii` in row chunks: 10,000 points would need an 800 MB distance matrix."""
+    return torch.cat([torch.cdist(part, points).kthvalue(k + 1, dim=1).values
+                      for part in points.split(chunk)])
+
+
+def coverage_recall(real: torch.Tensor, fake: torch.Tensor, k: int) -> tuple[float, float]:
+    """Coverage (the fraction of real k-NN balls holding a generated point) and recall (the
+    fraction of real points inside the generated set's k-NN balls) of (N, D) real features by
+    (M, D) generated ones, as in model/realism.py, without an (M, M) matrix."""
+    real, fake = real.double(), fake.double()
+    real_radii, fake_radii = knn_radii_chunked(real, k), knn_radii_chunked(fake, k)
+    covered = torch.zeros(len(real), dtype=torch.bool)
+    recalled = torch.zeros(len(real), dtype=torch.bool)
+    for part, radii in zip(fake.split(1024), fake_radii.split(1024), strict=True):
+        distances = torch.cdist(part, real)  # (m, N)
+        covered |= (distances <= real_radii[None]).any(0)
+        recalled |= (distances <= radii[:, None]).any(0)
+    return covered.double().mean().item(), recalled.double().mean().item()
+
+
+class PoseSpace:
+    """Poses on a bundle's mean body: joint-position features (m, root at the origin, no
+    heading: the canonical poses carry none), rotation vectors and capsule penetration."""
+
+    def __init__(self, bundle):
+        from model.humans import HumanModel
+
+        self.humans = HumanModel(bundle)
+        mean = self.humans.mean_shape
+        self.rig = self.humans.rig
+        self.heads = mean.bone_heads[0]
+        names = list(bundle.manifest["bone_names"])
+        self.feature_bones = torch.tensor([names.index(b) for b in POSE_FEATURE_BONES])
+        self.capsules = realism.build_capsules(names, self.heads, mean.rest_vertices[0])
+
+    def posed_heads(self, rotations: torch.Tensor) -> torch.Tensor:
+        quats = matrix_to_quat(rotations)
+        heads = self.heads.expand(len(quats), -1, -1)
+        return torch.cat([self.rig.forward_kinematics(h, self.rig.bone_rotations(q))[1]
+                          for h, q in zip(heads.split(2048), quats.split(2048), strict=True)])
+
+    def features(self, heads: torch.Tensor) -> torch.Tensor:
+        return (heads[:, self.feature_bones] - heads[:, :1]).flatten(1)
+
+
+def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
+                             samples: int = POSE_SAMPLES, k: int = 5, seed: int = 0) -> dict:
+    """Per category of the pose data set: reconstruction of its held-out (test) clips through
+    the pose auto-encoder (degrees per joint; mm of joint positions on the mean body), and the
+    coverage and recall of those clips by `samples` samples of the whole prior (each sample's
+    category drawn in proportion to the training frames, for a bundle with categories); for a
+    bundle with categories also by `samples` samples of that category alone, with their share
+    beyond the category's learned rotation limits and their capsule penetration next to the
+    category's training rate. As a ceiling, as many random training poses as samples stand in
+    for the samples ("training data" columns)."""
+    from model.data.poses import PoseData
+
+    bundle = load_bundle(bundle_dir)
+    poses = PoseData(poses_dir or bundle.manifest["training"]["config"]["train"]["poses"])
+    space = PoseSpace(bundle)
+    net = space.humans.net
+    conditional = space.humans.conditional
+    bundle_names = space.humans.categories.names if conditional else []
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+
+    def draw(count: int, label: int | None, labels=None) -> torch.Tensor:
+        z = torch.randn(count, net.config.pose_noise, generator=generator)
+        with torch.no_grad():
+            if not conditional:
+                return net.pose_ae.decode(net.pose_gen(z))
+            if labels is None:
+                labels = torch.full((count,), label, dtype=torch.long)
+            return net.pose_ae.decode(net.pose_gen(z, labels))
+
+    train_index, test_index = poses.split("train"), poses.split("test")
+    rotations = quat_to_matrix(torch.from_numpy(poses.quats))
+    category = poses.category
+    names = poses.category_names
+    train_frames = np.array([(category[train_index] == c).sum() for c in range(len(names))])
+    if conditional:
+        weights = np.array([train_frames[names.index(n)] if n in names else 0
+                            for n in bundle_names], dtype=float)
+        labels = torch.from_numpy(rng.choice(len(bundle_names), samples, p=weights / weights.sum()))
+        mixture = draw(samples, None, labels)
+    else:
+        mixture = draw(samples, None)
+    mixture_heads = space.posed_heads(mixture)
+    mixture_features = space.features(mixture_heads)
+    train_rot = rotations[train_index]
+    train_heads = space.posed_heads(train_rot)
+    # The ceiling: as many training poses as samples, drawn at random, as if they were samples.
+    ceiling = torch.from_numpy(rng.choice(len(train_index), min(samples, len(train_index)),
+                                          replace=False))
+    ceiling_features = space.features(train_heads[ceiling])
+    ceiling_labels = torch.from_numpy(category[train_index][ceiling.numpy()])
+    limits = realism.rotation_limits(Reference.rotvecs(train_rot), LIMIT_MARGIN_RAD)
+    overall = {
+        "beyond_limits": realism.beyond_limits(Reference.rotvecs(mixture), *limits)
+        .double().mean().item(),
+        "penetration": space.capsules.penetrating(mixture_heads).double().mean().item(),
+        "train_penetration": space.capsules.penetrating(train_heads).double().mean().item(),
+    }
+    rows = {}
+    for c, name in enumerate(names):
+        held = test_index[category[test_index] == c]
+        row = {"test_clips": len(set(poses.clip[held])), "test_poses": len(held),
+               "train_poses": int(train_frames[c])}
+        if len(held) > HELD_OUT_CAP:
+            held = np.sort(rng.choice(held, HELD_OUT_CAP, replace=False))
+        if len(held) > k:
+            real = rotations[held]
+            with torch.no_grad():
+                decoded = net.pose_ae.decode(net.pose_ae.encode(real))
+            real_heads = space.posed_heads(real)
+            real_features = space.features(real_heads)
+            row["rec_deg"] = geodesic_deg(decoded, real).mean().item()
+            row["rec_mm"] = ((space.posed_heads(decoded) - real_heads)[:, space.feature_bones]
+                             .norm(dim=-1).mean().item() * 1000.0)
+            row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
+            row["coverage_train"], row["recall_train"] = coverage_recall(
+                real_features, ceiling_features, k)
+        if conditional and name in bundle_names:
+            own = draw(samples, bundle_names.index(name))
+            own_heads = space.posed_heads(own)
+            # Does the label steer the sample? The share whose nearest training pose is of the
+            # asked category (by chance: the category's share of the training poses).
+            row["nearest_own"] = (nearest_labels(space.features(own_heads), ceiling_features,
+                                                 ceiling_labels) == c).double().mean().item()
+            row["train_share"] = float(train_frames[c] / train_frames.sum())
+            if len(held) > k:
+                row["coverage_own"], row["recall_own"] = coverage_recall(
+                    real_features, space.features(own_heads), k)
+            cat_train = train_index[category[train_index] == c]
+            if len(cat_train):
+                cat_limits = realism.rotation_limits(Reference.rotvecs(rotations[cat_train]),
+                                                     LIMIT_MARGIN_RAD)
+                row["beyond_own_limits"] = realism.beyond_limits(
+                    Reference.rotvecs(own), *cat_limits).double().mean().item()
+                row["beyond_limits"] = realism.beyond_limits(
+                    Reference.rotvecs(own), *limits).double().mean().item()
+                row["penetration"] = space.capsules.penetrating(own_heads).double().mean().item()
+                row["train_penetration"] = space.capsules.penetrating(
+                    train_heads[np.isin(train_index, cat_train)]).double().mean().item()
+        rows[name] = row
+    held = test_index if len(test_index) <= HELD_OUT_CAP * 4 else np.sort(
+        rng.choice(test_index, HELD_OUT_CAP * 4, replace=False))
+    held_features = space.features(space.posed_heads(rotations[held]))
+    overall["coverage"], overall["recall"] = coverage_recall(held_features, mixture_features, k)
+    overall["coverage_train"], overall["recall_train"] = coverage_recall(
+        held_features, ceiling_features, k)
+    return {"bundle": str(bundle_dir), "bundle_id": bundle.bundle_id, "poses": str(poses.root),
+            "conditional": conditional, "samples": samples, "k": k, "seed": seed,
+            "overall": overall, "categories": rows}
+
+
+POSE_CATEGORY_COLUMNS = [
+    ("test_clips", "test clips", 0), ("test_poses", "test poses", 0),
+    ("rec_deg", "rec. (deg)", 1), ("rec_mm", "rec. (mm)", 1),
+    ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
+    ("coverage_train", "coverage (training data)", 3), ("recall_train", "recall (training data)", 3),
+    ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
+    ("nearest_own", "nearest is own", 3), ("train_share", "training share", 3),
+    ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
+    ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3)]
+
+
+def pose_category_report(result: dict) -> str:
+    """Markdown: the overall numbers and one row per category (blank where not measured)."""
+    o = result["overall"]
+    lines = [f"# Poses by category: {result['bundle_id']}", "",
+             f"Pose set `{result['poses']}`; {result['samples']:,} samples per set, k = "
+             f"{result['k']}, seed {result['seed']}; "
+             + ("a bundle with pose categories." if result["conditional"]
+                else "a bundle without pose categories (prior samples only)."), "",
+             (f"Whole prior: coverage {o['coverage']:.3f}, recall {o['recall']:.3f} of all "
+              f"held-out poses (as many training poses: {o['coverage_train']:.3f}, "
+              f"{o['recall_train']:.3f}); {o['beyond_limits']:.1%} beyond the learned rotation "
+              "limits; "
+              f"penetration {o['penetration']:.1%} (training data "
+              f"{o['train_penetration']:.1%})."), ""]
+    used = [c for c in POSE_CATEGORY_COLUMNS
+            if any(c[0] in row for row in result["categories"].values())]
+    lines.append("| category | " + " | ".join(label for _, label, _ in used) + " |")
+    lines.append("| --- |" + " ---: |" * len(used))
+    for name, row in result["categories"].items():
+        cells = [("" if key not in row else f"{row[key]:,.{digits}f}") for key, _, digits in used]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def category_contact_sheet(bundle_dir: Path, out: Path, per_row: int = 8, seed: int = 0) -> Path:
+    """One row per pose category of a bundle with categories: `per_row` samples of that
+    category on the bundle's mean body (seeds 0, 1, ...: as the service draws them)."""
+    from model.data.preview import contact_sheet
+    from model.humans import HumanModel
+
+    humans = HumanModel(load_bundle(bundle_dir))
+    if not humans.conditional:
+        raise ValueError(f"{bundle_dir}: a bundle without pose categories")
+    bodies, titles = [], []
+    seeds = list(range(seed, seed + per_row))
+    for name in humans.categories.names:
+        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, categories=[name]))
+        bodies.append(humans.pose_vertices(humans.mean_shape, poses))
+        titles += [f"{name}, seed {s}" for s in seeds]
+    contact_sheet(torch.cat(bodies).numpy(), humans.faces.numpy(), titles, out, columns=per_row,
+                  title=f"samples per pose category on the mean body, bundle {humans.bundle.bundle_id}")
+    return out
+
+
+def run_pose_categories(args) -> int:
+    """--pose-categories: only the per-category pose evaluation, into args.out."""
+    result = pose_category_evaluation(args.bundle, Path(args.poses) if args.poses else None,
+                                      samples=args.pose_samples, k=args.k, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "poses_by_category.json", result)
+    if result["conditional"]:
+        category_contact_sheet(args.bundle, args.out / "samples_by_category.png")
+    report = pose_category_report(result)
+    (args.out / "poses_by_category.md").write_text(report)
+    print(report)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -436,8 +792,18 @@ def main(argv=None) -> int:
                                                   "(default: the bundle's)")
     parser.add_argument("--quick", action="store_true",
                         help="a smoke run: 200 samples, baselines trained for 20 steps")
+    parser.add_argument("--pose-categories", action="store_true",
+                        help="only the poses per category on held-out clips (reconstruction, "
+                             "coverage and recall, plausibility): poses_by_category.md")
+    parser.add_argument("--pose-samples", type=int, default=POSE_SAMPLES)
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.pose_categories:
+        try:
+            return run_pose_categories(args)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     if args.quick:
         args.samples, args.steps = min(args.samples, 200), args.steps or 20
     args.work = args.work or Path("runs") / f"eval-{args.out.name}"
@@ -449,13 +815,16 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for name, r in results.items():
-        s, p = r["shapes"], r["poses"]
+        s, w, p = r["shapes"], r["shapes_whitened16"], r["poses"]
         print(f"{name:>14}: shapes P {s['precision']:.3f} R {s['recall']:.3f} "
-              f"D {s['density']:.3f} C {s['coverage']:.3f} | poses P {p['precision']:.3f} "
-              f"R {p['recall']:.3f} D {p['density']:.3f} C {p['coverage']:.3f}")
+              f"D {s['density']:.3f} C {s['coverage']:.3f} | whitened P {w['precision']:.3f} "
+              f"R {w['recall']:.3f} D {w['density']:.3f} C {w['coverage']:.3f} | "
+              f"poses P {p['precision']:.3f} R {p['recall']:.3f} D {p['density']:.3f} "
+              f"C {p['coverage']:.3f}")
     print(f"wrote {args.out / 'report.md'}")
     return 0
 
 
 if __name__ == "__main__":
     sys.exit(main())
+

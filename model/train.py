@@ -10,12 +10,15 @@ runs/NAME/state.pt, so `--resume` continues where a killed run last saved.
 """
 
 import argparse
+import contextlib
+import copy
 import csv
+import math
 import os
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from model import realism
 from model.bundle import make_assets, save_bundle
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
@@ -31,22 +35,34 @@ from model.networks import DSPP, ModelConfig
 from model.rotations import geodesic_deg, quat_to_matrix
 
 LOG_COLUMNS = ["step", "seconds", "shape_rec_mm", "pose_rec", "d_shape", "g_shape", "d_pose",
-               "g_pose"]
+               "g_pose", "shape_spread_min", "shape_spread_max", "shape_shift_max",
+               "pose_spread_min", "pose_spread_max", "pose_shift_max"]
 
 
 @dataclass
 class TrainConfig:
+    """Training settings; the defaults are configs/default.toml's (a test keeps them equal)."""
+
     seed: int = 0
     shapes: str = "data/shapes"
     poses: str = "data/poses"
-    steps: int = 20000
+    steps: int = 12000
     batch_size: int = 64
-    lr: float = 1e-3
+    lr: float = 1e-3  # auto-encoders
     beta1: float = 0.9
     beta2: float = 0.999
-    gan_lr: float = 1e-3  # generators and discriminators
-    gan_beta1: float = 0.9
+    gan_lr: float = 2e-4  # generators and discriminators: the DCGAN settings
+    gan_beta1: float = 0.5
+    shape_ae_steps: int = 3000  # the shape auto-encoder trains for these first steps only
+    lr_final: float = 0.05  # every learning rate follows a cosine down to this fraction
+    ema_decay: float = 0.999  # samples come from a moving average of the generator (0: off)
+    r1_gamma: float = 1.0  # gradient penalty on real codes, in standardised units (0: off)
     pose_loss_weight: float = 1.0
+    # The pose GAN conditioned on the pose data set's categories (an extension of the paper;
+    # ModelConfig.pose_categories is set from the data), and training poses drawn with weights
+    # n_category^-pose_balance (0: every pose alike; 1: every category alike).
+    pose_conditioning: bool = True
+    pose_balance: float = 0.5
     save_every: int = 2000
     log_every: int = 50
     pca_bodies: int = 3000
@@ -63,7 +79,7 @@ def load_config(path: Path, overrides: dict | None = None) -> tuple[ModelConfig,
     if overrides and overrides.get("discriminator"):
         model["discriminator"] = overrides["discriminator"]
     try:
-        return ModelConfig(**model), TrainConfig(**train)
+        return ModelConfig.from_dict({**ModelConfig().to_dict(), **model}), TrainConfig(**train)
     except TypeError as error:
         raise ValueError(f"{path}: {error}") from None
 
@@ -97,8 +113,14 @@ class TrainingData:
         raw = self._project(vertices, train)
         self.coeff_std = raw.std(0).clamp_min(1e-8) if len(raw) > 1 else torch.ones(basis_size)
         self.shape_coeffs = raw / self.coeff_std
-        self.pose_rotations = quat_to_matrix(torch.from_numpy(
-            self.poses.quats[self.poses.split("train")]))
+        train_poses = self.poses.split("train")
+        self.pose_rotations = quat_to_matrix(torch.from_numpy(self.poses.quats[train_poses]))
+        self.pose_labels = torch.from_numpy(self.poses.category[train_poses]).long()
+        counts = torch.bincount(self.pose_labels, minlength=len(self.poses.category_names))
+        self.pose_label_prior = counts.double() / counts.sum().clamp_min(1)
+        self.pose_balance = config.pose_balance
+        self.pose_weights = counts.double().clamp_min(1).pow(-config.pose_balance)[
+            self.pose_labels]
         self.fingerprint = {"shapes": self.shapes.meta["fingerprint"],
                             "poses": self.poses.meta["fingerprint"]}
 
@@ -107,10 +129,21 @@ class TrainingData:
                  @ self.basis.T for i in range(0, len(index), chunk)]
         return torch.cat(parts)
 
-    def batch(self, size: int, generator: torch.Generator, device):
+    def batch(self, size: int, generator: torch.Generator, device, with_labels: bool = False):
+        """Random training shapes and poses (and the poses' category labels)."""
         s = torch.randint(len(self.shape_coeffs), (size,), generator=generator)
-        p = torch.randint(len(self.pose_rotations), (size,), generator=generator)
-        return self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
+        if self.pose_balance:
+            p = torch.multinomial(self.pose_weights, size, replacement=True, generator=generator)
+        else:
+            p = torch.randint(len(self.pose_rotations), (size,), generator=generator)
+        batch = self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
+        return (*batch, self.pose_labels[p].to(device)) if with_labels else batch
+
+    def pose_category_info(self) -> dict:
+        """The manifest's `pose_categories`: names in label order, the upright everyday ones,
+        and the clips and frames of each, in all and per split (before mirroring)."""
+        return {"names": list(self.poses.category_names), "everyday": self.poses.everyday,
+                "counts": self.poses.meta.get("categories", {})}
 
 
 # --- one training cycle ----------------------------------------------------------------------
@@ -128,10 +161,10 @@ def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
     return (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
 
 
-def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose):
+def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None):
     """Real and generated inputs of both discriminators: codes, or geometry for the baseline."""
     fake_shape_code = model.shape_gen(z_shape)
-    fake_pose_code = model.pose_gen(z_pose)
+    fake_pose_code = model.pose_gen(z_pose, labels)  # the real poses' categories, if conditioned
     if model.config.discriminator == "code":
         return ((model.shape_ae.encoder(coeffs), fake_shape_code),
                 (model.pose_ae.encode(rotations), fake_pose_code))
@@ -153,8 +186,9 @@ def average_gradients(parameters) -> None:
 class Optimisers:
     def __init__(self, model: DSPP, config: TrainConfig):
         def adam(modules, lr, beta1):
-            params = [p for m in modules for p in m.parameters()]
-            return torch.optim.Adam(params, lr=lr, betas=(beta1, config.beta2), foreach=True)
+            """One parameter group per network (shape, pose): their schedules may differ."""
+            groups = [{"params": list(m.parameters())} for m in modules]
+            return torch.optim.Adam(groups, lr=lr, betas=(beta1, config.beta2), foreach=True)
 
         self.ae = adam([model.shape_ae, model.pose_ae], config.lr, config.beta1)
         self.d = adam([model.shape_disc, model.pose_disc], config.gan_lr, config.gan_beta1)
@@ -175,33 +209,106 @@ def update(optimiser: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     optimiser.step()
 
 
+def discriminator_loss(disc, real: torch.Tensor, fake: torch.Tensor, r1_gamma: float,
+                       labels: torch.Tensor | None = None):
+    """-log psi(real) - log(1 - psi(fake)), plus R1 (Mescheder et al. 2018): gamma / 2 times the
+    squared gradient norm of the logit at real inputs, taken in the discriminator's standardised
+    units so that one gamma suits both domains whatever their code scale."""
+    if r1_gamma <= 0:
+        return F.softplus(-disc(real, labels)).mean() + F.softplus(disc(fake, labels)).mean()
+    real = real.detach().requires_grad_(True)
+    logits = disc(real, labels)
+    (grad,) = torch.autograd.grad(logits.sum(), real, create_graph=True)
+    penalty = (grad.flatten(1) * disc.code_std).pow(2).sum(1).mean()
+    return (F.softplus(-logits).mean() + F.softplus(disc(fake, labels)).mean()
+            + 0.5 * r1_gamma * penalty)
+
+
+class GeneratorAverage:
+    """An exponential moving average of both generators' weights (Karras et al. 2018). The
+    averaged generators are the ones that sample: in the logs, the held-out metrics and the
+    bundle; the live ones keep training."""
+
+    def __init__(self, model: DSPP, decay: float):
+        self.decay = decay
+        self.shape = copy.deepcopy(model.shape_gen).requires_grad_(False)
+        self.pose = copy.deepcopy(model.pose_gen).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: DSPP) -> None:
+        for average, live in ((self.shape, model.shape_gen), (self.pose, model.pose_gen)):
+            torch._foreach_lerp_(list(average.parameters()), list(live.parameters()),
+                                 1.0 - self.decay)
+
+    def state_dict(self) -> dict:
+        return {"shape": self.shape.state_dict(), "pose": self.pose.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.shape.load_state_dict(state["shape"])
+        self.pose.load_state_dict(state["pose"])
+
+    @contextlib.contextmanager
+    def swapped_in(self, model: DSPP):
+        """The model with the averaged generators in place of the live ones, for a while."""
+        live = model.shape_gen, model.pose_gen
+        model.shape_gen, model.pose_gen = self.shape, self.pose
+        try:
+            yield model
+        finally:
+            model.shape_gen, model.pose_gen = live
+
+
+def learning_rate_factor(step: int, total: int, final: float) -> float:
+    """Cosine from 1 at step 0 to `final` at step `total`."""
+    progress = min(step / max(total, 1), 1.0)
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def set_learning_rates(optimisers: "Optimisers", config: TrainConfig, step: int) -> None:
+    """The shape auto-encoder's cosine spans its `shape_ae_steps`, all others the whole run."""
+    shape_group, pose_group = optimisers.ae.param_groups
+    for group, base, total in ((shape_group, config.lr, config.shape_ae_steps),
+                               (pose_group, config.lr, config.steps),
+                               *((g, config.gan_lr, config.steps) for g in
+                                 optimisers.d.param_groups + optimisers.g.param_groups)):
+        group["lr"] = base * learning_rate_factor(step, total, config.lr_final)
+
+
 def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: TrainConfig,
-               generator: torch.Generator, device) -> dict[str, float]:
+               generator: torch.Generator, device, average: GeneratorAverage | None = None,
+               train_shape_ae: bool = True) -> dict[str, float]:
     c = model.config
-    coeffs, rotations = data.batch(config.batch_size, generator, device)
-    # 1. auto-encoders on real data
-    rec_shape = shape_rec_loss(model, coeffs)
+    coeffs, rotations, labels = data.batch(config.batch_size, generator, device, with_labels=True)
+    labels = labels if c.pose_categories else None
+    # 1. auto-encoders on real data; the shape one only during its first `shape_ae_steps`
+    # (trained for the whole run, it overfits: 2.25 mm on held-out bodies against PCA's 2.12)
+    with torch.set_grad_enabled(train_shape_ae):
+        rec_shape = shape_rec_loss(model, coeffs)
     rec_pose = pose_rec_loss(model, rotations)
-    update(optimisers.ae, rec_shape + config.pose_loss_weight * rec_pose)
+    loss = config.pose_loss_weight * rec_pose
+    update(optimisers.ae, loss + rec_shape if train_shape_ae else loss)
 
     # 2. discriminators on the updated real codes and on generated codes
     z_shape = torch.randn(config.batch_size, c.shape_noise, generator=generator).to(device)
     z_pose = torch.randn(config.batch_size, c.pose_noise, generator=generator).to(device)
     with torch.no_grad():
         (real_s, fake_s), (real_p, fake_p) = discriminator_inputs(
-            model, coeffs, rotations, z_shape, z_pose)
+            model, coeffs, rotations, z_shape, z_pose, labels)
         model.shape_disc.observe(real_s)
         model.pose_disc.observe(real_p)
-    # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit)
-    d_shape = F.softplus(-model.shape_disc(real_s)).mean() + F.softplus(model.shape_disc(fake_s)).mean()
-    d_pose = F.softplus(-model.pose_disc(real_p)).mean() + F.softplus(model.pose_disc(fake_p)).mean()
+    # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit), plus the R1 penalty
+    d_shape = discriminator_loss(model.shape_disc, real_s, fake_s, config.r1_gamma)
+    d_pose = discriminator_loss(model.pose_disc, real_p, fake_p, config.r1_gamma, labels)
     update(optimisers.d, d_shape + d_pose)
 
     # 3. generators, non-saturating: -log psi(phi(z))
-    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose)
+    (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose,
+                                                    labels)
     g_shape = F.softplus(-model.shape_disc(fake_s)).mean()
-    g_pose = F.softplus(-model.pose_disc(fake_p)).mean()
+    g_pose = F.softplus(-model.pose_disc(fake_p, labels)).mean()
     update(optimisers.g, g_shape + g_pose)
+    if average is not None:
+        average.update(model)
     return {"shape_rec_mm": rec_shape.detach().sqrt().item(), "pose_rec": rec_pose.item(),
             "d_shape": d_shape.item(), "g_shape": g_shape.item(), "d_pose": d_pose.item(),
             "g_pose": g_pose.item()}
@@ -215,11 +322,10 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
     """Reconstruction errors on full meshes: per-vertex mm (mean, p95) and per-joint degrees."""
     model.eval()
     index = data.shapes.split(split)[:max_shapes]
-    errors, codes = [], []
+    errors = []
     for i in range(0, len(index), 256):
         vertices = torch.from_numpy(np.array(data.shapes.vertices[index[i:i + 256]])).to(device)
-        codes.append(model.shape_ae.encode(vertices))
-        decoded = model.shape_ae.decode(codes[-1])
+        decoded = model.shape_ae.decode(model.shape_ae.encode(vertices))
         errors.append((decoded - vertices).norm(dim=-1).flatten().cpu() * 1000.0)
     poses = quat_to_matrix(torch.from_numpy(data.poses.quats[data.poses.split(split)])).to(device)
     result = {}
@@ -232,24 +338,50 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
         pose_codes = model.pose_ae.encode(poses)
         degrees = geodesic_deg(model.pose_ae.decode(pose_codes), poses)
         result["pose_mean_deg"] = degrees.mean().item()
-        if len(index) > 1 and len(poses) > 1:
-            result.update(sample_spread(model, torch.cat(codes)[:512], pose_codes))
     model.train()
     return {k: round(v, 4) for k, v in result.items()}
 
 
-def sample_spread(model: DSPP, shape_codes: torch.Tensor, pose_codes: torch.Tensor,
-                  count: int = 1000) -> dict[str, float]:
-    """Spread of generated codes over that of real held-out codes (mean of per-dimension
-    standard deviation ratios): near 1 when the generator covers the data, far below 1 when it
-    collapses onto a few modes."""
-    generator = torch.Generator().manual_seed(0)
-    z_shape = torch.randn(count, model.config.shape_noise, generator=generator)
-    z_pose = torch.randn(count, model.config.pose_noise, generator=generator)
-    fake_shape = model.shape_gen(z_shape.to(shape_codes.device))
-    fake_pose = model.pose_gen(z_pose.to(shape_codes.device))
-    return {"shape_sample_spread": (fake_shape.std(0) / shape_codes.std(0)).mean().item(),
-            "pose_sample_spread": (fake_pose.std(0) / pose_codes.std(0)).mean().item()}
+MATCH_DIRECTIONS = 32  # principal directions of the real codes that the generator must match
+
+
+class LatentMonitor:
+    """Generated codes against the real training codes along the real codes' principal
+    directions (see `realism.spread_along_directions`), with a fixed noise batch as large as
+    the real set: the numbers the log, the progress bar and the manifest carry. (Against the
+    1,000 test codes, two real sets already differ by 0.84-1.24 in spread: the directions
+    fitted to a small set are biased towards its own extremes.)"""
+
+    def __init__(self, coeffs: torch.Tensor, rotations: torch.Tensor, config: ModelConfig,
+                 seed: int = 0, labels: torch.Tensor | None = None):
+        """`labels`: the real poses' categories, given to the generated ones (conditioned)."""
+        generator = torch.Generator().manual_seed(seed)
+        self.coeffs, self.rotations = coeffs, rotations
+        self.labels = labels if config.pose_categories else None
+        self.z_shape = torch.randn(len(coeffs), config.shape_noise, generator=generator)
+        self.z_pose = torch.randn(len(rotations), config.pose_noise, generator=generator)
+
+    @torch.no_grad()
+    def match(self, model: DSPP) -> dict[str, dict[str, torch.Tensor]]:
+        device = next(model.parameters()).device
+        real_shape = model.shape_ae.encoder(self.coeffs.to(device))
+        real_pose = model.pose_ae.encode(self.rotations.to(device))
+        fake_shape = model.shape_gen(self.z_shape.to(device))
+        fake_pose = model.pose_gen(self.z_pose.to(device), self.labels)
+        return {"shape": realism.spread_along_directions(real_shape, fake_shape, MATCH_DIRECTIONS),
+                "pose": realism.spread_along_directions(real_pose, fake_pose, MATCH_DIRECTIONS)}
+
+    def summary(self, model: DSPP) -> dict[str, float]:
+        return {f"{domain}_{key}": value for domain, match in self.match(model).items()
+                for key, value in realism.spread_summary(match).items()}
+
+    def report(self, model: DSPP) -> dict:
+        """Per direction and worst cases, rounded, for the manifest."""
+        report = {}
+        for domain, match in self.match(model).items():
+            report[domain] = {**{k: round(v, 4) for k, v in realism.spread_summary(match).items()},
+                              **{k: [round(x, 4) for x in v.tolist()] for k, v in match.items()}}
+        return report
 
 
 # --- logging, saving, resuming ---------------------------------------------------------------
@@ -293,28 +425,37 @@ def atomic_torch_save(value, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers, generator, step: int,
-         data: TrainingData, configs, wall_seconds: float, last: dict, device) -> dict:
+def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
+         average: GeneratorAverage | None, generator, step: int, data: TrainingData, configs,
+         wall_seconds: float, last: dict, device) -> dict:
+    """The run state (live networks) and then the bundle, whose generators are the averaged
+    ones when there is an average."""
     model_config, train_config = configs
     atomic_torch_save({"step": step, "model": model.state_dict(),
+                       "average": average.state_dict() if average else None,
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
                        "wall_seconds": wall_seconds}, run_dir / "state.pt")
-    metrics = {"test": held_out_errors(model, data, "test", train_config.eval_shapes, device),
-               "val": held_out_errors(model, data, "val", train_config.eval_shapes, device)}
-    plots = plot_losses(run_dir / "train_log.csv", run_dir)
-    info = {
-        "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
-                     "final_losses": {k: round(v, 5) for k, v in last.items()},
-                     "config": {"model": model_config.to_dict(), "train": asdict(train_config)}},
-        "data": data.fingerprint,
-        "metrics": {"reconstruction": metrics},
-        "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
-    }
-    template = data.shapes.template
-    regressor = np.load(Path(train_config.shapes) / "regressor.npy")
-    train_poses = data.poses.quats[data.poses.split("train")]
-    return save_bundle(out, model, make_assets(template, regressor, train_poses),
-                       list(template["bone_names"]), info)
+    with average.swapped_in(model) if average else contextlib.nullcontext(model) as sampler:
+        metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
+                   for split in ("test", "val")}
+        match = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                              labels=data.pose_labels).report(sampler)
+        plots = plot_losses(run_dir / "train_log.csv", run_dir)
+        info = {
+            "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
+                         "final_losses": {k: round(v, 5) for k, v in last.items()},
+                         "config": {"model": model_config.to_dict(),
+                                    "train": asdict(train_config)}},
+            "data": data.fingerprint,
+            "pose_categories": data.pose_category_info(),
+            "metrics": {"reconstruction": metrics, "latent_match": match},
+            "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
+        }
+        template = data.shapes.template
+        regressor = np.load(Path(train_config.shapes) / "regressor.npy")
+        train_poses = data.poses.quats[data.poses.split("train")]
+        return save_bundle(out, sampler, make_assets(template, regressor, train_poses),
+                           list(template["bone_names"]), info)
 
 
 def open_log(path: Path, resume_step: int):
@@ -344,10 +485,17 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     data = TrainingData(config, model_config.shape_basis)
+    if config.pose_conditioning:
+        model_config = replace(model_config, pose_categories=len(data.poses.category_names))
     model = DSPP(model_config)
     model.shape_ae.set_basis(data.mean, data.basis, data.coeff_std)
+    if model_config.pose_categories:
+        model.pose_label_prior.copy_(data.pose_label_prior)
     model.to(device).train()
     optimisers = Optimisers(model, config)
+    average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
+    monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                            labels=data.pose_labels)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     step, wall = 0, 0.0
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -358,6 +506,8 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
         state = torch.load(state_path, map_location=device, weights_only=False)
         model.load_state_dict(state["model"])
         optimisers.load_state_dict(state["optimisers"])
+        if average is not None:
+            average.load_state_dict(state["average"])
         generator.set_state(state["generator"])
         step, wall = state["step"], state["wall_seconds"]
         if rank:  # each rank draws its own batches
@@ -367,16 +517,27 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     started = time.time() - wall
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=rank != 0)
     while step < config.steps:
-        last = train_step(model, optimisers, data, config, generator, device)
+        set_learning_rates(optimisers, config, step)
+        last = train_step(model, optimisers, data, config, generator, device, average,
+                          train_shape_ae=step < config.shape_ae_steps)
         step += 1
         bar.update(1)
         if step % config.log_every == 0 or step == config.steps:
-            bar.set_postfix({k: f"{v:.3g}" for k, v in last.items()})
+            with average.swapped_in(model) if average else contextlib.nullcontext(model) as m:
+                spread = monitor.summary(m)
+            bar.set_postfix({"shape_mm": f"{last['shape_rec_mm']:.2f}",
+                             "pose": f"{last['pose_rec']:.3g}",
+                             "shape_spread": f"{spread['shape_spread_min']:.2f}-"
+                                             f"{spread['shape_spread_max']:.2f}",
+                             "shape_shift": f"{spread['shape_shift_max']:.2f}",
+                             "pose_spread": f"{spread['pose_spread_min']:.2f}-"
+                                            f"{spread['pose_spread_max']:.2f}"})
             if log is not None:
-                log.writerow({"step": step, "seconds": round(time.time() - started, 2), **last})
+                log.writerow({"step": step, "seconds": round(time.time() - started, 2), **last,
+                              **{k: round(v, 4) for k, v in spread.items()}})
                 log_handle.flush()
         if rank == 0 and (step % config.save_every == 0 or step == config.steps):
-            manifest = save(out, run_dir, model, optimisers, generator, step, data,
+            manifest = save(out, run_dir, model, optimisers, average, generator, step, data,
                             (model_config, config), time.time() - started, last, device)
     bar.close()
     if log_handle is not None:
