@@ -1,8 +1,11 @@
-"""GLB encoding: container layout, axes, skinning as an engine computes it, morph sequences, and
-the Khronos glTF validator."""
+"""GLB encoding: container layout, axes, skinning as an engine computes it, UV seams and the
+template index, 4-influence and humanoid skins, crowds, compression, morph sequences, and the
+Khronos glTF validator."""
 
 import json
 import struct
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -10,16 +13,26 @@ import pytest
 import torch
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
-from model.rig import Rig
+from model.rig import CANONICAL_JOINTS, Rig
+from model.skinning import (
+    HUMANOID_BONES,
+    dense_weights,
+    humanoid_map,
+    refit_influences,
+    skinning_error_mm,
+    truncate,
+)
 from service.gltf import (
     ANNY_TO_GLTF,
-    SPACING_M,
+    TEMPLATE_INDEX,
+    GlbOptions,
     GlbTemplate,
     HumanGeometry,
     corner_incidence,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
+    layout_offsets,
     posed_lowest_y,
     quat_matrices,
     quats_to_gltf,
@@ -30,7 +43,7 @@ from service.gltf import (
 )
 
 VERTICES, FACES, BONES = 13718, 27420, 104
-COMPONENTS = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 WIDTHS = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
@@ -49,13 +62,37 @@ def read_glb(data: bytes) -> tuple[dict, bytes]:
 
 
 def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    """An accessor's values as stored (padded rows cut to the accessor's width); meshopt views
+    decoded with the `meshopt` package."""
     accessor = gltf["accessors"][index]
     view = gltf["bufferViews"][accessor["bufferView"]]
-    assert "byteStride" not in view
     dtype, width = COMPONENTS[accessor["componentType"]], WIDTHS[accessor["type"]]
-    start = view["byteOffset"] + accessor.get("byteOffset", 0)
-    array = np.frombuffer(binary, dtype, accessor["count"] * width, start)
-    return array.reshape(accessor["count"], width) if width > 1 else array
+    count = accessor["count"]
+    stride = view.get("byteStride", np.dtype(dtype).itemsize * width)
+    compressed = view.get("extensions", {}).get("EXT_meshopt_compression")
+    if compressed:
+        import meshopt
+
+        data = binary[compressed["byteOffset"]:compressed["byteOffset"] + compressed["byteLength"]]
+        rows = meshopt.decode_gltf_buffer(data, compressed["count"], compressed["byteStride"],
+                                          compressed["mode"], compressed.get("filter"))
+        raw, start = np.ascontiguousarray(rows).view(np.uint8).reshape(-1).tobytes(), 0
+    else:
+        raw, start = binary, view["byteOffset"]
+    start += accessor.get("byteOffset", 0)
+    rows = np.frombuffer(raw, np.uint8, count * stride, start).reshape(count, stride)
+    array = np.ascontiguousarray(rows[:, :np.dtype(dtype).itemsize * width]).view(dtype)
+    return array.reshape(count, width) if width > 1 else array.reshape(count)
+
+
+def attribute_values(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    """Float values of an accessor, normalized integers mapped as the spec says."""
+    accessor = gltf["accessors"][index]
+    values = accessor_array(gltf, binary, index)
+    if accessor.get("normalized"):
+        info = np.iinfo(values.dtype)
+        return np.maximum(values.astype(np.float64) / info.max, -1.0)
+    return values.astype(np.float64)
 
 
 def node_matrix(node: dict) -> np.ndarray:
@@ -83,30 +120,45 @@ def global_matrices(gltf: dict) -> dict[int, np.ndarray]:
     return matrices
 
 
-def engine_skinning(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+def engine_skinning(gltf: dict, binary: bytes, mesh_node: int,
+                    matrices: dict | None = None) -> np.ndarray:
     """Posed vertices (V, 3) as the glTF spec says an engine computes them: per influence, the
     joint's global matrix times its inverse bind matrix, blended by the weights."""
     node = gltf["nodes"][mesh_node]
     skin = gltf["skins"][node["skin"]]
     attributes = gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
-    matrices = global_matrices(gltf)
+    matrices = global_matrices(gltf) if matrices is None else matrices
     inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
     joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
                                for joint, ibm in zip(skin["joints"], inverse_bind)])
-    positions = accessor_array(gltf, binary, attributes["POSITION"]).astype(np.float64)
+    positions = attribute_values(gltf, binary, attributes["POSITION"])
     points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
-    posed = np.zeros_like(positions)
-    for k in range(2):
+    blended = np.zeros((len(positions), 16))  # the weighted sum of the joint matrices
+    flat = joint_matrices.reshape(-1, 16)
+    for k in range(sum(name.startswith("JOINTS_") for name in attributes)):
         joints = accessor_array(gltf, binary, attributes[f"JOINTS_{k}"]).astype(np.int64)
-        weights = accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"]).astype(np.float64)
+        weights = attribute_values(gltf, binary, attributes[f"WEIGHTS_{k}"])
         for slot in range(4):
-            moved = np.einsum("vij,vj->vi", joint_matrices[joints[:, slot]], points)[:, :3]
-            posed += weights[:, slot, None] * moved
-    return posed
+            blended += weights[:, slot, None] * flat[joints[:, slot]]
+    return np.einsum("vij,vj->vi", blended.reshape(-1, 4, 4), points)[:, :3]
 
 
 def human_mesh_nodes(gltf: dict) -> list[int]:
     return [i for i, node in enumerate(gltf["nodes"]) if "skin" in node]
+
+
+def template_index(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+    attributes = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]["attributes"]
+    values = accessor_array(gltf, binary, attributes[TEMPLATE_INDEX])
+    assert np.array_equal(values, np.round(values))
+    return values.astype(np.int64)
+
+
+def placement(gltf: dict, mesh_node: int) -> np.ndarray:
+    """The translation of the rig node that holds a human's skeleton (its place in the scene)."""
+    root = gltf["skins"][gltf["nodes"][mesh_node]["skin"]]["skeleton"]
+    (holder,) = [node for node in gltf["nodes"] if root in node.get("children", [])]
+    return np.array(holder["translation"])
 
 
 # ---- fixtures -------------------------------------------------------------------------------
@@ -172,7 +224,7 @@ def test_container_layout(template, bodies):
     # The template-constant arrays are stored once for both humans.
     first, second = (m["primitives"][0] for m in gltf["meshes"])
     assert first["indices"] == second["indices"]
-    for name in ("JOINTS_0", "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1"):
+    for name in ("JOINTS_0", "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1", "TEXCOORD_0", TEMPLATE_INDEX):
         assert first["attributes"][name] == second["attributes"][name]
     assert first["attributes"]["POSITION"] != second["attributes"]["POSITION"]
 
@@ -183,13 +235,16 @@ def test_human_accessors_and_skin(template, bodies):
     (mesh_node,) = human_mesh_nodes(gltf)
     primitive = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]
     attributes = primitive["attributes"]
-    assert set(attributes) == {"POSITION", "NORMAL", "JOINTS_0", "JOINTS_1", "WEIGHTS_0",
-                               "WEIGHTS_1"}
+    assert set(attributes) == {"POSITION", "NORMAL", "TEXCOORD_0", TEMPLATE_INDEX, "JOINTS_0",
+                               "JOINTS_1", "WEIGHTS_0", "WEIGHTS_1"}
     for name in attributes:
-        assert gltf["accessors"][attributes[name]]["count"] == VERTICES
+        assert gltf["accessors"][attributes[name]]["count"] == template.glb_vertex_count
     indices = accessor_array(gltf, binary, primitive["indices"])
     assert indices.dtype == np.uint16 and len(indices) == FACES * 3
     assert np.array_equal(indices.reshape(-1, 3), template.indices.reshape(-1, 3))
+    # Through the template index, the corners are the template's faces.
+    index = template_index(gltf, binary, mesh_node)
+    assert np.array_equal(index[indices].reshape(-1, 3), template.corners.T)
 
     weights = np.concatenate([accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"])
                               for k in range(2)], axis=1)
@@ -222,13 +277,16 @@ def test_positions_round_trip_in_gltf_axes(template, bodies):
     attributes = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]["attributes"]
     positions = accessor_array(gltf, binary, attributes["POSITION"])
     rest = np.asarray(body.rest_vertices)
-    assert np.abs(positions - rest @ ANNY_TO_GLTF.T).max() < 1e-6
+    index = template_index(gltf, binary, mesh_node)
+    assert np.array_equal(index[:VERTICES], np.arange(VERTICES))  # the template's vertices first
+    assert np.abs(positions - rest[index] @ ANNY_TO_GLTF.T).max() < 1e-6
     accessor = gltf["accessors"][attributes["POSITION"]]
     assert accessor["min"] == positions.min(0).tolist()
     assert accessor["max"] == positions.max(0).tolist()
     # Y up, facing +Z, the body's left at +X.
     names = template.bone_names
     heads = to_gltf_axes(body.bone_heads)
+    positions = positions[:VERTICES]
     top = positions[positions[:, 1].argmax()]
     assert top[1] > heads[names.index("head")][1] > heads[names.index("root")][1]
     assert heads[names.index("eye.L")][2] > heads[names.index("head")][2]
@@ -245,19 +303,24 @@ def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
     gltf, binary = read_glb(encode_humans(template, bodies))
     mesh_nodes = human_mesh_nodes(gltf)
     assert len(mesh_nodes) == 3
-    for body, mesh_node, x_offset in zip(bodies, mesh_nodes, (-SPACING_M, 0.0, SPACING_M)):
+    x_offsets = []
+    for body, mesh_node in zip(bodies, mesh_nodes):
         node = gltf["nodes"][mesh_node]
         assert not {"translation", "rotation", "scale", "matrix"} & set(node)
         engine = engine_skinning(gltf, binary, mesh_node)
-        reference = rig_posed(rig_truncated, body)
+        reference = rig_posed(rig_truncated, body)[template_index(gltf, binary, mesh_node)]
         assert abs(engine[:, 1].min()) < 1e-5
         shift = engine - reference
+        x_offset, y_offset, z_offset = placement(gltf, mesh_node)
         assert np.allclose(shift[:, 0], x_offset, atol=1e-5)
         assert np.allclose(shift[:, 1], -reference[:, 1].min(), atol=1e-5)
-        assert np.allclose(shift[:, 2], 0.0, atol=1e-5)
+        assert y_offset == pytest.approx(-reference[:, 1].min(), abs=1e-5)
+        assert np.allclose(shift[:, 2], 0.0, atol=1e-5) and z_offset == 0.0
+        x_offsets.append(x_offset)
         # The pose is really applied: the posed body differs from the rest body.
-        rest = to_gltf_axes(body.rest_vertices)
+        rest = to_gltf_axes(body.rest_vertices)[template_index(gltf, binary, mesh_node)]
         assert np.abs(reference - rest).max() > 0.05
+    assert x_offsets == sorted(x_offsets)  # side by side along +X
 
 
 def test_rest_pose_human(template, bodies):
@@ -266,8 +329,9 @@ def test_rest_pose_human(template, bodies):
     (mesh_node,) = human_mesh_nodes(gltf)
     assert not any("rotation" in node for node in gltf["nodes"])
     engine = engine_skinning(gltf, binary, mesh_node)
-    rest = to_gltf_axes(body.rest_vertices)
-    assert np.allclose(engine, rest - [0, rest[:, 1].min(), 0], atol=1e-5)
+    rest = to_gltf_axes(body.rest_vertices)[template_index(gltf, binary, mesh_node)]
+    assert np.allclose(engine, rest + placement(gltf, mesh_node), atol=1e-5)
+    assert abs(engine[:, 1].min()) < 1e-6
 
 
 def test_posed_lowest_point_matches_the_rig(template, bodies, rig_truncated):
@@ -366,16 +430,19 @@ def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
     gltf, binary = read_glb(encode_shapes(template, bodies))
     assert "skins" not in gltf and len(gltf["meshes"]) == 3
     matrices = global_matrices(gltf)
-    for index, body, x_offset in zip(range(3), bodies, (-SPACING_M, 0.0, SPACING_M)):
+    right = -np.inf
+    for index, body in zip(range(3), bodies):
         node = gltf["nodes"][index]
         assert node["extras"]["index"] == int(body.extras["index"])
         primitive = gltf["meshes"][node["mesh"]]["primitives"][0]
-        assert set(primitive["attributes"]) == {"POSITION", "NORMAL"}
+        assert set(primitive["attributes"]) == {"POSITION", "NORMAL", "TEXCOORD_0", TEMPLATE_INDEX}
         positions = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
-        assert np.abs(positions - to_gltf_axes(body.rest_vertices)).max() < 1e-6
+        vertex = accessor_array(gltf, binary, primitive["attributes"][TEMPLATE_INDEX]).astype(int)
+        assert np.abs(positions - to_gltf_axes(body.rest_vertices)[vertex]).max() < 1e-6
         placed = positions @ matrices[index][:3, :3].T + matrices[index][:3, 3]
         assert abs(placed[:, 1].min()) < 1e-6
-        assert placed[:, 0].mean() == pytest.approx(x_offset + positions[:, 0].mean())
+        assert placed[:, 0].min() >= right + 0.05  # side by side, apart
+        right = placed[:, 0].max()
 
 
 def test_morph_sequence(template, tiny_shapes):
@@ -389,11 +456,13 @@ def test_morph_sequence(template, tiny_shapes):
     assert mesh["extras"]["targetNames"] == ["frame_1", "frame_2", "frame_3"]
     assert gltf["nodes"][0]["extras"]["steps"] == 4
     base = accessor_array(gltf, binary, primitive["attributes"]["POSITION"])
+    vertex = accessor_array(gltf, binary, primitive["attributes"][TEMPLATE_INDEX]).astype(int)
+    assert len(vertex) == template.glb_vertex_count
     for k, target in enumerate(targets, start=1):
         accessor = gltf["accessors"][target["POSITION"]]
         assert "min" in accessor and "max" in accessor
         frame = base + accessor_array(gltf, binary, target["POSITION"])
-        expected = to_gltf_axes(frames[k])
+        expected = to_gltf_axes(frames[k])[vertex]
         expected[:, 1] -= expected[:, 1].min()
         assert np.abs(frame - expected).max() < 1e-5
     (animation,) = gltf["animations"]
@@ -427,24 +496,42 @@ def test_vertex_count_mismatch_is_a_clear_error(template, bodies):
 
 # ---- the Khronos validator ------------------------------------------------------------------
 
+VARIANTS = {  # name: (what, count, options)
+    "human": ("human", 1, GlbOptions()),
+    "humans3": ("human", 3, GlbOptions()),
+    "human-4-humanoid": ("human", 1, GlbOptions(influences=4, skeleton="humanoid")),
+    "humans3-grid-humanoid": ("human", 3, GlbOptions(skeleton="humanoid", layout="grid")),
+    "shapes": ("shape", 2, GlbOptions()),
+}
+for _compress in ("quantize", "meshopt", "draco"):
+    VARIANTS[f"human-{_compress}"] = ("human", 1, GlbOptions(compress=_compress))
+    VARIANTS[f"humans3-4-{_compress}"] = ("human", 3, GlbOptions(influences=4,
+                                                                 compress=_compress))
+    VARIANTS[f"shapes-{_compress}"] = ("shape", 2, GlbOptions(compress=_compress))
+
+
+def encode_variant(template, bodies, name: str) -> bytes:
+    what, count, options = VARIANTS[name]
+    encode = encode_humans if what == "human" else encode_shapes
+    return encode(template, bodies[:count], options)
+
+
 @pytest.fixture(scope="module")
 def encodings(template, bodies, tiny_shapes):
-    return {
-        "human": encode_humans(template, bodies[:1]),
-        "humans3": encode_humans(template, bodies),
-        "shapes": encode_shapes(template, bodies[:2]),
-        "sequence": encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
-                                          {"steps": 3}),
-    }
+    encoded = {name: encode_variant(template, bodies, name) for name in VARIANTS}
+    encoded["sequence"] = encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
+                                                {"steps": 3})
+    return encoded
 
 
-@pytest.mark.parametrize("kind", ["human", "humans3", "shapes", "sequence"])
+@pytest.mark.parametrize("kind", [*VARIANTS, "sequence"])
 def test_khronos_validator_accepts(kind, encodings):
     report = validate_glb(encodings[kind])
     issues = report["issues"]
     print(f"{kind}: {issues['numWarnings']} warnings, {issues['numInfos']} infos\n"
           f"{summary(report)}")
     assert issues["numErrors"] == 0, summary(report)
+    assert issues["numWarnings"] == 0, summary(report)
     assert report["info"]["totalVertexCount"] > 0
 
 
@@ -459,3 +546,350 @@ def test_khronos_validator_sees_broken_data(template, bodies):
     report = validate_glb(bytes(data))
     assert report["issues"]["numErrors"] > 0
     assert "ACCESSOR_VECTOR3_NON_UNIT" in summary(report)
+
+
+# ---- UV seams, the template index ---------------------------------------------------------
+
+def test_seams_are_split_into_vertices_with_one_uv_each(template, tiny_shapes):
+    faces, uvs = tiny_shapes.template["faces"], tiny_shapes.template["uvs"]
+    face_uvs = tiny_shapes.template["face_uvs"]
+    order = template.order
+    pairs = np.unique(np.stack([faces.reshape(-1), face_uvs.reshape(-1)], 1), axis=0)
+    assert len(order.vertex) == len(pairs) > VERTICES
+    assert np.array_equal(order.vertex[:VERTICES], np.arange(VERTICES))
+    # Every corner keeps its template vertex and its UV (flipped to glTF's top-left origin).
+    corners = order.indices
+    assert np.array_equal(order.vertex[corners], faces.reshape(-1))
+    expected = uvs[face_uvs.reshape(-1)] * [1, -1] + [0, 1]
+    assert np.abs(order.texcoords[corners] - expected).max() < 1e-6
+
+
+def test_every_variant_keeps_the_template_order(template, bodies):
+    """Positions read back from each compression, put in template order by _TEMPLATE_INDEX,
+    are the rest body (to each codec's precision) and the faces are the template's."""
+    import DracoPy
+
+    rest = to_gltf_axes(bodies[0].rest_vertices).astype(np.float64)
+    tolerance = {"none": 1e-6, "quantize": 3e-5, "meshopt": 3e-5, "draco": 2e-4}
+    for compress, atol in tolerance.items():
+        gltf, binary = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
+        (mesh_node,) = human_mesh_nodes(gltf)
+        primitive = gltf["meshes"][0]["primitives"][0]
+        if compress == "draco":
+            draco = primitive["extensions"]["KHR_draco_mesh_compression"]
+            view = gltf["bufferViews"][draco["bufferView"]]
+            mesh = DracoPy.decode(binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+            index = mesh.get_attribute_by_unique_id(draco["attributes"][TEMPLATE_INDEX])["data"]
+            index = np.rint(index[:, 0]).astype(np.int64)
+            positions, faces = np.asarray(mesh.points, np.float64), np.asarray(mesh.faces)
+        else:
+            index = template_index(gltf, binary, mesh_node)
+            positions = attribute_values(gltf, binary, primitive["attributes"]["POSITION"])
+            faces = accessor_array(gltf, binary, primitive["indices"]).reshape(-1, 3)
+            if compress != "none":  # dequantization lives in the inverse bind matrices
+                skin = gltf["skins"][0]
+                ibm = accessor_array(gltf, binary, skin["inverseBindMatrices"])[0]
+                head = to_gltf_axes(bodies[0].bone_heads)[0]
+                matrix = ibm.reshape(4, 4).T.astype(np.float64)
+                matrix[:3, 3] += head  # undo the root's inverse bind translation
+                positions = positions @ matrix[:3, :3].T + matrix[:3, 3]
+        assert np.abs(positions - rest[index]).max() < atol, compress
+        assert set(np.unique(index)) == set(range(VERTICES)), compress
+        assert np.array_equal(np.sort(np.sort(index[faces], 1), 0),
+                              np.sort(np.sort(template.corners.T, 1), 0)), compress
+
+
+def test_compressed_humans_skin_like_the_plain_one(template, bodies):
+    """Engine skinning of the quantized and meshopt files is the plain file's to 1 mm: their
+    positions are 16-bit (0.03 mm) and their weights 8-bit (measured: 0.38 mm at most)."""
+    plain, binary = read_glb(encode_humans(template, bodies[:1]))
+    reference = engine_skinning(plain, binary, human_mesh_nodes(plain)[0])[:VERTICES]
+    plain_attributes = plain["meshes"][0]["primitives"][0]["attributes"]
+    plain_normals = accessor_array(plain, binary, plain_attributes["NORMAL"])[:VERTICES]
+    for compress in ("quantize", "meshopt"):
+        gltf, data = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
+        (mesh_node,) = human_mesh_nodes(gltf)
+        index = template_index(gltf, data, mesh_node)
+        engine = engine_skinning(gltf, data, mesh_node)
+        distance = np.linalg.norm(engine - reference[index], axis=1)
+        assert distance.max() < 1e-3, (compress, distance.max())
+        # 8-bit normals (octahedral under meshopt): within 2 degrees of the float ones
+        attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+        normals = attribute_values(gltf, data, attributes["NORMAL"])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        cosine = (normals * plain_normals[index]).sum(1)
+        assert np.degrees(np.arccos(np.clip(cosine, -1, 1))).max() < 2.0, compress
+
+
+# ---- 4 influences -------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def refit4(tiny_shapes, tiny_poses):
+    t = tiny_shapes.template
+    train = tiny_poses.quats[tiny_poses.split("train")]
+    return refit_influences(t["template_vertices"], t["template_bone_heads"],
+                            [str(n) for n in t["bone_names"]], t["bone_parents"],
+                            t["skin_indices"], t["skin_weights"], train[::3])
+
+
+def test_four_refitted_influences_beat_the_largest_four(tiny_shapes, tiny_poses, refit4):
+    """Re-fitted 4-influence weights stay within a few mm of anny's full skin over the training
+    poses (measured on the full data: 1.8 mm train, 2.7 mm validation, against 34.5 and 39.8 mm
+    for the largest four, 0.34 mm for the largest eight)."""
+    t = tiny_shapes.template
+    names, parents = [str(n) for n in t["bone_names"]], t["bone_parents"]
+    bones, weights = refit4
+    assert bones.shape == weights.shape == (VERTICES, 4)
+    assert weights.min() >= 0 and np.abs(weights.sum(1) - 1).max() < 1e-9
+    dense = dense_weights(t["skin_indices"], t["skin_weights"], BONES)
+    # Only vertices with more than 4 influences can move: pose just those.
+    many = (dense > 0).sum(1) > 4
+    full = Rig.from_sparse_weights(names, parents, t["skin_indices"][many],
+                                   t["skin_weights"][many])
+    rigs = {"refit4": Rig.from_sparse_weights(names, parents, bones[many], weights[many])}
+    for keep in (4, 8):
+        rigs[keep] = Rig.from_sparse_weights(names, parents,
+                                             *truncate(dense[many], keep))
+    train = tiny_poses.quats[tiny_poses.split("train")][::2]
+    body = np.array(tiny_shapes.vertices[:2])[:, many]
+    heads = np.array(tiny_shapes.bone_heads[:2])
+    error = {name: skinning_error_mm(full, rig, body, heads, train)["max_mm"]
+             for name, rig in rigs.items()}
+    print(error)
+    assert error["refit4"] < 5.0 and error["refit4"] < error[4] / 4
+    assert error[8] < 1.0
+    # Vertices with at most 4 influences keep their own weights.
+    few = (dense > 0).sum(1) <= 4
+    refit_dense = dense_weights(bones, weights, BONES)
+    assert np.abs(refit_dense[few] - dense[few] / dense[few].sum(1, keepdims=True)).max() < 1e-9
+
+
+def test_four_influences_in_the_file(tiny_shapes, bodies, refit4):
+    assets = {**tiny_shapes.template, "skin4_indices": refit4[0], "skin4_weights": refit4[1]}
+    template4 = GlbTemplate.from_assets(assets, tiny_shapes.template["bone_names"])
+    gltf, binary = read_glb(encode_humans(template4, bodies[:1], GlbOptions(influences=4)))
+    attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert "JOINTS_1" not in attributes and "WEIGHTS_1" not in attributes
+    assert gltf["skins"][0]["extras"]["weights"] == "refit"
+    error = truncation_error_mm(template4, bodies[0].rest_vertices, bodies[0].bone_heads,
+                                bodies[0].pose_quats, influences=4)
+    assert error["max_mm"] < 5.0
+    engine = engine_skinning(gltf, binary, human_mesh_nodes(gltf)[0])
+    index = template_index(gltf, binary, human_mesh_nodes(gltf)[0])
+    rig = Rig.from_sparse_weights(template4.bone_names, template4.parents, *refit4)
+    reference = rig_posed(rig, bodies[0])[index] + placement(gltf, human_mesh_nodes(gltf)[0])
+    assert np.abs(engine - reference).max() < 1e-5
+
+
+def test_bundle_assets_carry_the_refitted_skin(tiny_shapes, tiny_poses, tiny_data):
+    from model.bundle import make_assets
+
+    regressor = np.load(tiny_data / "shapes" / "regressor.npy")
+    train = tiny_poses.quats[tiny_poses.split("train")][::8]
+    assets = make_assets(tiny_shapes.template, regressor, train)
+    assert assets["skin4_indices"].shape == assets["skin4_weights"].shape == (VERTICES, 4)
+    assert "skin4_indices" not in make_assets(tiny_shapes.template, regressor)
+    template4 = GlbTemplate.from_assets({k: v.numpy() for k, v in assets.items()},
+                                        tiny_shapes.template["bone_names"])
+    assert template4.skin(4).fit == "refit" and template4.skin(8).fit == "largest"
+
+
+# ---- the humanoid skeleton ----------------------------------------------------------------
+
+def test_humanoid_map_names_every_required_bone(template):
+    rows = humanoid_map(template.bone_names)
+    unity = [row["humanoid"] for row in rows]
+    assert len(set(unity)) == len(unity) == len(HUMANOID_BONES)
+    required = ["Hips", "Spine", "Chest", "UpperChest", "Neck", "Head"] + [
+        f"{side}{bone}" for side in ("Left", "Right") for bone in
+        ("Shoulder", "UpperArm", "LowerArm", "Hand", "UpperLeg", "LowerLeg", "Foot", "Toes")]
+    assert set(required) <= set(unity)
+    assert all(row["mixamo"].startswith("mixamorig:") for row in rows)
+    mapped = {row["bone"] for row in rows}
+    assert set(CANONICAL_JOINTS) <= mapped  # so merged skins pose exactly
+    by_name = {row["humanoid"]: row for row in rows}
+    assert by_name["LeftUpperArm"]["mixamo"] == "mixamorig:LeftArm"
+    assert by_name["LeftUpperArm"]["bone"] == "upperarm01.L"
+
+
+def test_humanoid_skeleton_poses_as_the_full_rig(template, bodies):
+    for influences in (8, 4):
+        full, full_binary = read_glb(encode_humans(template, bodies[:1],
+                                                   GlbOptions(influences=influences)))
+        humanoid, binary = read_glb(encode_humans(
+            template, bodies[:1], GlbOptions(influences=influences, skeleton="humanoid")))
+        skin = humanoid["skins"][0]
+        names = [humanoid["nodes"][j]["name"] for j in skin["joints"]]
+        assert names[0] == "Hips" and len(names) == len(HUMANOID_BONES)
+        assert {row["node"] for row in skin["extras"]["humanoid_bones"]} == set(names)
+        reference = engine_skinning(full, full_binary, human_mesh_nodes(full)[0])
+        engine = engine_skinning(humanoid, binary, human_mesh_nodes(humanoid)[0])
+        assert np.abs(engine - reference).max() < 1e-5
+
+
+# ---- crowds -------------------------------------------------------------------------------
+
+def test_layout_keeps_boxes_apart():
+    rng = np.random.default_rng(1)
+    low = rng.uniform(-0.9, -0.1, (20, 2))
+    boxes = np.stack([low[:, 0], low[:, 0] + rng.uniform(0.2, 1.8, 20),
+                      low[:, 1], low[:, 1] + rng.uniform(0.2, 1.5, 20)], axis=1)
+    for layout in ("row", "grid"):
+        offsets = layout_offsets(boxes, layout, clearance=0.05)
+        placed = boxes + np.repeat(offsets, 2, axis=1)
+        for i in range(20):
+            for j in range(i):
+                gap = max(placed[i, 0] - placed[j, 1], placed[j, 0] - placed[i, 1],
+                          placed[i, 2] - placed[j, 3], placed[j, 2] - placed[i, 3])
+                assert gap >= 0.05 - 1e-9
+        if layout == "row":
+            assert (offsets[:, 1] == 0).all()
+
+
+@pytest.mark.parametrize("layout", ["row", "grid"])
+def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout):
+    """64 bodies in 64 poses spread over the clips (the wide ones included): no two meshes
+    closer than 5 cm, unique node names, one skeleton under its own rig node per body."""
+    from scipy.spatial import cKDTree
+
+    picks = np.linspace(0, len(tiny_poses.quats) - 1, 64).astype(int)
+    crowd = [HumanGeometry(np.array(tiny_shapes.vertices[i % 48]), tiny_shapes.bone_heads[i % 48],
+                           tiny_poses.quats[p]) for i, p in enumerate(picks)]
+    gltf, binary = read_glb(encode_humans(template, crowd, GlbOptions(layout=layout)))
+    names = [node["name"] for node in gltf["nodes"]]
+    assert len(set(names)) == len(names)
+    assert len(gltf["skins"]) == 64
+    scene = set(gltf["scenes"][0]["nodes"])
+    holders = set()
+    for skin in gltf["skins"]:
+        (holder,) = [i for i, n in enumerate(gltf["nodes"]) if skin["skeleton"] in
+                     n.get("children", [])]
+        assert holder in scene and holder not in skin["joints"]
+        holders.add(holder)
+    assert len(holders) == 64
+    matrices = global_matrices(gltf)
+    meshes = [engine_skinning(gltf, binary, node, matrices) for node in human_mesh_nodes(gltf)]
+    trees = [cKDTree(m) for m in meshes]
+    boxes = np.array([[m[:, 0].min(), m[:, 0].max(), m[:, 2].min(), m[:, 2].max()]
+                      for m in meshes])
+    closest = np.inf
+    for i in range(64):
+        for j in range(i):
+            gap = max(boxes[i, 0] - boxes[j, 1], boxes[j, 0] - boxes[i, 1],
+                      boxes[i, 2] - boxes[j, 3], boxes[j, 2] - boxes[i, 3])
+            assert gap >= 0.05, (i, j, gap)
+            if gap < 0.3:  # near neighbours: the vertices' own distance
+                closest = min(closest, float(trees[i].query(meshes[j])[0].min()))
+    print(f"{layout}: closest vertices of neighbours {closest * 100:.1f} cm")
+    assert closest >= 0.05
+    assert all(abs(m[:, 1].min()) < 1e-5 for m in meshes)
+
+
+# ---- options --------------------------------------------------------------------------------
+
+def test_bad_options_are_clear_errors():
+    for name, value in (("influences", 6), ("skeleton", "mixamo"), ("layout", "circle"),
+                        ("compress", "zip")):
+        with pytest.raises(ValueError, match=name):
+            GlbOptions(**{name: value})
+
+
+# ---- three.js in headless Chromium ----------------------------------------------------------
+
+def scene_box(template, bodies, name: str) -> np.ndarray:
+    """The (2, 3) box of a variant's bodies as placed and posed, from the plain file's engine
+    skinning (humans) or node transforms (shapes)."""
+    what, count, options = VARIANTS[name]
+    plain = GlbOptions(options.influences, options.skeleton, options.layout)
+    encode = encode_humans if what == "human" else encode_shapes
+    gltf, binary = read_glb(encode(template, bodies[:count], plain))
+    points = []
+    if what == "human":
+        points = [engine_skinning(gltf, binary, node) for node in human_mesh_nodes(gltf)]
+    else:
+        matrices = global_matrices(gltf)
+        for index, node in enumerate(gltf["nodes"]):
+            position = accessor_array(gltf, binary,
+                                      gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
+                                      ["POSITION"])
+            points.append(position @ matrices[index][:3, :3].T + matrices[index][:3, 3])
+    points = np.concatenate(points)
+    return np.stack([points.min(0), points.max(0)])
+
+
+@pytest.mark.slow
+def test_three_js_loads_every_variant(template, bodies, encodings):
+    """Each variant loads in three.js r170 (with its Draco and meshopt decoders), with its
+    meshes, UVs and bones, and three's skinned bounding box is the one numpy computes."""
+    from browser import viewer
+
+    with viewer() as page:
+        for name, (what, count, options) in VARIANTS.items():
+            report = page.load(encodings[name], f"{name}.glb")
+            assert report["meshes"] == count and report["uvs"] == count, (name, report)
+            assert report["vertices"] == count * template.glb_vertex_count, (name, report)
+            if what == "human":
+                bones = len(template.skin(options.influences, options.skeleton).bones)
+                assert report["skinned"] == count and report["bones"] == count * bones, name
+            box = np.array([[report[k][a] for a in "xyz"] for k in ("min", "max")])
+            expected = scene_box(template, bodies, name)
+            assert np.abs(box - expected).max() < 2e-3, (name, box, expected)
+
+
+# ---- through the service ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def client():
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    bundle = Path(__file__).parent.parent / "checkpoints" / "default"
+    with TestClient(create_app(Settings(bundle=bundle, device="cpu"))) as client:
+        deadline = time.time() + 120
+        while client.get("/readyz").status_code != 200:
+            assert time.time() < deadline, client.get("/readyz").json()
+            time.sleep(0.2)
+        yield client
+
+
+def test_sample_options_reach_the_file(client):
+    body = {"seed": 3, "count": 2, "influences": 4, "skeleton": "humanoid", "layout": "grid",
+            "compress": "quantize"}
+    response = client.post("/v1/sample", json=body)
+    assert response.status_code == 200, response.text
+    gltf, _ = read_glb(response.content)
+    assert gltf["extensionsRequired"] == ["KHR_mesh_quantization"]
+    attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert "JOINTS_1" not in attributes
+    names = [gltf["nodes"][j]["name"] for j in gltf["skins"][1]["joints"]]
+    assert names[0] == "h1_Hips" and len(names) == len(HUMANOID_BONES)
+    for field, value in (("influences", 6), ("skeleton", "x"), ("layout", "ring"),
+                         ("compress", "zip")):
+        response = client.post("/v1/sample", json={"seed": 1, field: value})
+        assert response.status_code == 422, (field, response.text)
+
+
+def test_topology_has_the_humanoid_map(client):
+    rows = client.get("/v1/topology").json()["humanoid_bones"]
+    assert {"humanoid": "Hips", "mixamo": "mixamorig:Hips", "bone": "root"} in rows
+    assert len(rows) == len(HUMANOID_BONES)
+
+
+@pytest.mark.xfail(reason="needs #12's reader of _TEMPLATE_INDEX in service/meshes.py: until "
+                   "both branches are merged, /v1/reconstruct rejects the seam copies", strict=False)
+@pytest.mark.parametrize("what", ["shape", "human"])
+def test_template_index_round_trip_through_reconstruct(client, what):
+    """A GLB from /v1/sample, posted back, reconstructs its rest body in template order."""
+    shape = client.post("/v1/sample", json={"what": "shape", "seed": 21, "format": "json"})
+    rest = np.array(shape.json()["samples"][0]["vertices"])
+    glb = client.post("/v1/sample", json={"what": what, "seed": 21}).content
+    response = client.post("/v1/reconstruct",
+                           files={"file": ("body.glb", glb, "model/gltf-binary")})
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert result["error"]["mean_mm"] < 5.0
+    # The encoder saw the rest body in template order: its input was `rest`.
+    direct = client.post("/v1/reconstruct", json={"what": "shape", "vertices": rest.tolist()})
+    assert np.allclose(result["latent"], direct.json()["latent"], atol=1e-4)
