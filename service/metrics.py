@@ -22,6 +22,9 @@ INFERENCE = Histogram("dspp_inference_seconds", "Time in the networks and skinni
                       ["network", "op", "device"], buckets=LATENCY_BUCKETS)
 ENCODE = Histogram("dspp_encode_seconds", "GLB/JSON encoding time", ["format"],
                    buckets=LATENCY_BUCKETS)
+FIT_SECONDS = Histogram("dspp_fit_seconds", "Time fitting the model to a mesh of another "
+                        "topology (POST /v1/reconstruct)", ["outcome"],
+                        buckets=(0.1, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 5.0, 10.0, 30.0))
 BATCH_SIZE = Histogram("dspp_batch_size", "Humans, shapes or poses per request",
                        buckets=(1, 2, 4, 8, 16, 32, 64))
 # Every worker loads the same bundle and sets 1: "max" shows one series per (bundle, device)
