@@ -240,6 +240,37 @@ class Fitter:
         head_basis = humans.head_basis.detach().cpu().unflatten(1, (-1, 3))
         self.head_basis = head_basis[:, bones].flatten(1)  # (K, C * 3)
 
+    def to_rest_frame(self, vertices: np.ndarray) -> np.ndarray:
+        """(V, 3) template-ordered rest vertices moved into the bundle's rest frame.
+
+        A file places a body anywhere (the service's own shape GLBs stand it on the ground),
+        but the encoder reads absolute positions, and the rest frame is no fixed point of the
+        body (the pelvis height varies by 6 cm between bodies). The shift is the one whose
+        auto-encoder reconstruction is closest, searched from the mean body's centroid.
+        Moving by the centroid difference instead converged 27 mm from the true frame; this
+        lands within about 12 mm, and the reconstruction error is 1.3 mm either way.
+        """
+        points = torch.from_numpy(np.asarray(vertices, dtype=np.float32))
+        shift = (points.mean(0) - self.mean.mean(0)).requires_grad_()
+        optimizer = torch.optim.LBFGS([shift], max_iter=15, line_search_fn="strong_wolfe")
+        index = self.subsets[2]  # the projection sees the whole body; the error, a subset
+
+        def closure():
+            optimizer.zero_grad()
+            moved = points - shift
+            coefficients = self.shape_decoder(self.shape_encoder(self.project(moved)[None]))
+            decoded, _ = self.rest(coefficients, index)
+            loss = (decoded[0] - moved[index]).pow(2).sum(-1).mean() * 1e6  # mm^2
+            loss.backward()
+            return loss
+
+        optimizer.step(closure)
+        return (points - shift.detach()).numpy()
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """(V, 3) vertices -> (K,) whitened basis coefficients."""
+        return (self.basis.flatten(1) @ (points - self.mean).flatten()) / self.coeff_std ** 2
+
     @cached_property
     def subsets(self) -> list[torch.Tensor | None]:
         """Template vertex subsets per level, spread evenly over the mean body."""

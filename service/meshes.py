@@ -229,9 +229,11 @@ class GltfReader:
         values = values.copy()
         sparse = spec.get("sparse")
         if sparse:
-            where = self._sparse_part(sparse["indices"], 1, count)[:, 0].astype(np.int64)
-            values[where] = self._sparse_part(sparse["values"], width, count,
-                                              dtype=dtype)
+            changed = int(sparse.get("count", 0))
+            where = self._sparse_part(sparse["indices"], 1, changed)[:, 0].astype(np.int64)
+            if changed and (where.min() < 0 or where.max() >= count):
+                raise invalid(f"Accessor {index}'s sparse indices run past its count.")
+            values[where] = self._sparse_part(sparse["values"], width, changed, dtype=dtype)
         if spec.get("normalized") and dtype.kind in "iu":
             top = float(np.iinfo(dtype).max)
             return np.maximum(values.astype(np.float64) / top, -1.0)
@@ -240,7 +242,7 @@ class GltfReader:
     def _sparse_part(self, spec, width, count, dtype=None):
         dtype = dtype if dtype is not None else np.dtype(_COMPONENTS[spec["componentType"]])
         data, _ = self.view(spec["bufferView"])
-        return _strided(data, spec.get("byteOffset", 0), None, dtype, width, count, -1)[:count]
+        return _strided(data, spec.get("byteOffset", 0), None, dtype, width, count, -1)
 
     def _item(self, kind: str, index) -> dict:
         items = self.doc.get(kind, [])

@@ -17,7 +17,14 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
-from model.fit import FitError, Fitter, FitResult, Placement, detect_placement, to_anny_axes
+from model.fit import (
+    FitError,
+    Fitter,
+    FitResult,
+    Placement,
+    detect_placement,
+    to_anny_axes,
+)
 from model.humans import HumanModel, Poses
 from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
 from service.errors import ApiError, describe_validation_error
@@ -121,7 +128,7 @@ def reconstruct_mesh(state: ServiceState, mesh: MeshFile, up: str | None, unit: 
     try:
         placement = detect_placement(mesh.vertices, up, unit)
         if ordered is not None:
-            vertices = to_anny_axes(ordered, placement).astype(np.float32)
+            vertices = fitter_for(state.humans).to_rest_frame(to_anny_axes(ordered, placement))
             return reconstruct_shape(state, vertices, fmt, placement, start)
         vertices = to_anny_axes(mesh.vertices, placement)
         result = fitter_for(state.humans).fit(vertices, mesh.faces,
