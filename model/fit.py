@@ -34,6 +34,7 @@ Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 BODY_SIZE_M = (0.4, 2.6)  # the largest extent of a body (height or arm span), any age
 UP_RATIO = 1.4  # the up axis' extent over the other candidate's, at least
 NOT_HUMAN_MM = 40.0  # a fit whose mean surface distance is above this is no human
+NOT_HUMAN_CODE = 4.0  # nor one whose shape code is this many standard deviations out (RMS)
 
 
 class FitError(ValueError):
@@ -84,6 +85,11 @@ def detect_placement(vertices: np.ndarray, up: str | None = None,
                 f"human size ({BODY_SIZE_M[0]}-{BODY_SIZE_M[1]} m) in metres, centimetres or "
                 "millimetres. Pass ?unit=m, ?unit=cm or ?unit=mm."))
         unit = fits[0]
+    size = extent.max() * UNITS[unit]
+    if not BODY_SIZE_M[0] <= size <= BODY_SIZE_M[1]:
+        raise FitError("implausible_size", (
+            f"In {unit} the body is {size:.3g} m across, which is no human size "
+            f"({BODY_SIZE_M[0]}-{BODY_SIZE_M[1]} m): is ?unit={unit} right?"))
     return Placement(up, unit, up_detected, unit_detected)
 
 
@@ -179,8 +185,8 @@ class Fitter:
     CPU: the k-d trees are there, and at a few thousand points per step a GPU would wait on
     the transfers."""
 
-    LEVELS = (250, 800, 2500, None)  # template vertices per stage; None: all of them
-    CANDIDATE_POSES = 32  # generator poses tried as starting points, besides the rest pose
+    LEVELS = (120, 250, 800, 2500, None)  # template vertices per stage; None: all of them
+    CANDIDATE_POSES = 64  # generator poses tried as starting points, besides the rest pose
     HEADINGS = 8  # starting headings, 45 degrees apart
 
     def __init__(self, humans: HumanModel, seed: int = 0):
@@ -196,6 +202,7 @@ class Fitter:
         self.faces = humans.faces.cpu().numpy()
         self.ring = FaceRing(self.faces, config.vertex_count)
         self.faces_t = torch.from_numpy(self.faces.astype(np.int64))
+        self._level_bases: dict = {}
         self._collapse_rig(humans)
         generator = torch.Generator().manual_seed(seed)
         with torch.no_grad():
@@ -253,7 +260,7 @@ class Fitter:
         points = torch.from_numpy(np.asarray(vertices, dtype=np.float32))
         shift = (points.mean(0) - self.mean.mean(0)).requires_grad_()
         optimizer = torch.optim.LBFGS([shift], max_iter=15, line_search_fn="strong_wolfe")
-        index = self.subsets[2]  # the projection sees the whole body; the error, a subset
+        index = self.subsets[3]  # the projection sees the whole body; the error, a subset
 
         def closure():
             optimizer.zero_grad()
@@ -283,11 +290,20 @@ class Fitter:
     def rest(self, coefficients: torch.Tensor, index: torch.Tensor | None):
         """(B, K) whitened basis coefficients -> (B, P, 3) rest vertices of a subset and
         (B, C, 3) canonical bone heads."""
-        basis = self.basis if index is None else self.basis[:, index]
-        mean = self.mean if index is None else self.mean[index]
-        points = (coefficients @ basis.flatten(1)).unflatten(1, (-1, 3)) + mean
+        basis, mean = self.level_basis(index)
+        points = (coefficients @ basis).unflatten(1, (-1, 3)) + mean
         heads = (coefficients @ self.head_basis).unflatten(1, (-1, 3)) + self.head_mean
         return points, heads
+
+    def level_basis(self, index: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K, P * 3) basis and (P, 3) mean of a subset, gathered once per level (gathering
+        them per step was the largest cost of a fit)."""
+        key = None if index is None else len(index)
+        if key not in self._level_bases:
+            basis = self.basis if index is None else self.basis[:, index]
+            mean = self.mean if index is None else self.mean[index]
+            self._level_bases[key] = (basis.flatten(1).contiguous(), mean.contiguous())
+        return self._level_bases[key]
 
     def rotations(self, pose_code: torch.Tensor) -> torch.Tensor:
         """(B, L) pose codes -> (B, C, 3, 3) joint rotations."""
@@ -341,8 +357,8 @@ class Fitter:
     def linear_model(self, state: dict, index) -> tuple[torch.Tensor, torch.Tensor]:
         """With the pose and heading fixed, the placed points are affine in the coefficients:
         (K, P, 3) and (P, 3) such that points = coefficients @ A + b (translation aside)."""
-        basis = self.basis if index is None else self.basis[:, index]  # (K, P, 3)
-        mean = self.mean if index is None else self.mean[index]
+        basis, mean = self.level_basis(index)
+        basis = basis.unflatten(1, (-1, 3))  # (K, P, 3)
         turn = heading_matrices(state["heading"][0])
         if state["pose"] is None:
             return basis @ turn.T, mean @ turn.T
@@ -371,7 +387,7 @@ class Fitter:
 
         best, rounds = None, 0
         for state in self._starts(target, pose):
-            loss = self._rounds(state, target, 0, 2, 0.25, 1e-2, deadline)
+            loss = self._rounds(state, target, 1, 2, 0.25, 1e-2, deadline)
             rounds += 2
             if best is None or loss < best[0]:
                 best = (loss, state)
@@ -385,10 +401,16 @@ class Fitter:
             state["coefficients"] = self.shape_decoder(code)
             posed = self.model_points(state, None)
         posed_np = posed.numpy().astype(np.float64)
-        spread = self.subsets[2].numpy()
+        spread = self.subsets[3].numpy()
         there = surface_distances(posed_np[spread], vertices, FaceRing(faces, len(vertices)))
         back = surface_distances(points, posed_np, self.ring)
         both = np.concatenate([there, back]) * 1000.0
+        typical = float((((code[0] - self.shape_mean) / self.shape_std) ** 2).mean().sqrt())
+        if typical > NOT_HUMAN_CODE:
+            raise FitError("not_a_human", (
+                f"No human body fits this mesh: the closest shape lies {typical:.1f} standard "
+                "deviations from the bodies the model knows. Is it a human body, with its up "
+                "axis and unit right?"))
         if both.mean() > NOT_HUMAN_MM:
             raise FitError("not_a_human", (
                 f"No human body fits this mesh: the closest fit lies {both.mean():.0f} mm from "
@@ -404,7 +426,7 @@ class Fitter:
 
     # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
     # deviation of a coefficient costs); the prior loosens as the pose settles.
-    SCHEDULE = ((0, 2, 0.12, 5e-3), (1, 3, 0.06, 3e-3), (2, 3, 0.03, 1e-3), (3, 1, 0.02, 1e-3))
+    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 4, 0.03, 1e-3))
 
     def _rounds(self, state, target, level, count, trim, prior, deadline) -> float:
         """Rounds of: correspondences, the shape by linear least squares, a few gradient
@@ -414,19 +436,19 @@ class Fitter:
         for _ in range(count):
             if time.perf_counter() > deadline:
                 break
-            self._solve_shape(state, target, index, trim, prior)
-            loss = self._pose_steps(state, target, index, trim, self.POSE_STEPS)
+            normals = self.model_normals(state, index)
+            self._solve_shape(state, target, index, trim, prior, normals)
+            loss = self._pose_steps(state, target, index, trim, self.POSE_STEPS, normals)
         return loss
 
     POSE_STEPS = 6
 
     @torch.no_grad()
-    def _solve_shape(self, state, target, index, trim, shape_prior) -> None:
+    def _solve_shape(self, state, target, index, trim, shape_prior, normals) -> None:
         linear, constant = self.linear_model(state, index)  # (K, P, 3), (P, 3)
         model = torch.einsum("k,kpi->pi", state["coefficients"][0], linear) + constant
         model = model + state["translation"][0]
-        there, keep_there, back, keep_back = target.correspondences(
-            model, trim, self.model_normals(state, index))
+        there, keep_there, back, keep_back = target.correspondences(model, trim, normals)
         k = linear.shape[0]
         # Unknowns: K coefficients and the translation. Rows: model -> mesh along the mesh
         # normal (and a little along all axes), mesh -> model along all axes.
@@ -452,12 +474,11 @@ class Fitter:
         state["coefficients"].data.copy_(solution[:k][None])
         state["translation"].data.copy_(solution[k:][None])
 
-    def _pose_steps(self, state, target, index, trim, steps) -> float:
+    def _pose_steps(self, state, target, index, trim, steps, normals) -> float:
         optimizer = state["optimizer"]
         loss = float("inf")
         with torch.no_grad():
-            fixed = target.correspondences(self.model_points(state, index), trim,
-                                           self.model_normals(state, index))
+            fixed = target.correspondences(self.model_points(state, index), trim, normals)
         for _ in range(steps):
             optimizer.zero_grad()
             fit = target.fixed_loss(self.model_points(state, index), fixed)
@@ -493,7 +514,7 @@ class Fitter:
         """The best few (pose, heading) starts by the chamfer distance of the mean body, in
         one batch: each candidate centred on the mesh and scaled to its spread."""
         rotations = self.candidate_rotations[:1] if pose is False else self.candidate_rotations
-        index = self.subsets[0]
+        index = self.subsets[0]  # the coarsest: scoring is the cost of the fit's first step
         points, heads = self.rest(torch.zeros(1, self.basis.shape[0]), index)
         posed = self.skin(points.expand(len(rotations), -1, -1),
                           heads.expand(len(rotations), -1, -1), rotations, index)  # (N, P, 3)
@@ -522,7 +543,7 @@ class Fitter:
                  "heading": torch.tensor([heading], requires_grad=True),
                  "translation": torch.zeros(1, 3)}
         with torch.no_grad():
-            centre = self.model_points(state, self.subsets[0]).mean(0)
+            centre = self.model_points(state, self.subsets[1]).mean(0)
         state["translation"] = (target.coarse.mean(0) - centre)[None].clone().requires_grad_()
         params = [{"params": [state["heading"]], "lr": 0.03},
                   {"params": [state["translation"]], "lr": 0.005}]
@@ -535,7 +556,7 @@ class Fitter:
 class Target:
     """The mesh's surface samples, normals and k-d tree, and the symmetric loss against them."""
 
-    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse: int = 500):
+    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse: int = 300):
         self.points, self.normals = points, normals
         self.tree = cKDTree(points.numpy())
         self.coarse = points[:: max(1, len(points) // coarse)]

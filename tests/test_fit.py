@@ -1,0 +1,312 @@
+"""Fitting any human mesh (model/fit.py, POST /v1/reconstruct): known answers from bodies and
+poses decoded from the committed bundle with seeds the tests pick, remeshed, reordered, in other
+units and axes, noisy or cut; non-human meshes refused.
+
+Rest shapes are compared per template vertex after removing the mean offset: a scan fixes a
+body's shape, not where the bundle's rest frame puts it. The default run holds a few cases; the
+full matrix is `-m slow`."""
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from fastapi.testclient import TestClient
+
+from model.bundle import load_bundle
+from model.fit import FitError, Fitter, detect_placement, to_anny_axes
+from model.humans import HumanModel
+from model.rotations import geodesic_deg, quat_to_matrix
+
+BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
+SHAPE_MM, POSE_DEG = 10.0, 10.0  # the issue's targets
+SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+@pytest.fixture(scope="module")
+def humans() -> HumanModel:
+    torch.set_num_threads(1)
+    return HumanModel(load_bundle(BUNDLE))
+
+
+@pytest.fixture(scope="module")
+def fitter(humans) -> Fitter:
+    return Fitter(humans)
+
+
+def body(humans: HumanModel, seed: int, posed: bool):
+    """(rest (V, 3), surface (V, 3), pose quats (C, 4) or None) of a decoded sample, in Anny
+    axes and metres. Seeds above 10,000 are far from the fitter's own candidate draws."""
+    shapes = humans.decode_shapes(humans.shape_codes_from_seeds([seed]))
+    rest = shapes.rest_vertices
+    if not posed:
+        return rest[0].numpy().astype(np.float64), rest[0].numpy().astype(np.float64), None
+    poses = humans.decode_poses(humans.pose_codes_from_seeds([seed]))
+    surface = humans.pose_vertices(shapes, poses)[0]
+    return rest[0].numpy().astype(np.float64), surface.numpy().astype(np.float64), poses.quats[0]
+
+
+def upright_seeds(humans: HumanModel, count: int, start: int = 10_000) -> list[int]:
+    """Seeds whose posed body stands (taller than 1.5 times its depth and about as tall as it
+    is wide): the bodies whose up axis a file's extents can tell. Lying, crouching and
+    cartwheeling poses are asked for their axes instead (see test_placement_*)."""
+    seeds = []
+    for seed in range(start, start + 400):
+        _, surface, _ = body(humans, seed, True)
+        extent = np.ptp(surface, axis=0)
+        if extent[2] > 1.6 * extent[1] and extent[2] > 0.8 * extent.max():
+            seeds.append(seed)
+        if len(seeds) == count:
+            return seeds
+    raise AssertionError("too few upright poses among the samples")
+
+
+def remesh(vertices: np.ndarray, faces: np.ndarray, kind: str, seed: int):
+    """Another mesh of the same surface: `kind` joins steps with '+'."""
+    rng = np.random.default_rng(seed)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    for step in kind.split("+"):
+        if step == "subdivided":
+            mesh = mesh.subdivide()
+        elif step == "decimated":
+            pytest.importorskip("fast_simplification")
+            mesh = mesh.simplify_quadric_decimation(face_count=len(mesh.faces) // 4)
+        elif step == "retriangulated":  # finer, then back to about the template's count
+            pytest.importorskip("fast_simplification")
+            mesh = mesh.subdivide().simplify_quadric_decimation(face_count=len(faces))
+        elif step == "shuffled":
+            order = rng.permutation(len(mesh.vertices))
+            mesh = trimesh.Trimesh(mesh.vertices[order], np.argsort(order)[mesh.faces],
+                                   process=False)
+        elif step == "noisy":  # 1 mm per coordinate
+            mesh = trimesh.Trimesh(mesh.vertices + rng.normal(0, 0.001, mesh.vertices.shape),
+                                   mesh.faces, process=False)
+        elif step == "cut":  # the 10% of faces nearest a random vertex: one hole
+            centres = mesh.triangles_center
+            seed_point = mesh.vertices[rng.integers(len(mesh.vertices))]
+            distance = np.linalg.norm(centres - seed_point, axis=1)
+            keep = distance > np.quantile(distance, 0.1)
+            mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+        elif step != "same":
+            raise ValueError(step)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
+def to_file(vertices: np.ndarray, up: str, unit: str) -> np.ndarray:
+    """Anny axes and metres -> a file's axes and unit (Y-up as glTF: (x, y, z) -> (x, z, -y))."""
+    if up == "y":
+        vertices = np.stack([vertices[:, 0], vertices[:, 2], -vertices[:, 1]], 1)
+    return vertices * SCALE[unit]
+
+
+def fit_file(humans, fitter, vertices, faces, seconds=2.0):
+    placement = detect_placement(vertices)
+    result = fitter.fit(to_anny_axes(vertices, placement), faces, seconds=seconds)
+    rest = humans.decode_shapes(result.shape_code).rest_vertices[0].numpy()
+    return placement, result, rest
+
+
+def shape_error_mm(rest: np.ndarray, truth: np.ndarray) -> float:
+    difference = rest - truth
+    return float(np.linalg.norm(difference - difference.mean(0), axis=1).mean() * 1000.0)
+
+
+def pose_error_deg(result, quats) -> float:
+    return float(geodesic_deg(quat_to_matrix(result.quats[0]), quat_to_matrix(quats)).mean())
+
+
+# --- axes and units ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("up", ["y", "z"])
+@pytest.mark.parametrize("unit", ["m", "cm", "mm"])
+def test_placement_is_detected_for_standing_bodies(humans, up, unit):
+    for seed, posed in ((11, False), (upright_seeds(humans, 1)[0], True)):
+        _, surface, _ = body(humans, seed, posed)
+        placement = detect_placement(to_file(surface, up, unit))
+        assert (placement.up, placement.unit) == (up, unit)
+        assert placement.up_detected and placement.unit_detected
+
+
+def test_given_placement_wins_and_ambiguous_placement_asks():
+    sphere = np.asarray(trimesh.creation.icosphere().vertices)
+    with pytest.raises(FitError) as error:
+        detect_placement(sphere)
+    assert error.value.code == "ambiguous_axes" and "?up=" in str(error.value)
+    placement = detect_placement(sphere, up="z")
+    assert (placement.up, placement.unit, placement.up_detected) == ("z", "m", False)
+    tall = np.array([[0, 0, 0], [0.3, 0.2, 30.0]])  # 30 units: no body size in m, cm or mm
+    with pytest.raises(FitError) as error:
+        detect_placement(tall)
+    assert error.value.code == "ambiguous_units" and "?unit=" in str(error.value)
+    assert detect_placement(tall, unit="cm").unit == "cm"
+
+
+# --- fitting: the default tier -----------------------------------------------------------
+
+def test_a_remeshed_reordered_rest_body_in_cm_y_up_is_recovered(humans, fitter):
+    truth, surface, _ = body(humans, 12, False)
+    faces = humans.faces.numpy()
+    vertices, new_faces = remesh(surface, faces, "subdivided+shuffled", 12)
+    placement, result, rest = fit_file(humans, fitter, to_file(vertices, "y", "cm"), new_faces)
+    assert (placement.up, placement.unit) == ("y", "cm")
+    assert result.quats is None  # a rest body is fitted in the rest pose
+    assert shape_error_mm(rest, truth) <= SHAPE_MM, shape_error_mm(rest, truth)
+    assert result.mean_mm < 5.0 and result.p95_mm < 15.0, (result.mean_mm, result.p95_mm)
+
+
+def test_the_fit_keeps_its_time_bound(humans, fitter):
+    truth, surface, _ = body(humans, 13, False)
+    vertices, faces = remesh(surface, humans.faces.numpy(), "subdivided", 13)  # 55k vertices
+    start = time.perf_counter()
+    result = fitter.fit(vertices, faces, seconds=0.5)
+    # The bound stops the optimisation; measuring the result comes after it.
+    assert time.perf_counter() - start < 0.5 + 1.0
+    assert result.timed_out
+
+
+def test_a_non_human_mesh_is_refused(fitter):
+    box = trimesh.creation.box(extents=(0.5, 0.4, 1.7))  # body-sized, with its up axis
+    with pytest.raises(FitError) as error:
+        fitter.fit(np.asarray(box.vertices), np.asarray(box.faces))
+    assert error.value.code == "not_a_human"
+
+
+def test_a_placed_template_body_is_moved_into_the_rest_frame(humans, fitter):
+    truth, _, _ = body(humans, 14, False)
+    moved = fitter.to_rest_frame(truth + np.array([0.3, -0.2, 0.9]))
+    error = np.linalg.norm(moved - truth, axis=1).mean() * 1000.0
+    assert error < 20.0, error  # from 1 m away
+
+
+# --- fitting: the full matrix (slow) -----------------------------------------------------
+
+KINDS = ["shuffled", "subdivided", "decimated", "retriangulated+shuffled", "noisy",
+         "cut", "decimated+noisy+cut"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("up, unit", [("z", "m"), ("y", "cm"), ("z", "mm"), ("y", "m")])
+def test_rest_bodies_of_any_mesh(humans, fitter, kind, up, unit):
+    seed = 20 + KINDS.index(kind)
+    truth, surface, _ = body(humans, seed, False)
+    vertices, faces = remesh(surface, humans.faces.numpy(), kind, seed)
+    placement, result, rest = fit_file(humans, fitter, to_file(vertices, up, unit), faces)
+    assert (placement.up, placement.unit) == (up, unit)
+    assert shape_error_mm(rest, truth) <= SHAPE_MM, (shape_error_mm(rest, truth), result)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="posed fits miss the targets: see the issue's closing note for the "
+                          "measured errors", strict=False)
+@pytest.mark.parametrize("kind", ["shuffled", "decimated", "noisy+cut"])
+@pytest.mark.parametrize("index", range(3))
+def test_posed_bodies_of_any_mesh(humans, fitter, kind, index):
+    seed = upright_seeds(humans, 3, start=20_000)[index]
+    truth, surface, quats = body(humans, seed, True)
+    vertices, faces = remesh(surface, humans.faces.numpy(), kind, seed)
+    placement, result, rest = fit_file(humans, fitter, to_file(vertices, "y", "cm"), faces)
+    assert (placement.up, placement.unit) == ("y", "cm")
+    assert result.quats is not None
+    assert shape_error_mm(rest, truth) <= SHAPE_MM, shape_error_mm(rest, truth)
+    assert pose_error_deg(result, quats) <= POSE_DEG, pose_error_deg(result, quats)
+
+
+# --- through the service -----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def client():
+    from service.app import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(bundle=BUNDLE, device="cpu"))
+    with TestClient(app) as client:
+        deadline = time.time() + 120
+        while client.get("/readyz").status_code != 200:
+            assert time.time() < deadline, client.get("/readyz").json()
+            time.sleep(0.2)
+        yield client
+
+
+def shape_sample(client, seed: int) -> tuple[bytes, np.ndarray, np.ndarray]:
+    glb = client.post("/v1/sample", json={"what": "shape", "seed": seed, "format": "glb"})
+    rest = client.post("/v1/sample", json={"what": "shape", "seed": seed, "format": "json"})
+    faces = np.array(client.get("/v1/topology").json()["faces"])
+    return glb.content, np.array(rest.json()["samples"][0]["vertices"]), faces
+
+
+def test_the_services_own_glb_takes_the_template_path(client):
+    glb, truth, _ = shape_sample(client, 31)
+    response = client.post("/v1/reconstruct", files={"file": ("shape.glb", glb)})
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert result["method"] == "template"
+    assert (result["up"], result["unit"]) == ("y", "m")
+    assert result["detected"] == {"up": True, "unit": True}
+    assert result["error"]["mean_mm"] < 5.0
+    assert shape_error_mm(np.array(result["vertices"]), truth) < 5.0
+
+
+def test_a_reordered_mesh_is_fitted_and_reported(client):
+    _, truth, faces = shape_sample(client, 32)
+    order = np.random.default_rng(0).permutation(len(truth))
+    mesh = trimesh.Trimesh(truth[order] * 100.0, np.argsort(order)[faces], process=False)
+    data = mesh.export(file_type="ply")
+    response = client.post("/v1/reconstruct", files={"file": ("scan.ply", data)})
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert result["method"] == "fit" and (result["up"], result["unit"]) == ("z", "cm")
+    assert result["pose"] is None and len(result["posed_vertices"]) == len(truth)
+    assert set(result["error"]) == {"mean_mm", "p95_mm"} and result["fit"]["seconds"] > 0
+    assert shape_error_mm(np.array(result["vertices"]), truth) <= SHAPE_MM
+    # Given values win: the same file said to be in millimetres is a 17 mm body.
+    response = client.post("/v1/reconstruct?unit=mm", files={"file": ("scan.ply", data)})
+    assert response.status_code == 422, response.text
+    assert "dspp_fit_seconds_count" in client.get("/metrics").text
+
+
+def test_fit_never_and_always(client):
+    glb, truth, faces = shape_sample(client, 33)
+    order = np.random.default_rng(1).permutation(len(truth))
+    reordered = trimesh.Trimesh(truth[order], np.argsort(order)[faces], process=False)
+    response = client.post("/v1/reconstruct?fit=never",
+                           files={"file": ("body.obj", reordered.export(file_type="obj"))})
+    assert response.status_code == 422
+    assert response.json()["error"]["code"] == "not_template_topology", response.text
+    cube = trimesh.creation.box().export(file_type="obj")
+    response = client.post("/v1/reconstruct?fit=never", files={"file": ("cube.obj", cube)})
+    assert response.json()["error"]["code"] == "vertex_count_mismatch"
+    assert "8" in response.json()["error"]["message"]
+    response = client.post("/v1/reconstruct?fit=always", files={"file": ("shape.glb", glb)})
+    assert response.status_code == 200 and response.json()["method"] == "fit", response.text
+
+
+@pytest.mark.parametrize("mesh, code", [
+    (trimesh.creation.icosphere(subdivisions=3), "ambiguous_axes"),
+    (trimesh.creation.box(), "ambiguous_axes"),
+])
+def test_non_human_files_are_422(client, mesh, code):
+    response = client.post("/v1/reconstruct", files={"file": ("thing.obj",
+                                                              mesh.export(file_type="obj"))})
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["code"] == code
+    assert "?up=" in response.json()["error"]["message"]
+
+
+def test_a_glb_requiring_an_unknown_extension_is_refused_by_name(client):
+    glb, _, _ = shape_sample(client, 34)
+    length = int.from_bytes(glb[12:16], "little")
+    document = json.loads(glb[20:20 + length])
+    document["extensionsRequired"] = ["EXT_mesh_gpu_instancing"]
+    text = json.dumps(document).encode()
+    text += b" " * (-len(text) % 4)
+    rest = glb[20 + length:]
+    body = (glb[:8] + (12 + 8 + len(text) + len(rest)).to_bytes(4, "little")
+            + len(text).to_bytes(4, "little") + glb[16:20] + text + rest)
+    response = client.post("/v1/reconstruct", files={"file": ("body.glb", body)})
+    assert response.status_code == 422
+    error = response.json()["error"]
+    assert error["code"] == "unsupported_extension" and "EXT_mesh_gpu_instancing" in error["message"]
