@@ -387,8 +387,8 @@ class Fitter:
 
         best, rounds = None, 0
         for state in self._starts(target, pose):
-            loss = self._rounds(state, target, 1, 2, 0.25, 1e-2, deadline)
-            rounds += 2
+            loss = self._rounds(state, target, 1, 1, 0.25, 1e-2, deadline)
+            rounds += 1
             if best is None or loss < best[0]:
                 best = (loss, state)
         state = best[1]
@@ -438,10 +438,12 @@ class Fitter:
                 break
             normals = self.model_normals(state, index)
             self._solve_shape(state, target, index, trim, prior, normals)
-            loss = self._pose_steps(state, target, index, trim, self.POSE_STEPS, normals)
+            steps = self.POSE_STEPS if state["pose"] is not None else self.PLACE_STEPS
+            loss = self._pose_steps(state, target, index, trim, steps, normals)
         return loss
 
-    POSE_STEPS = 6
+    POSE_STEPS = 6  # gradient steps on the pose per round
+    PLACE_STEPS = 3  # on the heading and translation alone, for a body in the rest pose
 
     @torch.no_grad()
     def _solve_shape(self, state, target, index, trim, shape_prior, normals) -> None:
@@ -510,7 +512,7 @@ class Fitter:
         return code.detach()
 
     @torch.no_grad()
-    def _starts(self, target: "Target", pose: bool | None, keep: int = 3) -> list[dict]:
+    def _starts(self, target: "Target", pose: bool | None, keep: int = 2) -> list[dict]:
         """The best few (pose, heading) starts by the chamfer distance of the mean body, in
         one batch: each candidate centred on the mesh and scaled to its spread."""
         rotations = self.candidate_rotations[:1] if pose is False else self.candidate_rotations

@@ -23,6 +23,9 @@ from model.rotations import geodesic_deg, quat_to_matrix
 
 BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 SHAPE_MM, POSE_DEG = 10.0, 10.0  # the targets
+# Accuracy is tested with room to finish the schedule: on 2 cores shared with other jobs a
+# fit takes 2-2.5 s of wall time (about 1 s unloaded). The 2 s default bound has its own test.
+FIT_SECONDS = 6.0
 SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
@@ -102,7 +105,7 @@ def to_file(vertices: np.ndarray, up: str, unit: str) -> np.ndarray:
     return vertices * SCALE[unit]
 
 
-def fit_file(humans, fitter, vertices, faces, seconds=2.0):
+def fit_file(humans, fitter, vertices, faces, seconds=FIT_SECONDS):
     placement = detect_placement(vertices)
     result = fitter.fit(to_anny_axes(vertices, placement), faces, seconds=seconds)
     rest = humans.decode_shapes(result.shape_code).rest_vertices[0].numpy()
@@ -141,7 +144,12 @@ def test_given_placement_wins_and_ambiguous_placement_asks():
     with pytest.raises(FitError) as error:
         detect_placement(tall)
     assert error.value.code == "ambiguous_units" and "?unit=" in str(error.value)
-    assert detect_placement(tall, unit="cm").unit == "cm"
+    standing = np.array([[0, 0, 0], [0.4, 0.3, 1.75]])
+    placement = detect_placement(standing * 100.0, unit="cm")
+    assert (placement.unit, placement.unit_detected) == ("cm", False)
+    with pytest.raises(FitError) as error:  # a given unit that makes no body is refused
+        detect_placement(standing, unit="mm")
+    assert error.value.code == "implausible_size" and "unit=mm" in str(error.value)
 
 
 # --- fitting: the default tier -----------------------------------------------------------
@@ -222,7 +230,7 @@ def client():
     from service.app import create_app
     from service.settings import Settings
 
-    app = create_app(Settings(bundle=BUNDLE, device="cpu"))
+    app = create_app(Settings(bundle=BUNDLE, device="cpu", fit_seconds=FIT_SECONDS))
     with TestClient(app) as client:
         deadline = time.time() + 120
         while client.get("/readyz").status_code != 200:
