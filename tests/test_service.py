@@ -291,7 +291,7 @@ def test_wrong_vertex_count_says_expected_and_given(client):
     response = client.post("/v1/reconstruct", json={"what": "shape", "vertices": [[0, 0, 0]] * 10})
     assert_error(response, 422, "vertex_count_mismatch", "10", str(VERTICES))
     cube = trimesh.creation.box().export(file_type="obj")
-    response = client.post("/v1/reconstruct", files={"file": ("cube.obj", cube.encode())})
+    response = client.post("/v1/reconstruct?fit=never", files={"file": ("cube.obj", cube.encode())})
     assert_error(response, 422, "vertex_count_mismatch", "8", str(VERTICES))
 
 
