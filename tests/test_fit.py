@@ -166,7 +166,7 @@ def test_a_remeshed_reordered_rest_body_in_cm_y_up_is_recovered(humans, fitter):
 
 
 def test_the_fit_keeps_its_time_bound(humans, fitter):
-    truth, surface, _ = body(humans, 13, False)
+    _, surface, _ = body(humans, 13, False)
     vertices, faces = remesh(surface, humans.faces.numpy(), "subdivided", 13)  # 55k vertices
     start = time.perf_counter()
     result = fitter.fit(vertices, faces, seconds=0.5)

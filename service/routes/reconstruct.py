@@ -19,8 +19,8 @@ from pydantic import TypeAdapter, ValidationError
 
 from model.fit import (
     FitError,
-    Fitter,
     FitResult,
+    Fitter,
     Placement,
     detect_placement,
     to_anny_axes,
