@@ -163,14 +163,16 @@ class FaceRing:
         self.ring = np.full((vertex_count, max(int(counts.max()), 1)), -1, dtype=np.int64)
         self.ring[vertex_of, slot] = order // 3
         self.faces = faces
+        self.used = np.flatnonzero(counts)
 
 
 def surface_distances(points: np.ndarray, vertices: np.ndarray, ring: FaceRing,
                       neighbours: int = 3) -> np.ndarray:
     """Distance of each point to the triangle mesh, exact whenever the closest point lies on a
     triangle around one of the point's `neighbours` nearest vertices."""
-    _, nearest = cKDTree(vertices).query(points, k=neighbours)
-    candidates = ring.ring[nearest].reshape(len(points), -1)  # (N, k * D)
+    used = ring.used  # vertices no face refers to (a cut mesh keeps them) have no ring
+    _, nearest = cKDTree(vertices[used]).query(points, k=min(neighbours, len(used)))
+    candidates = ring.ring[used[nearest]].reshape(len(points), -1)  # (N, k * D)
     rows, cols = np.nonzero(candidates >= 0)
     triangles = vertices[ring.faces[candidates[rows, cols]]]
     closest = trimesh.triangles.closest_point(triangles, points[rows])
@@ -375,15 +377,24 @@ class Fitter:
     # --- fitting -----------------------------------------------------------------------------
 
     def fit(self, vertices: np.ndarray, faces: np.ndarray, pose: bool | None = None,
-            seconds: float = 2.0, samples: int = 4000, seed: int = 0) -> FitResult:
+            seconds: float = 2.0, samples: int = 4000, seed: int = 0,
+            template_order: bool = False) -> FitResult:
         """Fit to a surface in Anny axes and metres. `pose`: True fits the pose, False keeps
-        the rest pose, None fits it unless the rest pose is the best start."""
+        the rest pose, None fits it unless the rest pose is the best start.
+        `template_order`: the vertices are the template's, in its order, but posed (a skinned
+        file): each vertex is its own correspondence."""
         start = time.perf_counter()
         deadline = start + 0.85 * seconds  # the rest goes to measuring the result
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
-        points, normals = sample_surface(vertices, faces, samples, seed)
-        target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
+        if template_order:
+            points = vertices
+            normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
+            target = KnownTarget(torch.from_numpy(points).float(),
+                                 torch.from_numpy(np.asarray(normals)).float(), self.subsets[0])
+        else:
+            points, normals = sample_surface(vertices, faces, samples, seed)
+            target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
 
         best, rounds = None, 0
         for state in self._starts(target, pose):
@@ -450,7 +461,7 @@ class Fitter:
         linear, constant = self.linear_model(state, index)  # (K, P, 3), (P, 3)
         model = torch.einsum("k,kpi->pi", state["coefficients"][0], linear) + constant
         model = model + state["translation"][0]
-        there, keep_there, back, keep_back = target.correspondences(model, trim, normals)
+        there, keep_there, back, keep_back = target.correspondences(model, trim, normals, index)
         k = linear.shape[0]
         # Unknowns: K coefficients and the translation. Rows: model -> mesh along the mesh
         # normal (and a little along all axes), mesh -> model along all axes.
@@ -480,7 +491,7 @@ class Fitter:
         optimizer = state["optimizer"]
         loss = float("inf")
         with torch.no_grad():
-            fixed = target.correspondences(self.model_points(state, index), trim, normals)
+            fixed = target.correspondences(self.model_points(state, index), trim, normals, index)
         for _ in range(steps):
             optimizer.zero_grad()
             fit = target.fixed_loss(self.model_points(state, index), fixed)
@@ -525,7 +536,7 @@ class Fitter:
         centre = turned.mean(1, keepdim=True)
         scale = (target.coarse.var(0).sum() / (turned - centre).pow(2).sum(-1).mean(1)).sqrt()
         placed = (turned - centre) * scale[:, None, None] + target.coarse.mean(0)
-        cost = torch.cat([_chamfer(chunk, target.coarse) for chunk in placed.split(64)])
+        cost = torch.cat([target.start_cost(chunk) for chunk in placed.split(64)])
         starts, seen = [], set()
         for flat in torch.argsort(cost).tolist():
             k, h = divmod(flat, self.HEADINGS)
@@ -563,8 +574,12 @@ class Target:
         self.tree = cKDTree(points.numpy())
         self.coarse = points[:: max(1, len(points) // coarse)]
 
+    def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) placed coarse model points -> (B,) chamfer distances to the mesh."""
+        return _chamfer(placed, self.coarse)
+
     def correspondences(self, model: torch.Tensor, trim: float,
-                        normals: torch.Tensor | None = None, agree: float = 0.3):
+                        normals: torch.Tensor | None = None, index=None, agree: float = 0.3):
         """Nearest mesh sample of each model point and nearest model point of each sample,
         with masks that drop pairs farther than `trim` (parts missing from the mesh, or from
         a coarse model, pull nothing) or, given the model's normals, facing apart (an arm
@@ -586,8 +601,26 @@ class Target:
         offset = model - self.points[there]
         plane = (offset * self.normals[there]).sum(-1)
         loss_there = (plane ** 2 + 0.1 * (offset ** 2).sum(-1))[keep_there].mean()
-        loss_back = ((self.points - model[back]) ** 2).sum(-1)[keep_back].mean()
-        return (loss_there + loss_back) * 1e4  # cm^2
+        loss_back = ((self.points - model[back]) ** 2).sum(-1)[keep_back].sum()
+        return (loss_there + loss_back / max(int(keep_back.sum()), 1)) * 1e4  # cm^2
+
+
+class KnownTarget(Target):
+    """A posed mesh in the template's vertex order: model vertex i pairs with mesh vertex i,
+    with no search and nothing dropped (the back direction adds nothing)."""
+
+    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor):
+        self.points, self.normals = points, normals
+        self.coarse = points[coarse_index]
+
+    def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        return (placed - self.coarse).norm(dim=-1).mean(1)
+
+    def correspondences(self, model, trim, normals=None, index=None, agree: float = 0.3):
+        there = torch.arange(len(self.points)) if index is None else index
+        keep = torch.ones(len(there), dtype=torch.bool)
+        return (there, keep, torch.zeros(len(self.points), dtype=torch.long),
+                torch.zeros(len(self.points), dtype=torch.bool))
 
 
 def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

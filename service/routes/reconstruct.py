@@ -114,25 +114,29 @@ def reconstruct_mesh(state: ServiceState, mesh: MeshFile, up: str | None, unit: 
     """A mesh file: the template path when it is the template, else a fit."""
     start = time.perf_counter()
     faces = state.humans.faces.cpu().numpy()
-    ordered = None if fit == "always" or mesh.posed else mesh.template_order(faces)
-    if ordered is None and fit == "never":
+    ordered = None if fit == "always" else mesh.template_order(faces)
+    if (ordered is None or mesh.posed) and fit == "never":
         vertex_count = state.humans.config.vertex_count
         if len(mesh.vertices) != vertex_count:
             raise ApiError(422, "vertex_count_mismatch", (
                 f"The mesh has {len(mesh.vertices)} vertices; the template has {vertex_count} "
                 "(vertices in the template's order). Leave out fit=never to fit it."))
         raise ApiError(422, "not_template_topology", (
-            "The mesh has the template's vertex count but not its faces"
-            + (" (it is skinned into a pose)" if mesh.posed else "")
+            "The mesh has the template's vertex count but "
+            + ("is skinned into a pose" if mesh.posed else "not its faces")
             + ". Leave out fit=never to fit it."))
     try:
         placement = detect_placement(mesh.vertices, up, unit)
-        if ordered is not None:
+        if ordered is not None and not mesh.posed:
             vertices = fitter_for(state.humans).to_rest_frame(to_anny_axes(ordered, placement))
             return reconstruct_shape(state, vertices, fmt, placement, start)
-        vertices = to_anny_axes(mesh.vertices, placement)
-        result = fitter_for(state.humans).fit(vertices, mesh.faces,
-                                              seconds=state.settings.fit_seconds)
+        fitter = fitter_for(state.humans)
+        if ordered is not None:  # the template, posed by the file's skeleton
+            result = fitter.fit(to_anny_axes(ordered, placement), faces, pose=True,
+                                seconds=state.settings.fit_seconds, template_order=True)
+        else:
+            result = fitter.fit(to_anny_axes(mesh.vertices, placement), mesh.faces,
+                                seconds=state.settings.fit_seconds)
     except FitError as error:
         FIT_SECONDS.labels("refused").observe(time.perf_counter() - start)
         raise ApiError(422, error.code, str(error)) from None
