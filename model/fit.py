@@ -6,8 +6,12 @@ decoded body (shape code -> PCA coefficients -> vertices, bone heads), skinned w
 pose (pose code -> joint rotations), turned about the vertical by a heading and moved by a
 translation. The loss is a symmetric point-to-surface distance between the model's vertices and
 points sampled on the mesh (nearest neighbours from k-d trees, point-to-plane towards the mesh),
-plus a prior that keeps each code near the codes the generators draw. It runs coarse to fine:
-a few hundred template vertices first, all of them last, within a time bound.
+plus priors: on the whitened shape coefficients, and on the pose code against the codes the
+pose generator draws. With the pose fixed the body is affine in the shape coefficients, so each
+round solves the shape (and translation) by linear least squares, then takes gradient steps on
+the pose and heading; the shape code is the one whose decoding is nearest the solved
+coefficients. It runs coarse to fine (250, 800 and 2,500 template vertices) within a time
+bound, from the best few of 65 starting poses x 8 headings, and is measured on all vertices.
 
 Axes and units are found from the body before fitting: the up axis is its long one among Y and Z
 and the unit is the one that makes it between 0.4 and 2.6 m across; evidence that points nowhere
@@ -110,7 +114,7 @@ class FitResult:
     mean_mm: float  # symmetric surface distance, mean over both directions' points
     p95_mm: float
     seconds: float
-    iterations: int
+    rounds: int  # correspondence rounds run
     timed_out: bool
 
 
@@ -430,7 +434,7 @@ class Fitter:
         pose_code = None if state["pose"] is None else state["pose"].detach()
         quats = None if pose_code is None else matrix_to_quat(self.rotations(pose_code))
         return FitResult(code, pose_code, quats,
-                         math.degrees(float(state["heading"][0])) % 360.0,
+                         math.degrees(float(state["heading"][0].detach())) % 360.0,
                          state["translation"][0].detach().numpy().copy(), posed[None],
                          float(both.mean()), float(np.percentile(both, 95)),
                          time.perf_counter() - start, rounds, timed_out)

@@ -270,3 +270,50 @@ def test_obj_and_ply_keep_the_vertex_order():
         data = trimesh.Trimesh(VERTICES, FACES, process=False).export(file_type=fmt)
         mesh = read_mesh(data.encode() if isinstance(data, str) else data, fmt)
         np.testing.assert_allclose(mesh.template_order(FACES), VERTICES, atol=1e-5)
+
+
+def skinned_glb(quantised: bool, posed: bool, parent_scale: float = 1.0) -> bytes:
+    """Two joints: vertices with x < 0 follow the root joint, the others a child joint at the
+    origin, turned 90 degrees about +Z when posed."""
+    positions, dequantise = VERTICES, np.eye(4)
+    builder = Builder()
+    if quantised:
+        half = np.abs(VERTICES).max()
+        positions = np.round(VERTICES / half * 32767).astype(np.int16)
+        dequantise = np.diag([half, half, half, 1.0])
+        position = builder.accessor(positions, "VEC3", 5122, normalized=True)
+    else:
+        position = builder.accessor(positions.astype(np.float32), "VEC3", 5126)
+    index = builder.accessor(FACES.astype(np.uint32).reshape(-1), "SCALAR", 5125)
+    child = (VERTICES[:, 0] >= 0).astype(np.uint8)
+    joints = builder.accessor(np.stack([child, 0 * child, 0 * child, 0 * child], 1), "VEC4", 5121)
+    weights = builder.accessor(np.tile(np.array([1.0, 0, 0, 0], np.float32), (len(child), 1)),
+                               "VEC4", 5126)
+    # The joints' bind matrices are the identity under the parent scale; the inverse bind
+    # matrices bring the mesh into joint space (and dequantise it, as gltf-transform does).
+    inverse_bind = np.stack([dequantise] * 2)
+    ibm = builder.accessor(inverse_bind.transpose(0, 2, 1).reshape(2, 16).astype(np.float32),
+                           "MAT4", 5126)
+    turn = {"rotation": [0.0, 0.0, 0.7071068, 0.7071068]} if posed else {}
+    nodes = [{"mesh": 0, "skin": 0}, {"children": [2], "scale": [parent_scale] * 3}, turn]
+    return builder.file(nodes, {"POSITION": position, "JOINTS_0": joints, "WEIGHTS_0": weights},
+                        index, skins=[{"joints": [1, 2], "inverseBindMatrices": ibm}],
+                        extensionsUsed=["KHR_mesh_quantization"] if quantised else [])
+
+
+def test_a_skinned_mesh_in_its_bind_pose_is_placed_by_its_skeleton():
+    mesh = read_mesh(skinned_glb(quantised=True, posed=False, parent_scale=0.01), "glb")
+    assert not mesh.posed
+    np.testing.assert_allclose(mesh.vertices, VERTICES * 0.01, atol=1e-4)
+
+
+def test_a_posed_skin_reads_its_bind_pose_or_as_shown_when_quantised():
+    mesh = read_mesh(skinned_glb(quantised=False, posed=True), "glb")
+    assert not mesh.posed  # float positions are the bind pose, as the service writes them
+    np.testing.assert_allclose(mesh.vertices, VERTICES, atol=1e-6)
+    mesh = read_mesh(skinned_glb(quantised=True, posed=True), "glb")
+    assert mesh.posed  # the dequantisation lives in the skin: read as an engine shows it
+    expected = VERTICES.copy()
+    right = VERTICES[:, 0] >= 0
+    expected[right] = VERTICES[right] @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
+    np.testing.assert_allclose(mesh.vertices, expected, atol=1e-4)

@@ -187,7 +187,7 @@ def fitted_response(state: ServiceState, result: FitResult, placement: Placement
         poses = Poses(result.pose_code.to(humans.device), result.quats.to(humans.device))
     error = {"mean_mm": round(result.mean_mm, 4), "p95_mm": round(result.p95_mm, 4)}
     fit = {"seconds": round(result.seconds, 4), "timed_out": result.timed_out,
-           "rounds": result.iterations, "heading_deg": round(result.heading_deg, 3),
+           "rounds": result.rounds, "heading_deg": round(result.heading_deg, 3),
            "translation_m": result.translation.round(5)}
     if fmt == "glb":
         with encode_timer("glb"):
