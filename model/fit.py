@@ -400,17 +400,25 @@ class Fitter:
             points, normals = sample_surface(vertices, faces, samples, seed)
             target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
 
+        # Each stage gets its share of the time left, so that on a slow or busy machine the
+        # fine stages still run (cut short, the coarse ones cost the most accuracy: with
+        # the stages run in turn, a 2 s bound on a loaded machine left 17.7 mm where 6 s gave
+        # 4.3 mm).
+        begin = time.perf_counter()
+        shares = np.cumsum((0.15,) + self.SHARES)
+        stage_ends = [begin + share * (deadline - begin) for share in shares]
         best, rounds = None, 0
-        for state in self._starts(target, pose):
-            loss = self._rounds(state, target, 1, 1, 0.25, 1e-2, deadline)
-            rounds += 1
+        starts = self._starts(target, pose)
+        for i, state in enumerate(starts):
+            end = begin + (i + 1) / len(starts) * (stage_ends[0] - begin)
+            loss, done = self._rounds(state, target, 1, 1, 0.25, 1e-2, end)
+            rounds += done
             if best is None or loss < best[0]:
                 best = (loss, state)
         state = best[1]
-        for level, count, trim, prior in self.SCHEDULE:
-            self._rounds(state, target, level, count, trim, prior, deadline)
-            rounds += count
-        timed_out = time.perf_counter() > deadline
+        for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
+            rounds += self._rounds(state, target, level, count, trim, prior, end)[1]
+        timed_out = rounds < len(starts) + sum(stage[1] for stage in self.SCHEDULE)
         code = self._code(state["coefficients"].detach())
         with torch.no_grad():
             state["coefficients"] = self.shape_decoder(code)
@@ -442,20 +450,22 @@ class Fitter:
     # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
     # deviation of a coefficient costs); the prior loosens as the pose settles.
     SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 4, 0.03, 1e-3))
+    SHARES = (0.2, 0.25, 0.4)  # of the time bound per stage; the starts take 0.15
 
-    def _rounds(self, state, target, level, count, trim, prior, deadline) -> float:
+    def _rounds(self, state, target, level, count, trim, prior, deadline) -> tuple[float, int]:
         """Rounds of: correspondences, the shape by linear least squares, a few gradient
         steps on the pose, heading and translation."""
         index = self.subsets[level]
-        loss = float("inf")
+        loss, done = float("inf"), 0
         for _ in range(count):
             if time.perf_counter() > deadline:
                 break
+            done += 1
             normals = self.model_normals(state, index)
             self._solve_shape(state, target, index, trim, prior, normals)
             steps = self.POSE_STEPS if state["pose"] is not None else self.PLACE_STEPS
             loss = self._pose_steps(state, target, index, trim, steps, normals)
-        return loss
+        return loss, done
 
     POSE_STEPS = 6  # gradient steps on the pose per round
     PLACE_STEPS = 3  # on the heading and translation alone, for a body in the rest pose
