@@ -37,8 +37,17 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 BODY_SIZE_M = (0.4, 2.6)  # the largest extent of a body (height or arm span), any age
 UP_RATIO = 1.4  # the up axis' extent over the other candidate's, at least
-NOT_HUMAN_MM = 40.0  # a fit whose mean surface distance is above this is no human
+NOT_HUMAN_MM = 50.0  # a fit whose mean surface distance is above this is no human: rest bodies
+# fit within 3 mm, the weakest posed fits measured 24 mm (one reached 55), a 0.5 x 0.4 x 1.7 m box 65
 NOT_HUMAN_CODE = 4.0  # nor one whose shape code is this many standard deviations out (RMS)
+
+
+def cpu_clock() -> float:
+    """The fit's clock: CPU seconds of the calling thread, so that the bound means the same
+    work on a busy machine (on 2 cores shared by 8 jobs, 2 s of wall time was 0.5 s of CPU
+    and left the fit at its coarse stages). It does not count torch's intra-op threads: the
+    service runs one (DSPP_TORCH_THREADS=1)."""
+    return time.thread_time()
 
 
 class FitError(ValueError):
@@ -113,7 +122,8 @@ class FitResult:
     posed_vertices: torch.Tensor  # (1, V, 3) the fitted body where the mesh is
     mean_mm: float  # symmetric surface distance, mean over both directions' points
     p95_mm: float
-    seconds: float
+    seconds: float  # CPU time of the fitting thread
+    wall_seconds: float
     rounds: int  # correspondence rounds run
     timed_out: bool
 
@@ -227,6 +237,9 @@ class Fitter:
         with torch.no_grad():
             self.candidate_rotations = self.rotations(self.candidate_codes)
             self.candidate_rotations[0] = torch.eye(3)
+        # Gathered now, not in the first fit: it cost that fit 0.7 s of its 2 s bound.
+        for index in self.subsets:
+            self.level_basis(index)
 
     def _collapse_rig(self, humans: HumanModel) -> None:
         """Only the canonical joints rotate, so every other bone moves with its nearest
@@ -387,7 +400,7 @@ class Fitter:
         the rest pose, None fits it unless the rest pose is the best start.
         `template_order`: the vertices are the template's, in its order, but posed (a skinned
         file): each vertex is its own correspondence."""
-        start = time.perf_counter()
+        start, wall = cpu_clock(), time.perf_counter()
         deadline = start + 0.85 * seconds  # the rest goes to measuring the result
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
@@ -404,7 +417,7 @@ class Fitter:
         # fine stages still run (cut short, the coarse ones cost the most accuracy: with
         # the stages run in turn, a 2 s bound on a loaded machine left 17.7 mm where 6 s gave
         # 4.3 mm).
-        begin = time.perf_counter()
+        begin = cpu_clock()
         shares = np.cumsum((0.15,) + self.SHARES)
         stage_ends = [begin + share * (deadline - begin) for share in shares]
         best, rounds = None, 0
@@ -445,11 +458,11 @@ class Fitter:
                          math.degrees(float(state["heading"][0].detach())) % 360.0,
                          state["translation"][0].detach().numpy().copy(), posed[None],
                          float(both.mean()), float(np.percentile(both, 95)),
-                         time.perf_counter() - start, rounds, timed_out)
+                         cpu_clock() - start, time.perf_counter() - wall, rounds, timed_out)
 
     # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
     # deviation of a coefficient costs); the prior loosens as the pose settles.
-    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 4, 0.03, 1e-3))
+    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 3, 0.03, 1e-3))
     SHARES = (0.2, 0.25, 0.4)  # of the time bound per stage; the starts take 0.15
 
     def _rounds(self, state, target, level, count, trim, prior, deadline) -> tuple[float, int]:
@@ -458,7 +471,7 @@ class Fitter:
         index = self.subsets[level]
         loss, done = float("inf"), 0
         for _ in range(count):
-            if time.perf_counter() > deadline:
+            if cpu_clock() > deadline:
                 break
             done += 1
             normals = self.model_normals(state, index)
@@ -467,7 +480,7 @@ class Fitter:
             loss = self._pose_steps(state, target, index, trim, steps, normals)
         return loss, done
 
-    POSE_STEPS = 6  # gradient steps on the pose per round
+    POSE_STEPS = 12  # gradient steps on the pose per round (6: 18.4 degrees, 12: 15.8, 4 bodies)
     PLACE_STEPS = 3  # on the heading and translation alone, for a body in the rest pose
 
     @torch.no_grad()
@@ -537,7 +550,7 @@ class Fitter:
         return code.detach()
 
     @torch.no_grad()
-    def _starts(self, target: "Target", pose: bool | None, keep: int = 2) -> list[dict]:
+    def _starts(self, target: "Target", pose: bool | None, keep: int = 3) -> list[dict]:
         """The best few (pose, heading) starts by the chamfer distance of the mean body, in
         one batch: each candidate centred on the mesh and scaled to its spread."""
         rotations = self.candidate_rotations[:1] if pose is False else self.candidate_rotations
@@ -551,6 +564,7 @@ class Fitter:
         scale = (target.coarse.var(0).sum() / (turned - centre).pow(2).sum(-1).mean(1)).sqrt()
         placed = (turned - centre) * scale[:, None, None] + target.coarse.mean(0)
         cost = torch.cat([target.start_cost(chunk) for chunk in placed.split(64)])
+        cost[: self.HEADINGS] *= 0.9  # the rest pose, unless a pose fits clearly better
         starts, seen = [], set()
         for flat in torch.argsort(cost).tolist():
             k, h = divmod(flat, self.HEADINGS)

@@ -18,8 +18,8 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
     log_level: str = "info"
     workers: int = Field(1, ge=1, description="server processes; metrics are aggregated over them")
-    fit_seconds: float = Field(2.0, gt=0, le=60, description="time bound of one /v1/reconstruct "
-                               "fit (meshes not in the template topology)")
+    fit_seconds: float = Field(2.0, gt=0, le=60, description="CPU-time bound of one "
+                               "/v1/reconstruct fit (meshes not in the template topology)")
 
     def resolved_device(self) -> str:
         if self.device == "auto":

@@ -23,9 +23,7 @@ from model.rotations import geodesic_deg, quat_to_matrix
 
 BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 SHAPE_MM, POSE_DEG = 10.0, 10.0  # the targets
-# Accuracy is tested with room to finish the schedule: on 2 cores shared with other jobs a
-# fit takes 2-2.5 s of wall time (about 1 s unloaded). The 2 s default bound has its own test.
-FIT_SECONDS = 6.0
+FIT_SECONDS = 2.0  # the default bound, in CPU seconds of the fitting thread
 SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
@@ -168,11 +166,11 @@ def test_a_remeshed_reordered_rest_body_in_cm_y_up_is_recovered(humans, fitter):
 def test_the_fit_keeps_its_time_bound(humans, fitter):
     _, surface, _ = body(humans, 13, False)
     vertices, faces = remesh(surface, humans.faces.numpy(), "subdivided", 13)  # 55k vertices
-    start = time.perf_counter()
+    start = time.thread_time()
     result = fitter.fit(vertices, faces, seconds=0.5)
     # The bound stops the optimisation; measuring the result comes after it.
-    assert time.perf_counter() - start < 0.5 + 1.0
-    assert result.timed_out
+    assert time.thread_time() - start < 0.5 + 1.0
+    assert result.timed_out and result.seconds < 1.5
 
 
 def test_a_non_human_mesh_is_refused(fitter):
@@ -288,8 +286,14 @@ def test_fit_never_and_always(client):
     response = client.post("/v1/reconstruct?fit=never", files={"file": ("cube.obj", cube)})
     assert response.json()["error"]["code"] == "vertex_count_mismatch"
     assert "8" in response.json()["error"]["message"]
-    response = client.post("/v1/reconstruct?fit=always", files={"file": ("shape.glb", glb)})
-    assert response.status_code == 200 and response.json()["method"] == "fit", response.text
+    response = client.post("/v1/reconstruct?fit=always&format=glb",
+                           files={"file": ("shape.glb", glb)})
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "model/gltf-binary"
+    document = json.loads(response.content[20:20 + int.from_bytes(response.content[12:16],
+                                                                   "little")])
+    extras = next(node["extras"] for node in document["nodes"] if "extras" in node)
+    assert extras["method"] == "fit" and extras["fit_error"]["mean_mm"] < 10.0
 
 
 @pytest.mark.parametrize("mesh, code", [

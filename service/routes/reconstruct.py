@@ -127,10 +127,13 @@ def reconstruct_mesh(state: ServiceState, mesh: MeshFile, up: str | None, unit: 
             + ". Leave out fit=never to fit it."))
     try:
         placement = detect_placement(mesh.vertices, up, unit)
-        if ordered is not None and not mesh.posed:
-            vertices = fitter_for(state.humans).to_rest_frame(to_anny_axes(ordered, placement))
-            return reconstruct_shape(state, vertices, fmt, placement, start)
-        fitter = fitter_for(state.humans)
+    except FitError as error:
+        raise ApiError(422, error.code, str(error)) from None
+    fitter = fitter_for(state.humans)
+    if ordered is not None and not mesh.posed:
+        vertices = fitter.to_rest_frame(to_anny_axes(ordered, placement))
+        return reconstruct_shape(state, vertices, fmt, placement, start)
+    try:
         if ordered is not None:  # the template, posed by the file's skeleton
             result = fitter.fit(to_anny_axes(ordered, placement), faces, pose=True,
                                 seconds=state.settings.fit_seconds, template_order=True)
@@ -140,7 +143,7 @@ def reconstruct_mesh(state: ServiceState, mesh: MeshFile, up: str | None, unit: 
     except FitError as error:
         FIT_SECONDS.labels("refused").observe(time.perf_counter() - start)
         raise ApiError(422, error.code, str(error)) from None
-    FIT_SECONDS.labels("fitted").observe(result.seconds)
+    FIT_SECONDS.labels("fitted").observe(result.wall_seconds)
     return fitted_response(state, result, placement, fmt, start)
 
 
@@ -186,7 +189,8 @@ def fitted_response(state: ServiceState, result: FitResult, placement: Placement
     if result.pose_code is not None:
         poses = Poses(result.pose_code.to(humans.device), result.quats.to(humans.device))
     error = {"mean_mm": round(result.mean_mm, 4), "p95_mm": round(result.p95_mm, 4)}
-    fit = {"seconds": round(result.seconds, 4), "timed_out": result.timed_out,
+    fit = {"cpu_seconds": round(result.seconds, 4),
+           "seconds": round(result.wall_seconds, 4), "timed_out": result.timed_out,
            "rounds": result.rounds, "heading_deg": round(result.heading_deg, 3),
            "translation_m": result.translation.round(5)}
     if fmt == "glb":
