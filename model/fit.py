@@ -272,26 +272,37 @@ class Fitter:
         A file places a body anywhere (the service's own shape GLBs stand it on the ground),
         but the encoder reads absolute positions, and the rest frame is no fixed point of the
         body (the pelvis height varies by 6 cm between bodies). The shift is the one whose
-        auto-encoder reconstruction is closest, searched from the mean body's centroid.
-        Moving by the centroid difference instead converged 27 mm from the true frame; this
-        lands within about 12 mm, and the reconstruction error is 1.3 mm either way.
+        auto-encoder reconstruction is closest, searched from the mean body's centroid; a body
+        the shift would improve by less than KEEP_FRAME_MM stays where it is (it is in the
+        rest frame already: the search lands about 12 mm from the true frame, with a 0.4 mm
+        better reconstruction, 1.4 mm against 1.8).
         """
         points = torch.from_numpy(np.asarray(vertices, dtype=np.float32))
-        shift = (points.mean(0) - self.mean.mean(0)).requires_grad_()
-        optimizer = torch.optim.LBFGS([shift], max_iter=15, line_search_fn="strong_wolfe")
         index = self.subsets[3]  # the projection sees the whole body; the error, a subset
 
-        def closure():
-            optimizer.zero_grad()
+        def residual(shift: torch.Tensor) -> torch.Tensor:  # mean squared, mm^2
             moved = points - shift
             coefficients = self.shape_decoder(self.shape_encoder(self.project(moved)[None]))
             decoded, _ = self.rest(coefficients, index)
-            loss = (decoded[0] - moved[index]).pow(2).sum(-1).mean() * 1e6  # mm^2
+            return (decoded[0] - moved[index]).pow(2).sum(-1).mean() * 1e6
+
+        shift = (points.mean(0) - self.mean.mean(0)).requires_grad_()
+        optimizer = torch.optim.LBFGS([shift], max_iter=15, line_search_fn="strong_wolfe")
+
+        def closure():
+            optimizer.zero_grad()
+            loss = residual(shift)
             loss.backward()
             return loss
 
         optimizer.step(closure)
+        with torch.no_grad():
+            kept, moved = residual(torch.zeros(3)).sqrt(), residual(shift).sqrt()
+        if kept - moved < self.KEEP_FRAME_MM:
+            return points.numpy()
         return (points - shift.detach()).numpy()
+
+    KEEP_FRAME_MM = 1.0
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """(V, 3) vertices -> (K,) whitened basis coefficients."""
