@@ -184,7 +184,7 @@ def test_a_placed_template_body_is_moved_into_the_rest_frame(humans, fitter):
     truth, _, _ = body(humans, 14, False)
     np.testing.assert_array_equal(fitter.to_rest_frame(truth), truth.astype(np.float32))
     moved = fitter.to_rest_frame(truth + np.array([0.3, -0.2, 0.9]))  # from 1 m away
-    shapes, errors = humans.reconstruct_shapes(torch.from_numpy(moved)[None])
+    _, errors = humans.reconstruct_shapes(torch.from_numpy(moved)[None])
     assert float(errors["mean_mm"][0]) < 5.0  # the encoder reads it as well as in its frame
     # The frame itself is found to a few centimetres (it is no fixed point of the body).
     assert np.linalg.norm(moved - truth, axis=1).mean() * 1000.0 < 60.0
