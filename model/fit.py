@@ -434,8 +434,12 @@ class Fitter:
         best, rounds = None, 0
         starts = self._starts(target, pose)
         for i, state in enumerate(starts):
-            end = begin + (i + 1) / len(starts) * (stage_ends[0] - begin)
-            loss, done = self._rounds(state, target, 1, 1, 0.25, 1e-2, end)
+            # Every start gets its round, late or not: which one wins must not depend on
+            # how busy the machine is.
+            end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
+            loss, done = self._rounds(state, target, 1, 1, 0.25, 1e-2, end + 1e-3)
+            if state["pose"] is None:
+                loss *= 0.9  # the rest pose, unless a pose fits clearly better
             rounds += done
             if best is None or loss < best[0]:
                 best = (loss, state)
@@ -473,7 +477,7 @@ class Fitter:
 
     # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
     # deviation of a coefficient costs); the prior loosens as the pose settles.
-    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 3, 0.03, 1e-3))
+    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 2, 0.06, 3e-3), (3, 3, 0.03, 1e-3))
     SHARES = (0.2, 0.25, 0.4)  # of the time bound per stage; the starts take 0.15
 
     def _rounds(self, state, target, level, count, trim, prior, deadline) -> tuple[float, int]:
