@@ -477,7 +477,7 @@ class Fitter:
 
     # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
     # deviation of a coefficient costs); the prior loosens as the pose settles.
-    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 2, 0.06, 3e-3), (3, 3, 0.03, 1e-3))
+    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 4, 0.03, 1e-3))
     SHARES = (0.2, 0.25, 0.4)  # of the time bound per stage; the starts take 0.15
 
     def _rounds(self, state, target, level, count, trim, prior, deadline) -> tuple[float, int]:
