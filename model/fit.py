@@ -484,6 +484,8 @@ class Fitter:
         """Rounds of: correspondences, the shape by linear least squares, a few gradient
         steps on the pose, heading and translation."""
         index = self.subsets[level]
+        if state["pose"] is not None:
+            prior = prior * self.POSED_PRIOR
         loss, done = float("inf"), 0
         for _ in range(count):
             if cpu_clock() > deadline:
@@ -495,6 +497,9 @@ class Fitter:
             loss = self._pose_steps(state, target, index, trim, steps, normals)
         return loss, done
 
+    # A posed body's shape is held closer to the mean: it otherwise takes up the pose's errors
+    # (4 posed bodies: 22.5 mm with the rest pose's prior, 17.2 mm with 3 times, 20.0 with 8).
+    POSED_PRIOR = 3.0
     POSE_STEPS = 12  # gradient steps on the pose per round (6: 18.4 degrees, 12: 15.8, 4 bodies)
     PLACE_STEPS = 3  # on the heading and translation alone, for a body in the rest pose
 
