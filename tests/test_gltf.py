@@ -877,8 +877,6 @@ def test_topology_has_the_humanoid_map(client):
     assert len(rows) == len(HUMANOID_BONES)
 
 
-@pytest.mark.xfail(reason="needs #12's reader of _TEMPLATE_INDEX in service/meshes.py: until "
-                   "both branches are merged, /v1/reconstruct rejects the seam copies", strict=False)
 @pytest.mark.parametrize("what", ["shape", "human"])
 def test_template_index_round_trip_through_reconstruct(client, what):
     """A GLB from /v1/sample, posted back, reconstructs its rest body in template order."""
@@ -890,6 +888,8 @@ def test_template_index_round_trip_through_reconstruct(client, what):
     assert response.status_code == 200, response.text
     result = response.json()
     assert result["error"]["mean_mm"] < 5.0
-    # The encoder saw the rest body in template order: its input was `rest`.
-    direct = client.post("/v1/reconstruct", json={"what": "shape", "vertices": rest.tolist()})
-    assert np.allclose(result["latent"], direct.json()["latent"], atol=1e-4)
+    # The reconstruction is the rest body in template order (the file stands it on the ground
+    # and the reader moves it back into the rest frame, up to a few cm: compare shapes).
+    decoded = np.array(result["vertices"])
+    offset = (decoded - rest).mean(0)
+    assert np.linalg.norm(decoded - offset - rest, axis=1).mean() * 1000 < 5.0

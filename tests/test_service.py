@@ -188,8 +188,6 @@ def test_reconstruct_json_shape_round_trip(client):
     assert len(result["latent"]) == 32
 
 
-@pytest.mark.xfail(reason="GLBs split UV seams (#13); needs #12's _TEMPLATE_INDEX reader in "
-                   "service/meshes.py", strict=False)
 @pytest.mark.parametrize("what", ["shape", "human"])
 def test_an_exported_glb_posted_back_reconstructs(client, what):
     glb = sample(client, what=what, seed=9, format="glb").content
