@@ -1,33 +1,55 @@
 """The checkpoint bundle: a directory with manifest.json, weights.safetensors, assets.safetensors.
 
-Written atomically (a temporary sibling, fsync, rename). Loading needs only torch, numpy and
-safetensors, and checks every tensor's name, shape and dtype against the manifest; any problem is
-a BundleError whose one-line message names the file and the problem.
+Written atomically: into a temporary sibling, fsynced, then exchanged with the old directory in
+one step (renameat2 RENAME_EXCHANGE), so that a reader or a killed writer always finds one whole
+bundle at the path. Loading needs only torch, numpy and safetensors. It checks every file's
+sha256 against the manifest (and the bundle id against the files), every tensor's name, shape and
+dtype, and the assets the code indexes with (face, skin and regressor indices in range, finite
+floats, bones ordered parents first); any problem is a BundleError whose one-line message names
+the file and the problem.
 """
 
+import ctypes
+import errno
 import hashlib
 import json
+import logging
+import os
+import shutil
 import subprocess
+import tempfile
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as dump_safetensors
 
-from model.data.io import atomic_directory, write_json
 from model.networks import DSPP, ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # format 1: no file hashes; its id is checked against the weights
 MANIFEST, WEIGHTS, ASSETS = "manifest.json", "weights.safetensors", "assets.safetensors"
+TEMP_MARK = ".tmp-"  # temporaries are ".<name>.tmp-XXXX" siblings of the bundle
+
+log = logging.getLogger("dspp.bundle")
 
 
 class BundleError(ValueError):
-    pass
+    """`str()` names the full path (for logs and the CLI); `public` names only the file inside
+    the bundle and leaves library details out (for HTTP answers)."""
+
+    def __init__(self, path: Path, problem: str, detail: str | None = None):
+        self.path, self.problem = Path(path), problem
+        self.public = f"{self.path.name}: {problem}"
+        super().__init__(f"{path}: {problem}" + (f" ({detail})" if detail else ""))
 
 
 def make_assets(template: dict, regressor: np.ndarray) -> dict[str, torch.Tensor]:
@@ -67,19 +89,127 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def bundle_id_of(files: dict[str, dict]) -> str:
+    """The id of a format-2 bundle: a digest of the weights' and the assets' file hashes, so that
+    two bundles with the same id serve the same bytes."""
+    digest = hashlib.sha256()
+    for name in (WEIGHTS, ASSETS):
+        digest.update(f"{name}:{files[name]['sha256']}\n".encode())
+    return f"dspp-{digest.hexdigest()[:12]}"
+
+
+def legacy_bundle_id(weights: dict[str, torch.Tensor]) -> str:
+    """The id of a format-1 bundle: a digest of the weight tensors' names and bytes."""
+    digest = hashlib.sha256()
+    for name in sorted(weights):
+        digest.update(name.encode())
+        digest.update(weights[name].cpu().contiguous().numpy().tobytes())
+    return f"dspp-{digest.hexdigest()[:12]}"
+
+
+def manifest_digest(manifest: dict) -> str:
+    """sha256 of the manifest's canonical JSON without its own digest field."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return _sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+AT_FDCWD, RENAME_EXCHANGE = -100, 2
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic step (Linux >= 3.15: renameat2 RENAME_EXCHANGE on
+    ext4, xfs, btrfs, tmpfs, overlayfs). False where the system or filesystem lacks it."""
+    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if renameat2 is None:
+        return False
+    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def _fsync_directory(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    path.chmod(0o644)
+
+
+def remove_stale_temporaries(out: Path) -> list[Path]:
+    """Remove the temporaries a killed save left beside `out` (its new files not yet swapped
+    in, or the old bundle swapped out but not yet deleted). One writer per bundle path."""
+    stale = sorted(Path(out).parent.glob(f".{Path(out).name}{TEMP_MARK}*"))
+    for path in stale:
+        shutil.rmtree(path, ignore_errors=True)
+    return stale
+
+
+def swap_in(tmp: Path, out: Path) -> None:
+    """Put the finished directory `tmp` at `out`: a rename when `out` is new, an exchange when it
+    exists (the old bundle then sits at `tmp` and is removed). A kill at any point leaves either
+    the old or the new bundle at `out`, and at worst a temporary that the next save removes."""
+    if not out.exists():
+        os.rename(tmp, out)
+    elif exchange(tmp, out):
+        shutil.rmtree(tmp)
+    else:  # no atomic exchange here: a kill between these two renames leaves no bundle
+        log.warning("%s: this filesystem cannot exchange directories; the swap is not atomic",
+                    out)
+        old = tmp.with_name(tmp.name + "-old")
+        os.rename(out, old)
+        os.rename(tmp, out)
+        shutil.rmtree(old)
+    _fsync_directory(out.parent)
+
+
+@contextmanager
+def atomic_bundle_directory(out: Path) -> Iterator[Path]:
+    """Yield a fresh temporary sibling of `out` to write into; on success swap it in."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}{TEMP_MARK}", dir=out.parent))
+    try:
+        yield tmp
+        tmp.chmod(0o755)
+        _fsync_directory(tmp)
+        swap_in(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def save_bundle(out: Path, model: DSPP, assets: dict[str, torch.Tensor], bone_names: list[str],
                 info: dict) -> dict:
     """Write the bundle directory atomically; `info` (training config, data fingerprints,
     metrics, ...) goes into the manifest. Returns the manifest."""
     weights = {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
-    digest = hashlib.sha256()
-    for name in sorted(weights):
-        digest.update(name.encode())
-        digest.update(weights[name].numpy().tobytes())
+    assets = {name: t.detach().cpu().contiguous() for name, t in assets.items()}
+    blobs = {WEIGHTS: dump_safetensors(weights), ASSETS: dump_safetensors(assets)}
+    for extra in info.get("attachments", []):
+        blobs[Path(extra).name] = Path(extra).read_bytes()
+    files = {name: {"sha256": _sha256(data), "bytes": len(data)} for name, data in blobs.items()}
     config = model.config
     manifest = {
         "format_version": FORMAT_VERSION,
-        "bundle_id": f"dspp-{digest.hexdigest()[:12]}",
+        "bundle_id": bundle_id_of(files),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "git_commit": _git_commit(),
         "model": config.to_dict(),
@@ -90,16 +220,19 @@ def save_bundle(out: Path, model: DSPP, assets: dict[str, torch.Tensor], bone_na
         "joints": CANONICAL_JOINTS,
         "bone_names": list(bone_names),
         "tensors": {WEIGHTS: _tensor_specs(weights), ASSETS: _tensor_specs(assets)},
+        "files": files,
         **info,
     }
-    with atomic_directory(out) as tmp:
-        save_file(weights, str(tmp / WEIGHTS))
-        save_file({k: v.contiguous() for k, v in assets.items()}, str(tmp / ASSETS))
-        write_json(tmp / MANIFEST, manifest)
-        for extra in info.get("attachments", []):
-            (tmp / Path(extra).name).write_bytes(Path(extra).read_bytes())
+    manifest["manifest_sha256"] = manifest_digest(manifest)
+    with atomic_bundle_directory(out) as tmp:
+        for name, data in blobs.items():
+            _write_file(tmp / name, data)
+        _write_file(tmp / MANIFEST, (json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+                    .encode())
     return manifest
 
+
+# --- reading ---------------------------------------------------------------------------------
 
 @dataclass
 class Bundle:
@@ -107,6 +240,7 @@ class Bundle:
     manifest: dict
     model: DSPP
     assets: dict[str, torch.Tensor]
+    integrity: dict = field(default_factory=dict)  # what load_bundle verified
 
     @property
     def bundle_id(self) -> str:
@@ -130,54 +264,206 @@ class Bundle:
         return self.regressor.to(vertices) @ vertices
 
 
-def _read_tensors(path: Path, expected: dict, device) -> dict[str, torch.Tensor]:
-    if not path.exists():
-        raise BundleError(f"{path}: file missing")
+def _read_tensors(path: Path, expected: dict, sha256: str | None) -> dict[str, torch.Tensor]:
+    """The file's tensors (CPU), checked against the manifest's names, shapes and dtypes, and
+    its bytes against the manifest's sha256 when there is one."""
     try:
-        with safe_open(str(path), framework="pt", device=str(device)) as handle:
-            names = set(handle.keys())
-            missing = sorted(set(expected) - names)
-            if missing:
-                raise BundleError(f"{path}: missing tensor {missing[0]!r}"
-                                  + (f" and {len(missing) - 1} more" if len(missing) > 1 else ""))
-            unexpected = sorted(names - set(expected))
-            if unexpected:
-                raise BundleError(f"{path}: tensor {unexpected[0]!r} is not in the manifest")
-            tensors = {name: handle.get_tensor(name) for name in expected}
-    except (SafetensorError, OSError, RuntimeError) as error:
-        raise BundleError(f"{path}: unreadable, truncated or corrupt ({error})") from None
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BundleError(path, "file missing") from None
+    except OSError as error:
+        raise BundleError(path, "cannot be read", error.strerror) from None
+    try:
+        tensors = load_safetensors(data)
+    except (SafetensorError, ValueError, RuntimeError) as error:
+        raise BundleError(path, "unreadable, truncated or corrupt",
+                          str(error).splitlines()[0] if str(error) else None) from None
+    missing = sorted(set(expected) - set(tensors))
+    if missing:
+        raise BundleError(path, f"missing tensor {missing[0]!r}"
+                          + (f" and {len(missing) - 1} more" if len(missing) > 1 else ""))
+    unexpected = sorted(set(tensors) - set(expected))
+    if unexpected:
+        raise BundleError(path, f"tensor {unexpected[0]!r} is not in the manifest")
     for name, spec in expected.items():
         tensor = tensors[name]
         if list(tensor.shape) != spec["shape"]:
-            raise BundleError(f"{path}: tensor {name!r} has shape {list(tensor.shape)}, "
-                              f"the manifest says {spec['shape']}")
+            raise BundleError(path, f"tensor {name!r} has shape {list(tensor.shape)}, the "
+                              f"manifest says {spec['shape']}")
         dtype = str(tensor.dtype).removeprefix("torch.")
         if dtype != spec["dtype"]:
-            raise BundleError(f"{path}: tensor {name!r} has dtype {dtype}, the manifest says "
+            raise BundleError(path, f"tensor {name!r} has dtype {dtype}, the manifest says "
                               f"{spec['dtype']}")
+    if sha256 is not None and _sha256(data) != sha256:
+        raise BundleError(path, "sha256 differs from the manifest (the file was changed or "
+                          "corrupted)")
     return tensors
+
+
+def _read_manifest(path: Path) -> dict:
+    manifest_path = path / MANIFEST
+    try:
+        manifest = json.loads(manifest_path.read_bytes())
+    except FileNotFoundError:
+        raise BundleError(manifest_path, "file missing (is this directory a bundle?)") from None
+    except OSError as error:
+        raise BundleError(manifest_path, "cannot be read", error.strerror) from None
+    except ValueError as error:
+        raise BundleError(manifest_path, "not valid JSON", str(error)) from None
+    if not isinstance(manifest, dict):
+        raise BundleError(manifest_path, "not a manifest (not a JSON object)")
+    version = manifest.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise BundleError(manifest_path, f"format version {version!r}, this code reads "
+                          f"{', '.join(map(str, READABLE_VERSIONS))}")
+    if version >= 2 and manifest.get("manifest_sha256") != manifest_digest(manifest):
+        raise BundleError(manifest_path, "sha256 differs from the one it records (the file was "
+                          "changed or corrupted)")
+    return manifest
+
+
+def _field(manifest_path: Path, manifest: dict, *keys: str, kind: type = object):
+    value = manifest
+    for key in keys:
+        if not isinstance(value, dict) or key not in value:
+            raise BundleError(manifest_path, f"not a valid manifest (no {'.'.join(keys)!r})")
+        value = value[key]
+    if not isinstance(value, kind):
+        raise BundleError(manifest_path, f"not a valid manifest ({'.'.join(keys)!r} is not a "
+                          f"{kind.__name__})")
+    return value
+
+
+def _files(manifest_path: Path, manifest: dict) -> dict[str, dict]:
+    """The manifest's {file name: {"sha256", "bytes"}}: plain names inside the bundle only."""
+    files = _field(manifest_path, manifest, "files", kind=dict)
+    for name, spec in files.items():
+        if Path(name).name != name or name in ("", ".", "..", MANIFEST):
+            raise BundleError(manifest_path, f"not a valid manifest (file name {name!r})")
+        if not isinstance(spec, dict) or not isinstance(spec.get("sha256"), str):
+            raise BundleError(manifest_path, f"not a valid manifest (no sha256 for {name})")
+    return files
+
+
+def _check_assets(path: Path, assets: dict[str, torch.Tensor], manifest: dict) -> None:
+    """The assets the code indexes with: a bad index would be an IndexError (or a wrong body)
+    at the first request instead of a refusal at load."""
+    counts = manifest["counts"]
+    vertices, faces, bones = counts["vertices"], counts["faces"], counts["bones"]
+
+    def need(name: str, shape: tuple, dtype: torch.dtype, low=None, high=None) -> torch.Tensor:
+        if name not in assets:
+            raise BundleError(path, f"tensor {name!r} is missing (the service needs it)")
+        tensor = assets[name]
+        if tensor.dtype != dtype or tensor.dim() != len(shape) or any(
+                want is not None and got != want for got, want in zip(tensor.shape, shape)):
+            raise BundleError(path, f"tensor {name!r} is {str(tensor.dtype)[6:]} "
+                              f"{list(tensor.shape)}, the code needs {str(dtype)[6:]} "
+                              f"{['*' if s is None else s for s in shape]}")
+        if dtype.is_floating_point and not bool(torch.isfinite(tensor).all()):
+            raise BundleError(path, f"tensor {name!r} has NaN or infinite values")
+        if low is not None and tensor.numel() and not (
+                int(tensor.min()) >= low and int(tensor.max()) < high):
+            raise BundleError(path, f"tensor {name!r} has indices outside [{low}, {high})")
+        return tensor
+
+    need("faces", (faces, 3), torch.int32, 0, vertices)
+    uvs = need("uvs", (None, 2), torch.float32)
+    need("face_uvs", (faces, 3), torch.int32, 0, max(len(uvs), 1))
+    need("skin_indices", (vertices, None), torch.int32, 0, bones)
+    need("skin_weights", (vertices, assets["skin_indices"].shape[1]), torch.float32)
+    parents = need("bone_parents", (bones,), torch.int32, -1, bones)
+    if bool((parents >= torch.arange(bones, dtype=parents.dtype)).any()):
+        raise BundleError(path, "tensor 'bone_parents' does not list parents before children")
+    need("template_bone_heads", (bones, 3), torch.float32)
+    need("waist_loop", (None,), torch.int32, 0, vertices)
+    need("regressor_indices", (bones, None), torch.int32, 0, vertices)
+    need("regressor_weights", tuple(assets["regressor_indices"].shape), torch.float32)
+
+
+def _check_file(file: Path, sha256: str | None) -> None:
+    try:
+        digest = _sha256(file.read_bytes())
+    except FileNotFoundError:
+        raise BundleError(file, "file missing") from None
+    except OSError as error:
+        raise BundleError(file, "cannot be read", error.strerror) from None
+    if digest != sha256:
+        raise BundleError(file, "sha256 differs from the manifest (the file was changed or "
+                          "corrupted)")
+
+
+def verify_bundle(path: Path) -> dict:
+    """Check the manifest and every file's sha256 without building the networks (the start-up
+    check of `python -m service`); returns the manifest."""
+    path = Path(path)
+    manifest = _read_manifest(path)
+    if manifest["format_version"] >= 2:
+        for name, spec in _files(path / MANIFEST, manifest).items():
+            _check_file(path / name, spec["sha256"])
+    return manifest
 
 
 def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
     path = Path(path)
     manifest_path = path / MANIFEST
-    if not manifest_path.exists():
-        raise BundleError(f"{manifest_path}: file missing (is {path} a bundle?)")
+    manifest = _read_manifest(path)
+    version = manifest["format_version"]
+    specs = _field(manifest_path, manifest, "tensors", kind=dict)
+    model_fields = _field(manifest_path, manifest, "model", kind=dict)
+    counts = _field(manifest_path, manifest, "counts", kind=dict)
+    bone_names = _field(manifest_path, manifest, "bone_names", kind=list)
+    _field(manifest_path, manifest, "bundle_id", kind=str)
+    for key in ("vertices", "faces", "bones"):
+        _field(manifest_path, manifest, "counts", key, kind=int)
+    files = _files(manifest_path, manifest) if version >= 2 else {}
     try:
-        manifest = json.loads(manifest_path.read_text())
-        specs = manifest["tensors"]
-        config = ModelConfig(**manifest["model"])
-    except (ValueError, KeyError, TypeError) as error:
-        raise BundleError(f"{manifest_path}: not a valid manifest ({error})") from None
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise BundleError(f"{manifest_path}: format version {manifest.get('format_version')}, "
-                          f"this code reads {FORMAT_VERSION}")
-    weights = _read_tensors(path / WEIGHTS, specs[WEIGHTS], device)
-    assets = _read_tensors(path / ASSETS, specs[ASSETS], device)
+        config = ModelConfig(**model_fields)
+    except TypeError as error:
+        raise BundleError(manifest_path, "not a valid manifest (unknown model settings)",
+                          str(error)) from None
+    if counts["bones"] != len(bone_names) or counts["vertices"] != config.vertex_count:
+        raise BundleError(manifest_path, "counts disagree with the bone names or the model")
+    missing_joints = [j for j in CANONICAL_JOINTS if j not in bone_names]
+    if missing_joints or config.joint_count != len(CANONICAL_JOINTS):
+        raise BundleError(manifest_path, "the rig lacks the canonical joints this code poses "
+                          f"({', '.join(missing_joints) or 'joint count'})")
+
+    def sha(name: str) -> str | None:
+        if version < 2:
+            return None
+        if name not in files:
+            raise BundleError(manifest_path, f"no sha256 recorded for {name}")
+        return files[name]["sha256"]
+
+    weights = _read_tensors(path / WEIGHTS, _field(manifest_path, specs, WEIGHTS, kind=dict),
+                            sha(WEIGHTS))
+    assets = _read_tensors(path / ASSETS, _field(manifest_path, specs, ASSETS, kind=dict),
+                           sha(ASSETS))
+    if version >= 2:
+        for name in sorted(set(files) - {WEIGHTS, ASSETS}):  # attachments: logs and plots
+            _check_file(path / name, files[name]["sha256"])
+        expected_id = bundle_id_of(files)
+        method = "sha256 of every file; bundle id recomputed from them"
+    else:
+        expected_id = legacy_bundle_id(weights)
+        method = ("format 1 (no file hashes): bundle id recomputed from the weights; assets "
+                  "checked for range and finiteness only")
+    if manifest["bundle_id"] != expected_id:
+        raise BundleError(path / WEIGHTS if version < 2 else manifest_path,
+                          f"the bundle id {manifest['bundle_id']} does not match the files' "
+                          f"content ({expected_id}): changed or corrupted")
+    for name, tensor in weights.items():
+        if tensor.dtype.is_floating_point and not bool(torch.isfinite(tensor).all()):
+            raise BundleError(path / WEIGHTS, f"tensor {name!r} has NaN or infinite values")
+    _check_assets(path / ASSETS, assets, manifest)
     model = DSPP(config)
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as error:
-        first = str(error).splitlines()[0]
-        raise BundleError(f"{path / WEIGHTS}: weights do not fit the networks ({first})") from None
-    return Bundle(path, manifest, model.to(device).eval(), assets)
+        raise BundleError(path / WEIGHTS, "weights do not fit the networks",
+                          str(error).splitlines()[0]) from None
+    assets = {name: t.to(device) for name, t in assets.items()}
+    integrity = {"passed": True, "format_version": version, "method": method,
+                 "files": {name: spec["sha256"] for name, spec in sorted(files.items())}}
+    return Bundle(path, manifest, model.to(device).eval(), assets, integrity)

@@ -295,10 +295,13 @@ def atomic_torch_save(value, path: Path) -> None:
 
 def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers, generator, step: int,
          data: TrainingData, configs, wall_seconds: float, last: dict, device) -> dict:
+    """Run state first, then the bundle. A kill inside the bundle's save leaves the previous
+    bundle in place (model/bundle.py swaps directories atomically) and the run state at this
+    step, from which `--resume` writes the bundle again."""
     model_config, train_config = configs
     atomic_torch_save({"step": step, "model": model.state_dict(),
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
-                       "wall_seconds": wall_seconds}, run_dir / "state.pt")
+                       "wall_seconds": wall_seconds, "last": last}, run_dir / "state.pt")
     metrics = {"test": held_out_errors(model, data, "test", train_config.eval_shapes, device),
                "val": held_out_errors(model, data, "val", train_config.eval_shapes, device)}
     plots = plot_losses(run_dir / "train_log.csv", run_dir)
@@ -348,9 +351,10 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     model.to(device).train()
     optimisers = Optimisers(model, config)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
-    step, wall = 0, 0.0
+    step, wall, last = 0, 0.0, {}
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path = run_dir / "state.pt"
+    state_path.with_name(state_path.name + ".tmp").unlink(missing_ok=True)  # from a killed save
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no run state at {state_path}")
@@ -358,11 +362,11 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
         model.load_state_dict(state["model"])
         optimisers.load_state_dict(state["optimisers"])
         generator.set_state(state["generator"])
-        step, wall = state["step"], state["wall_seconds"]
+        step, wall, last = state["step"], state["wall_seconds"], state.get("last", {})
         if rank:  # each rank draws its own batches
             generator.manual_seed(config.seed * 1000 + rank + step)
     log_handle, log = open_log(run_dir / "train_log.csv", step) if rank == 0 else (None, None)
-    manifest, last = None, {}
+    manifest = None
     started = time.time() - wall
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=rank != 0)
     while step < config.steps:
@@ -380,6 +384,11 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     bar.close()
     if log_handle is not None:
         log_handle.close()
+    if rank == 0 and manifest is None:
+        # resumed from a run state saved at the last step, whose bundle save may have been
+        # killed: write it (the same weights and id if it had landed)
+        manifest = save(out, run_dir, model, optimisers, generator, step, data,
+                        (model_config, config), wall, last, device)
     return manifest
 
 

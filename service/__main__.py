@@ -1,6 +1,9 @@
 """python -m service: run the server with the DSPP_* settings."""
 
+import errno
 import os
+import socket
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -41,19 +44,56 @@ def serve(settings: Settings) -> None:
                 log_level=settings.log_level, workers=settings.workers)
 
 
-def main() -> None:
+def port_problem(host: str, port: int) -> str | None:
+    """Why the server could not listen on host:port, found before it starts: uvicorn finds out
+    only after the lifespan has begun loading the bundle in a thread, and its exit then ended
+    in SIGABRT ("terminate called without an active exception", rc 134)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror:
+        return f"cannot resolve the host {host!r}"
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            sock.bind(address)
+        except OSError as error:
+            if error.errno == errno.EADDRINUSE:
+                return f"port {port} on {host} is already in use"
+            return f"cannot listen on {host}:{port} ({error.strerror})"
+    return None
+
+
+def startup_problem(settings: Settings) -> str | None:
+    problem = port_problem(settings.host, settings.port)
+    if problem is None and settings.require_bundle:
+        from model.bundle import BundleError, load_bundle
+
+        try:  # the full check (hashes, tensors, assets), on the CPU, a few seconds
+            load_bundle(settings.bundle, "cpu")
+        except BundleError as error:
+            problem = f"DSPP_REQUIRE_BUNDLE is set and the bundle is unusable: {error}"
+    return problem
+
+
+def main() -> int:
     settings = Settings()
+    problem = startup_problem(settings)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 1
     if not (settings.bundle / "manifest.json").exists():
         print(f"warning: no bundle at {settings.bundle}: /readyz answers 503 until one exists "
               "(`./dev.sh train` builds the data sets and trains it)")
     if settings.workers == 1:
         serve(settings)
-        return
+        return 0
     # The workers are spawned inside the block and inherit the variable: each writes its samples
     # to its own files there and /metrics in any of them adds all of them up.
     with multiprocess_dir():
         serve(settings)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

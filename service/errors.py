@@ -1,51 +1,130 @@
-"""The JSON error object of the API, {"error": {"code", "message"}}, and its handlers."""
+"""The JSON error object of the API, {"error": {"code", "message", "errors"?}}, and its handlers.
 
+Messages are ours: library exception text and local paths never reach a client (they go to the
+log). A request with several validation problems gets them all in `errors`, beside the first
+one's `code` and `message`.
+"""
+
+import numpy as np
+import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+CLIENT_CLOSED = 499  # nginx's code for "client closed the request": logged, never sent
+
 
 class ApiError(Exception):
-    def __init__(self, status: int, code: str, message: str):
+    def __init__(self, status: int, code: str, message: str, errors: list[dict] | None = None,
+                 headers: dict[str, str] | None = None):
         super().__init__(message)
         self.status, self.code, self.message = status, code, message
+        self.errors, self.headers = errors, headers
 
 
-def error_response(status: int, code: str, message: str, headers=None) -> JSONResponse:
-    return JSONResponse(status_code=status, headers=headers,
-                        content={"error": {"code": code, "message": message}})
+class ClientDisconnected(StarletteHTTPException):
+    """The client hung up before its body arrived (raised from the body reader, service/
+    middleware.py); an HTTPException so that FastAPI's body parsing lets it through."""
+
+    def __init__(self):
+        super().__init__(CLIENT_CLOSED, "The client closed the connection.")
+
+
+def error_response(status: int, code: str, message: str, headers=None,
+                   errors: list[dict] | None = None) -> JSONResponse:
+    error = {"code": code, "message": message}
+    if errors:
+        error["errors"] = errors
+    return JSONResponse(status_code=status, headers=headers, content={"error": error})
+
+
+def _field(loc) -> str:
+    return ".".join(str(part) for part in loc if part != "body")
+
+
+BOUNDS = {"less_than_equal": "at most", "greater_than_equal": "at least",
+          "less_than": "less than", "greater_than": "greater than"}
+
+
+def _problem(detail: dict) -> dict:
+    """One validation problem as {"code", "field", "message"}, in our words."""
+    kind, where = detail.get("type", ""), _field(detail.get("loc", ()))
+    if kind == "json_invalid":
+        return {"code": "invalid_json", "field": "",
+                "message": "The request body is not valid JSON (UTF-8)."}
+    message = "unknown field" if kind == "extra_forbidden" else detail.get("msg", "invalid value")
+    bound = next(iter((detail.get("ctx") or {}).values()), None) if kind in BOUNDS else None
+    if isinstance(bound, float):  # "less than or equal to 340282346638528860000000000000000000000"
+        message = f"Input should be {BOUNDS[kind]} {bound:g}"
+    if kind == "value_error":  # our model validators: "Value error, <our sentence>"
+        message = message.removeprefix("Value error, ")
+    return {"code": "invalid_request", "field": where,
+            "message": f"{where}: {message}" if where else message}
+
+
+def validation_problems(error: RequestValidationError | ValidationError) -> list[dict]:
+    return [_problem(detail) for detail in error.errors()]
+
+
+def validation_api_error(error: RequestValidationError | ValidationError) -> ApiError:
+    problems = validation_problems(error) or [{"code": "invalid_request", "field": "",
+                                               "message": "invalid request"}]
+    return ApiError(422, problems[0]["code"], problems[0]["message"], errors=problems)
 
 
 def describe_validation_error(error: RequestValidationError | ValidationError) -> str:
     """One sentence for the first problem of a request or pydantic validation error."""
-    first = error.errors()[0]
-    where = ".".join(str(part) for part in first.get("loc", ()) if part != "body")
-    message = first.get("msg", "invalid value")
-    if first.get("type") == "extra_forbidden":
-        message = "unknown field"
-    return f"{where}: {message}" if where else message
+    return validation_api_error(error).message
 
 
-STATUS_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large",
-                415: "unsupported_media_type", 503: "not_ready"}
+def require_finite(what: str, *arrays) -> None:
+    """422 when a network output (torch or numpy) is not finite in float32: inputs far outside
+    what the networks were trained on (latents of 1e38) overflow inside them; that is the
+    input's fault, and a JSON encoder would write it as null, a GLB encoder refuse it."""
+    for array in arrays:
+        if array is None:
+            continue
+        if isinstance(array, torch.Tensor):  # amax propagates NaN: 8x faster than isfinite
+            finite = array.numel() == 0 or bool(torch.isfinite(array.detach().abs().amax()))
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                finite = bool(np.isfinite(np.asarray(array, dtype=np.float32)).all())
+        if not finite:
+            raise ApiError(422, "out_of_range", f"The {what} overflows float32 inside the "
+                           "networks; send values on the scale of the data (latents of a few "
+                           "units, vertices in metres).")
+
+
+STATUS_CODES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
+                406: "not_acceptable", 408: "request_timeout", 413: "payload_too_large",
+                415: "unsupported_media_type", 429: "rate_limited", 503: "not_ready"}
+MESSAGES = {404: "No such route.", 405: "Method not allowed on this route."}
 
 
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(_: Request, error: ApiError):
-        return error_response(error.status, error.code, error.message)
+        return error_response(error.status, error.code, error.message, error.headers,
+                              error.errors)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, error: RequestValidationError):
-        return error_response(422, "invalid_request", describe_validation_error(error))
+        api = validation_api_error(error)
+        return error_response(422, api.code, api.message, errors=api.errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_: Request, error: StarletteHTTPException):
+        if error.status_code == CLIENT_CLOSED:
+            return Response(status_code=CLIENT_CLOSED)  # nobody is listening
+        if error.status_code == 400:  # FastAPI could not decode the body (not UTF-8 JSON)
+            return error_response(422, "invalid_json",
+                                  "The request body is not valid JSON (UTF-8).")
         code = STATUS_CODES.get(error.status_code, "http_error")
-        return error_response(error.status_code, code, str(error.detail), error.headers)
+        message = MESSAGES.get(error.status_code, str(error.detail))
+        return error_response(error.status_code, code, message, error.headers)
 
     @app.exception_handler(Exception)
-    async def unexpected(_: Request, error: Exception):
+    async def unexpected(_: Request, error: Exception):  # the server logs the traceback
         return error_response(500, "internal_error", "The server failed to handle the request.")

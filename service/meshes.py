@@ -36,9 +36,9 @@ def load_vertices(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray | None]
     """Raw vertices (and faces) of the single mesh in the file, as stored."""
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force=None)
-    except Exception as error:  # noqa: BLE001 - trimesh raises many types on bad input
-        raise ApiError(422, "invalid_mesh", f"Not a readable {fmt.upper()} mesh: "
-                       f"{str(error).splitlines()[0] if str(error) else type(error).__name__}.")
+    except Exception:  # noqa: BLE001 - trimesh raises many types on bad input; its text
+        # ("'NoneType' object is not subscriptable") would tell a client nothing
+        raise ApiError(422, "invalid_mesh", f"Not a readable {fmt.upper()} mesh.") from None
     meshes = (list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene)
               else [loaded])
     meshes = [m for m in meshes if isinstance(m, trimesh.Trimesh) and len(m.vertices)]

@@ -1,13 +1,19 @@
-"""Request id, latency metrics and one structured log line per request; the upload size cap."""
+"""Pure ASGI middleware: request id, latency metrics and one structured log line per request;
+the request body's size cap and read deadline; API keys and a per-key rate limit."""
 
+import asyncio
+import hmac
 import json
 import logging
+import math
 import random
 import time
+from collections import OrderedDict
 
+from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import error_response
+from service.errors import CLIENT_CLOSED, ClientDisconnected, error_response
 from service.metrics import REQUEST_DURATION
 
 access_log = logging.getLogger("dspp.access")
@@ -20,8 +26,9 @@ def new_request_id() -> str:
 
 
 class RequestMetrics:
-    """Pure ASGI: sets X-Request-ID, observes dspp_http_request_duration_seconds by route
-    template, and logs route, status and duration as one JSON line."""
+    """Sets X-Request-ID and X-Content-Type-Options: nosniff, observes
+    dspp_http_request_duration_seconds by route template, and logs route, status and duration
+    as one JSON line. A client that hung up before its body arrived is status 499."""
 
     def __init__(self, app: ASGIApp):
         self.app = app
@@ -41,7 +48,10 @@ class RequestMetrics:
                 status = message["status"]
                 message.setdefault("headers", [])
                 message["headers"] = [*message["headers"],
-                                      (b"x-request-id", request_id.encode("latin-1"))]
+                                      (b"x-request-id", request_id.encode("latin-1")),
+                                      (b"x-content-type-options", b"nosniff")]
+                if status == CLIENT_CLOSED:
+                    return  # nobody to send it to
             await send(message)
 
         try:
@@ -56,20 +66,21 @@ class RequestMetrics:
                                         "request_id": request_id}))
 
 
-class BodyTooLarge(Exception):
-    pass
+class RequestBody:
+    """The request body as the app reads it: a 413 before it is read when Content-Length is
+    over the cap, and as soon as a streamed (chunked) body crosses it; a 408 when it has not
+    all arrived `timeout_s` after the request began (a whole-body deadline, so a trickle of a
+    byte a second cannot hold a connection); a 499 (ClientDisconnected) when the client hangs
+    up first. Raised as HTTPExceptions, which FastAPI's body parsing passes on to the error
+    handlers; once the body is complete, receive() is passed through untouched (the app then
+    only listens for the disconnect)."""
 
-
-class UploadLimit:
-    """Pure ASGI: a 413 before the body is read when Content-Length is over the cap, and as soon
-    as a streamed (chunked) body crosses it."""
-
-    def __init__(self, app: ASGIApp, max_mb: float):
+    def __init__(self, app: ASGIApp, max_mb: float, timeout_s: float):
         self.app, self.max_mb, self.max_bytes = app, max_mb, int(max_mb * 2**20)
+        self.timeout_s = timeout_s
 
-    def _too_large(self):
-        return error_response(413, "payload_too_large",
-                              f"The request body is over the {self.max_mb:g} MB upload limit.")
+    def too_large(self) -> HTTPException:
+        return HTTPException(413, f"The request body is over the {self.max_mb:g} MB upload limit.")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -77,27 +88,89 @@ class UploadLimit:
             return
         length = dict(scope.get("headers") or []).get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
-            await self._too_large()(scope, receive, send)
+            error = self.too_large()
+            await error_response(413, "payload_too_large", error.detail)(scope, receive, send)
             return
-        received = 0
-        started = False
+        deadline = time.monotonic() + self.timeout_s
+        received, complete = 0, False
 
-        async def counting_receive() -> Message:
-            nonlocal received
-            message = await receive()
+        async def guarded_receive() -> Message:
+            nonlocal received, complete
+            if complete:
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0))
+            except TimeoutError:
+                raise HTTPException(408, f"The request body did not arrive within "
+                                    f"{self.timeout_s:g} s.", {"Connection": "close"}) from None
+            if message["type"] == "http.disconnect":
+                raise ClientDisconnected
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
-                    raise BodyTooLarge
+                    raise self.too_large()
+                complete = not message.get("more_body", False)
             return message
 
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            started = started or message["type"] == "http.response.start"
-            await send(message)
+        await self.app(scope, guarded_receive, send)
 
-        try:
-            await self.app(scope, counting_receive, tracking_send)
-        except BodyTooLarge:
-            if not started:
-                await self._too_large()(scope, receive, send)
+
+class AccessControl:
+    """API keys (`Authorization: Bearer <key>` or `X-API-Key`) and a token-bucket rate limit per
+    key, or per client address without keys, on the /v1 routes; the ops routes (health,
+    readiness, metrics) stay open for probes and scrapers. Buckets live in this process: with
+    several workers each one allows the rate."""
+
+    MAX_BUCKETS = 10_000  # least recently seen callers are forgotten beyond this
+
+    def __init__(self, app: ASGIApp, keys: list[str], per_minute: float, burst: int):
+        self.app, self.keys = app, [key.encode() for key in keys]
+        self.rate, self.burst = per_minute / 60.0, burst
+        self.buckets: OrderedDict[bytes, tuple[float, float]] = OrderedDict()
+
+    def _key(self, headers: dict[bytes, bytes]) -> bytes | None:
+        auth = headers.get(b"authorization", b"")
+        given = auth[7:].strip() if auth[:7].lower() == b"bearer " else headers.get(b"x-api-key")
+        if given is None:
+            return None
+        match = None
+        for key in self.keys:  # compare with every key, in constant time
+            if hmac.compare_digest(key, given):
+                match = key
+        return match
+
+    def _retry_after(self, caller: bytes) -> int:
+        """0 when the caller may go on (a token is taken), else seconds until a token."""
+        now = time.monotonic()
+        tokens, then = self.buckets.pop(caller, (float(self.burst), now))
+        tokens = min(self.burst, tokens + (now - then) * self.rate)
+        wait = 0 if tokens >= 1.0 else math.ceil((1.0 - tokens) / self.rate)
+        self.buckets[caller] = (tokens - 1.0 if wait == 0 else tokens, now)
+        while len(self.buckets) > self.MAX_BUCKETS:
+            self.buckets.popitem(last=False)
+        return wait
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope["path"].startswith("/v1/"):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        caller = None
+        if self.keys:
+            caller = self._key(headers)
+            if caller is None:
+                response = error_response(401, "unauthorized", "This service needs an API key: "
+                                          "send `Authorization: Bearer <key>` or `X-API-Key`.",
+                                          {"WWW-Authenticate": "Bearer"})
+                await response(scope, receive, send)
+                return
+        if self.rate > 0:
+            caller = caller or (scope.get("client") or ("unknown",))[0].encode()
+            wait = self._retry_after(caller)
+            if wait:
+                response = error_response(429, "rate_limited", f"Too many requests: the limit "
+                                          f"is {self.rate * 60:g} a minute; retry in {wait} s.",
+                                          {"Retry-After": str(wait)})
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)

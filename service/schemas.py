@@ -1,16 +1,34 @@
-"""Request and response models. Unknown fields, out-of-range numbers and NaN/Inf are 422s."""
+"""Request and response models. Unknown fields, out-of-range numbers, NaN/Inf and numbers
+outside the float32 range are 422s; types are strict (no "3" for 3, no 0 for false)."""
 
 from typing import Annotated, Literal
 
+from fastapi import Request
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Seed = Annotated[int, Field(ge=0, le=2**63 - 1, description="non-negative integer")]
+from service.errors import ApiError
+
+FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
+SEED_MAX = 2**63 - 1
+# Finite in float32: a JSON number like 1e39 is finite as a float64 but infinite once the
+# networks see it as a float32.
+Finite = Annotated[float, Field(allow_inf_nan=False, ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
+Seed = Annotated[int, Field(ge=0, le=SEED_MAX, description="non-negative integer")]
 Format = Literal["glb", "json"]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+
+async def require_json(request: Request) -> None:
+    """Dependency of the JSON routes: 415 for any other media type (a form post, text/plain,
+    no Content-Type at all)."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media != "application/json" and not (media.startswith("application/")
+                                            and media.endswith("+json")):
+        raise ApiError(415, "unsupported_media_type",
+                       "Send the request body as JSON with Content-Type: application/json.")
 
 
 class SampleRequest(Strict):
@@ -23,8 +41,15 @@ class SampleRequest(Strict):
     with_body: bool = Field(False, description="pose only: also return the mean body in the "
                             "sampled pose")
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"}]})
+
+    @model_validator(mode="after")
+    def seeds_in_range(self):
+        if self.seed is not None and self.seed + self.count - 1 > SEED_MAX:
+            raise ValueError(f"seed + count - 1 must be at most {SEED_MAX} (sample i uses "
+                             "seed + i)")
+        return self
 
 
 class ShapeInput(Strict):
@@ -38,7 +63,7 @@ class PoseInput(Strict):
     rotations: dict[str, Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
         description="unit quaternion (w, x, y, z) per canonical joint; absent joints: identity")
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "pose", "rotations": {"lowerarm01.L": [0.92388, 0.0, 0.38268, 0.0]}}]})
 
 
@@ -65,7 +90,7 @@ class InterpolateRequest(Strict):
     truncation: float = Field(1.0, gt=0.0, le=4.0)
     format: Format = "json"
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "steps": 8,
                       "method": "slerp", "format": "json"}]})
 
@@ -102,9 +127,95 @@ class SampleResponse(BaseModel):
                      "measurements": {"height_m": 1.71, "waist_m": 0.84, "mass_kg": 68.2}}]}]})
 
 
+class Frame(BaseModel):
+    t: float = Field(description="0 at start, 1 at end")
+    latent: dict[str, list[float]]
+    vertices: list[list[float]] | None = None
+    pose: dict[str, JointRotation] | None = None
+    measurements: Measurements | None = None
+
+
+class InterpolateResponse(BaseModel):
+    model: str
+    what: Literal["shape", "pose", "human"]
+    method: Literal["linear", "slerp"]
+    frames: list[Frame]
+
+
+class ShapeError(BaseModel):
+    mean_mm: float
+    max_mm: float
+
+
+class ShapeReconstruction(BaseModel):
+    model: str
+    what: Literal["shape"]
+    latent: list[float]
+    vertices: list[list[float]]
+    measurements: Measurements
+    error: ShapeError
+
+
+class PoseError(BaseModel):
+    mean_deg: float
+    max_deg: float
+    per_joint_deg: dict[str, float]
+
+
+class PoseReconstruction(BaseModel):
+    model: str
+    what: Literal["pose"]
+    latent: list[float]
+    pose: dict[str, JointRotation]
+    error: PoseError
+
+
+class Topology(BaseModel):
+    model: str
+    axes: str
+    vertex_count: int
+    faces: list[list[int]]
+    uvs: list[list[float]]
+    face_uvs: list[list[int]]
+    bones: list[str]
+    bone_parents: list[int]
+    joints: list[str]
+
+
+class Integrity(BaseModel):
+    passed: bool
+    format_version: int
+    method: str
+    files: dict[str, str] = Field(description="sha256 per file (format 2 bundles)")
+
+
+class ModelInfo(BaseModel):
+    bundle_id: str
+    format_version: int
+    created: str | None = None
+    git_commit: str | None = None
+    latent: dict[str, int]
+    counts: dict[str, int]
+    joints: list[str]
+    metrics: dict | None = None
+    training: dict | None = None
+    data: dict | None = None
+    model: dict
+    integrity: Integrity
+    device: str
+
+
+class ErrorItem(BaseModel):
+    code: str
+    field: str = Field(description="where in the request, dotted; empty for the whole body")
+    message: str
+
+
 class ErrorBody(BaseModel):
     code: str
     message: str
+    errors: list[ErrorItem] | None = Field(None, description="every problem, when a request "
+                                           "has several; the first is `code` and `message`")
 
 
 class ErrorResponse(BaseModel):
@@ -114,3 +225,25 @@ class ErrorResponse(BaseModel):
         "code": "vertex_count_mismatch",
         "message": "The mesh has 8 vertices; the template has 13718 (vertices must be in the "
                    "template's order)."}}]})
+
+
+ERROR_DESCRIPTIONS = {
+    401: "an API key is needed (when DSPP_API_KEYS is set)",
+    406: "Accept admits neither GLB nor JSON",
+    408: "the request body did not arrive within DSPP_BODY_TIMEOUT_S",
+    413: "the body is over DSPP_MAX_UPLOAD_MB",
+    415: "the body is not JSON (or, for /v1/reconstruct, not a mesh upload)",
+    422: "invalid request: unknown field, wrong type, out-of-range or non-finite number, "
+         "bytes that are not JSON, or an input the networks cannot take",
+    429: "over the rate limit (DSPP_RATE_LIMIT_PER_MINUTE); see Retry-After",
+    503: "the bundle is not loaded yet",
+}
+
+
+def error_responses(*statuses: int) -> dict:
+    """OpenAPI `responses` entries for the given error statuses."""
+    return {status: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[status]}
+            for status in statuses}
+
+
+POST_ERRORS = (401, 408, 413, 415, 422, 429, 503)

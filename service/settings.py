@@ -7,6 +7,10 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
+def split_list(value: str) -> list[str]:
+    return [part.strip() for part in value.split(",") if part.strip()]
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DSPP_")
 
@@ -18,6 +22,17 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
     log_level: str = "info"
     workers: int = Field(1, ge=1, description="server processes; metrics are aggregated over them")
+    body_timeout_s: float = Field(30.0, gt=0, description="a request body must arrive within "
+                                  "this time, else 408")
+    require_bundle: bool = Field(False, description="refuse to start (exit 1) when the bundle "
+                                 "cannot be read or fails its integrity check")
+    api_keys: str = Field("", description="comma-separated keys; when set, the /v1 routes need "
+                          "`Authorization: Bearer <key>` or `X-API-Key: <key>` (else 401)")
+    rate_limit_per_minute: float = Field(0.0, ge=0, description="requests a minute per API key "
+                                         "(per client address without keys); 0: no limit")
+    rate_limit_burst: int = Field(10, ge=1, description="requests allowed at once above the rate")
+    cors_origins: str = Field("", description="comma-separated origins allowed by CORS; "
+                              "empty: CORS off")
 
     def resolved_device(self) -> str:
         if self.device == "auto":
@@ -25,3 +40,11 @@ class Settings(BaseSettings):
 
             return "cuda" if torch.cuda.is_available() else "cpu"
         return self.device
+
+    @property
+    def api_key_list(self) -> list[str]:
+        return split_list(self.api_keys)
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        return split_list(self.cors_origins)

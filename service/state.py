@@ -46,9 +46,13 @@ class ServiceState:
             MODEL_INFO.labels(bundle.bundle_id, device).set(1)
             self.ready.set()
             log.info("ready: bundle %s on %s", bundle.bundle_id, device)
-        except (BundleError, OSError, RuntimeError, ValueError) as error:
-            self.error = str(error)
+        except BundleError as error:
+            self.error = error.public  # the full path only in the log
             log.error("cannot load the bundle: %s", error)
+        except Exception as error:  # any failure must reach /readyz: before, a KeyError
+            # ended the thread and /readyz said "loading" forever
+            self.error = f"the bundle could not be loaded ({type(error).__name__}; see the log)"
+            log.exception("cannot load the bundle %s", self.settings.bundle)
 
     def start_loading(self) -> threading.Thread:
         thread = threading.Thread(target=self.load, name="load-bundle", daemon=True)

@@ -276,11 +276,13 @@ def test_bad_sample_requests_are_422(client, body, fragment):
 
 
 def test_nan_and_infinity_are_422(client):
-    for raw in ('{"truncation": NaN}', '{"truncation": Infinity}', "{not json"):
+    for raw, code in (('{"truncation": NaN}', "invalid_request"),
+                      ('{"truncation": Infinity}', "invalid_request"),
+                      ("{not json", "invalid_json")):
         response = client.post("/v1/sample", content=raw,
                                headers={"Content-Type": "application/json"})
         assert response.status_code == 422, raw
-        assert response.json()["error"]["code"] == "invalid_request"
+        assert response.json()["error"]["code"] == code
     vertices = "[" + ",".join(["[0, 0, Infinity]"] * 3) + "]"
     response = client.post("/v1/reconstruct", content='{"what": "shape", "vertices": '
                            + vertices + "}", headers={"Content-Type": "application/json"})

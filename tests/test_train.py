@@ -183,16 +183,16 @@ def test_missing_file_is_named(trained, tmp_path):
 def test_interrupted_save_keeps_the_previous_bundle(trained, tmp_path, monkeypatch):
     target = copy_bundle(trained[2], tmp_path / "bundle")
     before = load_bundle(target).bundle_id
-    real_save = bundle_module.save_file
+    real_write = bundle_module._write_file
     calls = []
 
-    def dying_save(tensors, path):
+    def dying_write(path, data):
         calls.append(path)
         if len(calls) == 2:  # the weights are written, then the process dies
             raise KeyboardInterrupt
-        real_save(tensors, path)
+        real_write(path, data)
 
-    monkeypatch.setattr(bundle_module, "save_file", dying_save)
+    monkeypatch.setattr(bundle_module, "_write_file", dying_write)
     b = load_bundle(target)
     with pytest.raises(KeyboardInterrupt):
         bundle_module.save_bundle(target, b.model, b.assets, b.manifest["bone_names"],

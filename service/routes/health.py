@@ -7,11 +7,14 @@ from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from service.metrics import exposition
-from service.schemas import ErrorResponse
+from service.schemas import ModelInfo, Topology, error_responses
 from service.state import ReadyState, ServiceState
 
 router = APIRouter()
-NOT_READY = {503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"}}
+NOT_READY = error_responses(503)
+MODEL_ROUTE_ERRORS = error_responses(401, 429, 503)
+TEXT = {200: {"content": {"text/plain": {"schema": {"type": "string"}}},
+              "description": "Prometheus text exposition format"}}
 
 
 @router.get("/healthz", tags=["ops"])
@@ -26,19 +29,33 @@ def readyz(state: ReadyState) -> dict:
     return {"status": "ready", "bundle_id": state.bundle.bundle_id}
 
 
-@router.get("/metrics", tags=["ops"], response_class=Response)
+@router.get("/metrics", tags=["ops"], response_class=Response, responses=TEXT)
 def metrics() -> Response:
     """Prometheus text format."""
     return Response(exposition(), media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/v1/models", tags=["model"], responses=NOT_READY)
-def models(state: ReadyState) -> dict:
-    """The loaded bundle's manifest: id, sizes, joints, metrics, device."""
-    manifest = state.bundle.manifest
+def public_manifest(manifest: dict) -> dict:
+    """The manifest without what names the training machine's files (data set directories,
+    attachments' run paths)."""
+    training = dict(manifest.get("training") or {})
+    config = dict(training.get("config") or {})
+    if "train" in config:
+        config["train"] = {k: v for k, v in config["train"].items()
+                           if k not in ("shapes", "poses")}
+        training["config"] = config
     keys = ("bundle_id", "format_version", "created", "git_commit", "latent", "counts", "joints",
-            "metrics", "training", "data", "model")
-    return {**{k: manifest.get(k) for k in keys}, "device": str(state.humans.device)}
+            "metrics", "data", "model")
+    return {**{k: manifest.get(k) for k in keys}, "training": training or None}
+
+
+@router.get("/v1/models", tags=["model"], responses=MODEL_ROUTE_ERRORS,
+            response_model=ModelInfo, response_model_exclude_none=True)
+def models(state: ReadyState) -> dict:
+    """The loaded bundle's manifest: id, sizes, joints, metrics, device, and the integrity
+    check it passed at load (sha256 of every file, bundle id recomputed)."""
+    return {**public_manifest(state.bundle.manifest), "integrity": state.bundle.integrity,
+            "device": str(state.humans.device)}
 
 
 def topology_bytes(state: ServiceState) -> tuple[bytes, str]:
@@ -60,7 +77,9 @@ def topology_bytes(state: ServiceState) -> tuple[bytes, str]:
     return state.topology
 
 
-@router.get("/v1/topology", tags=["model"], responses=NOT_READY)
+@router.get("/v1/topology", tags=["model"], response_class=Response, responses={
+    200: {"model": Topology, "description": "the template topology (JSON)"},
+    304: {"description": "not modified (If-None-Match)"}, **MODEL_ROUTE_ERRORS})
 def topology(request: Request, state: ReadyState) -> Response:
     """Faces, UVs, bone names and parents of the template: static, cacheable (ETag)."""
     body, etag = topology_bytes(state)

@@ -2,23 +2,31 @@
 
 import orjson
 import torch
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Depends, Response
 
 from model.humans import interpolate_codes
-from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
-from service.errors import ApiError
+from service.encode import GLB_TYPE, JSON_OPTIONS, measurement_dicts, pose_dicts
+from service.errors import ApiError, require_finite
 from service.gltf import encode_morph_sequence
 from service.metrics import BATCH_SIZE, encode_timer
-from service.routes.sample import glb_response, json_response
-from service.schemas import Endpoint, ErrorResponse, InterpolateRequest
+from service.routes.sample import check_outputs, glb_response, json_response
+from service.schemas import (
+    POST_ERRORS,
+    Endpoint,
+    InterpolateRequest,
+    InterpolateResponse,
+    error_responses,
+    require_json,
+)
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 RESPONSES = {
-    200: {"description": "JSON frames, or one GLB whose morph targets and animation play the "
+    200: {"model": InterpolateResponse,
+          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+          "description": "JSON frames, or one GLB whose morph targets and animation play the "
                          "sequence"},
-    422: {"model": ErrorResponse, "description": "invalid request or latent of the wrong size"},
-    503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
+    **error_responses(*POST_ERRORS),
 }
 
 
@@ -46,12 +54,15 @@ def run_interpolate(state: ServiceState, body: InterpolateRequest) -> Response:
                                   endpoint_code(state, body.end, d, body.truncation),
                                   body.steps, body.method) for d in domains}
     BATCH_SIZE.observe(body.steps)
+    require_finite("interpolated latent", *codes.values())  # slerp of huge codes overflows
     shapes = humans.decode_shapes(codes["shape"]) if "shape" in codes else humans.mean_shape
     poses = humans.decode_poses(codes["pose"]) if "pose" in codes else None
+    check_outputs(shapes, poses)
     if poses is None:
         frames = shapes.rest_vertices
     else:
         frames = humans.pose_vertices(shapes, poses)
+        require_finite("posed body", frames)
     if body.format == "glb":
         with encode_timer("glb"):
             data = encode_morph_sequence(state.glb, frames.cpu().numpy(), {
@@ -76,7 +87,8 @@ def run_interpolate(state: ServiceState, body: InterpolateRequest) -> Response:
                                           option=JSON_OPTIONS))
 
 
-@router.post("/v1/interpolate", responses=RESPONSES, response_class=Response)
+@router.post("/v1/interpolate", responses=RESPONSES, response_class=Response,
+             dependencies=[Depends(require_json)])
 def interpolate(body: InterpolateRequest,
                 state: ReadyState) -> Response:
     """A sequence of `steps` frames from `start` to `end` (each a seed or a latent code),

@@ -9,13 +9,21 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
-from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
-from service.errors import ApiError, describe_validation_error
+from service.encode import GLB_TYPE, JSON_OPTIONS, measurement_dicts, pose_dicts
+from service.errors import ApiError, require_finite, validation_api_error
 from service.gltf import encode_shapes
 from service.meshes import upload_to_vertices
 from service.metrics import encode_timer
-from service.routes.sample import glb_response, human_geometries, json_response
-from service.schemas import ErrorResponse, PoseInput, ReconstructJson, ShapeInput
+from service.routes.sample import check_outputs, glb_response, human_geometries, json_response
+from service.schemas import (
+    POST_ERRORS,
+    PoseInput,
+    PoseReconstruction,
+    ReconstructJson,
+    ShapeInput,
+    ShapeReconstruction,
+    error_responses,
+)
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["encode"])
@@ -31,12 +39,11 @@ REQUEST_BODY = {"requestBody": {"required": True, "content": {
                  "description": "GLB, embedded glTF, OBJ, PLY or STL in the template topology"}}}},
 }}}
 RESPONSES = {
-    200: {"description": "code, reconstruction and error statistics (JSON, or GLB with "
+    200: {"model": ShapeReconstruction | PoseReconstruction,
+          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+          "description": "code, reconstruction and error statistics (JSON, or GLB with "
                          "format=glb for shapes)"},
-    413: {"model": ErrorResponse, "description": "upload over DSPP_MAX_UPLOAD_MB"},
-    415: {"model": ErrorResponse, "description": "neither JSON nor a known mesh file"},
-    422: {"model": ErrorResponse, "description": "invalid input or wrong vertex count"},
-    503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
+    **error_responses(*POST_ERRORS),
 }
 
 
@@ -48,7 +55,7 @@ async def read_input(request: Request, state: ServiceState, up, unit):
         try:
             payload = RECONSTRUCT_JSON.validate_json(await request.body())
         except ValidationError as error:
-            raise ApiError(422, "invalid_request", describe_validation_error(error)) from None
+            raise validation_api_error(error) from None
         if isinstance(payload, ShapeInput):
             vertices = np.asarray(payload.vertices, dtype=np.float32)
             if len(vertices) != vertex_count:
@@ -65,6 +72,7 @@ async def read_input(request: Request, state: ServiceState, up, unit):
         faces = state.bundle.assets["faces"].cpu().numpy()
         vertices = await run_in_threadpool(upload_to_vertices, data, upload.filename,
                                            upload.content_type, up, unit, faces, vertex_count)
+        require_finite("uploaded mesh", vertices)  # 1e39 in an OBJ is inf as float32
         return "shape", vertices
     raise ApiError(415, "unsupported_media_type",
                    "Send application/json or multipart/form-data with a mesh file.")
@@ -78,10 +86,11 @@ def pose_quaternions(rotations: dict[str, list[float]], joints: list[str]) -> np
     quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32), (len(joints), 1))
     for name, q in rotations.items():
         q = np.asarray(q, dtype=np.float64)
-        norm = np.linalg.norm(q)
-        if norm < 1e-6:
+        scale = np.abs(q).max()  # |q / scale| is in [1, 2]: it cannot overflow, as the norm
+        if scale < 1e-6:  # of [1e308, 1e308, 0, 0] did (to inf, which passed a zero check)
             raise ApiError(422, "invalid_rotation", f"The quaternion of {name!r} is zero.")
-        quats[joints.index(name)] = q / norm
+        unit = q / scale
+        quats[joints.index(name)] = unit / np.linalg.norm(unit)
     return quats
 
 
@@ -89,6 +98,8 @@ def pose_quaternions(rotations: dict[str, list[float]], joints: list[str]) -> np
 def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Response:
     humans = state.humans
     shapes, errors = humans.reconstruct_shapes(torch.from_numpy(vertices)[None])
+    check_outputs(shapes, None)
+    require_finite("reconstruction error", *errors.values())
     error = {k: round(float(v[0]), 4) for k, v in errors.items()}
     if fmt == "glb":
         with encode_timer("glb"):
@@ -108,6 +119,8 @@ def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str) -> Re
 def reconstruct_pose(state: ServiceState, quats: np.ndarray) -> Response:
     humans = state.humans
     poses, degrees = humans.reconstruct_poses(torch.from_numpy(quats)[None])
+    check_outputs(None, poses)
+    require_finite("reconstruction error", degrees)
     degrees = degrees[0].cpu().numpy()
     with encode_timer("json"):
         return json_response(orjson.dumps({

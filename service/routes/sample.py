@@ -3,7 +3,7 @@
 import secrets
 
 import torch
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from model.humans import Poses, Shapes
@@ -15,21 +15,25 @@ from service.encode import (
     pose_dicts,
     samples_document,
 )
-from service.errors import ApiError
+from service.errors import ApiError, require_finite
 from service.gltf import HumanGeometry, encode_humans, encode_shapes
 from service.metrics import BATCH_SIZE, encode_timer
-from service.schemas import ErrorResponse, SampleRequest, SampleResponse
+from service.schemas import (
+    POST_ERRORS,
+    SampleRequest,
+    SampleResponse,
+    error_responses,
+    require_json,
+)
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 
 RESPONSES = {
-    200: {"content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}},
-                      JSON_TYPE: {"schema": SampleResponse.model_json_schema()}},
+    200: {"model": SampleResponse,
+          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
           "description": "GLB (one scene, humans side by side) or JSON samples"},
-    406: {"model": ErrorResponse, "description": "Accept admits neither GLB nor JSON"},
-    422: {"model": ErrorResponse, "description": "unknown field or out-of-range value"},
-    503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
+    **error_responses(406, *POST_ERRORS),
 }
 
 
@@ -53,6 +57,15 @@ def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGe
             for i, seed in enumerate(seeds)]
 
 
+def check_outputs(shapes: Shapes | None, poses: Poses | None) -> None:
+    """422 rather than a null in JSON or a refused GLB when a network output is not finite."""
+    if shapes is not None:
+        require_finite("shape", shapes.codes, shapes.rest_vertices, shapes.bone_heads,
+                       *shapes.measurements.values())
+    if poses is not None:
+        require_finite("pose", poses.codes, poses.quats)
+
+
 @torch.inference_mode()  # cheaper per tensor operation than no_grad
 def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     humans = state.humans
@@ -67,6 +80,7 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     with_body = body.what == "pose" and (body.with_body or fmt == "glb")
     if with_body:
         shapes = humans.mean_shape
+    check_outputs(shapes, poses)
     name = f"{body.what}-{seed}" + (f"-x{body.count}" if body.count > 1 else "")
 
     if fmt == "glb":
@@ -88,6 +102,7 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
             vertices = shapes.rest_vertices
         elif body.what == "human" or with_body:
             vertices = humans.pose_vertices(shapes, poses)
+            require_finite("posed body", vertices)
         document = samples_document(
             state.bundle.bundle_id, seeds, latents, vertices=vertices,
             poses=None if poses is None else pose_dicts(poses.quats, humans.joints),
@@ -96,7 +111,8 @@ def run_sample(state: ServiceState, body: SampleRequest, fmt: str) -> Response:
     return json_response(document)
 
 
-@router.post("/v1/sample", responses=RESPONSES, response_class=Response)
+@router.post("/v1/sample", responses=RESPONSES, response_class=Response,
+             dependencies=[Depends(require_json)])
 async def sample(body: SampleRequest, request: Request,
                  state: ReadyState) -> Response:
     """Random humans (a sampled shape skinned with a sampled pose), shapes (rest pose) or poses.
