@@ -4,16 +4,33 @@ outside the float32 range are 422s; types are strict (no "3" for 3, no 0 for fal
 from typing import Annotated, Literal
 
 from fastapi import Request
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, model_validator
+from pydantic_core import PydanticCustomError
 
 from service.errors import ApiError
 
 FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
-SEED_MAX = 2**63 - 1
+# 2**53 - 1: the largest integer every JSON parser holds exactly (JavaScript's doubles, and the
+# validators that compare numbers as doubles); above it a client reading our "seed" back would
+# see another number.
+SEED_MAX = 2**53 - 1
 # Finite in float32: a JSON number like 1e39 is finite as a float64 but infinite once the
 # networks see it as a float32.
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
-Seed = Annotated[int, Field(ge=0, le=SEED_MAX, description="non-negative integer")]
+
+
+def _no_text_or_bool(value):
+    if isinstance(value, (str, bool)):  # bool too: to Python, True is the int 1
+        raise PydanticCustomError("int_type", "Input should be a valid integer")
+    return value
+
+
+# A JSON integer: 3 or 3.0 (JSON Schema's "integer" admits both), never "3", true or 3.5.
+Integer = Annotated[int, Strict(False), BeforeValidator(_no_text_or_bool)]
+# Flat, not Annotated[Integer, Field(...)]: nested, pydantic writes "ge"/"le" into the schema
+# instead of "minimum"/"maximum".
+Seed = Annotated[int, Strict(False), Field(ge=0, le=SEED_MAX, description="non-negative integer"),
+                 BeforeValidator(_no_text_or_bool)]
 Format = Literal["glb", "json"]
 
 
@@ -33,7 +50,7 @@ async def require_json(request: Request) -> None:
 
 class SampleRequest(Strict):
     what: Literal["human", "shape", "pose"] = Field("human", description="what to sample")
-    count: int = Field(1, ge=1, le=64)
+    count: Integer = Field(1, ge=1, le=64)
     seed: Seed | None = Field(None, description="sample i uses seed + i; random when absent")
     truncation: float = Field(1.0, gt=0.0, le=4.0, description="scale of z ~ N(0, I)")
     format: Format | None = Field(None, description="default: glb, or json for poses; "
@@ -85,7 +102,7 @@ class InterpolateRequest(Strict):
     what: Literal["shape", "pose", "human"] = "shape"
     start: Endpoint
     end: Endpoint
-    steps: int = Field(8, ge=2, le=64)
+    steps: Integer = Field(8, ge=2, le=64)
     method: Literal["linear", "slerp"] = "linear"
     truncation: float = Field(1.0, gt=0.0, le=4.0)
     format: Format = "json"
