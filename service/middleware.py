@@ -50,9 +50,8 @@ class RequestMetrics:
                 message["headers"] = [*message["headers"],
                                       (b"x-request-id", request_id.encode("latin-1")),
                                       (b"x-content-type-options", b"nosniff")]
-                if status == CLIENT_CLOSED:
-                    return  # nobody to send it to
-            await send(message)
+            if status != CLIENT_CLOSED:  # else nobody is there to send it to
+                await send(message)
 
         try:
             await self.app(scope, receive, send_with_id)

@@ -84,13 +84,14 @@ class Service:
 
 
 @contextmanager
-def service(tmp: Path, workers: int, bundle: Path) -> Iterator[Service]:
+def service(tmp: Path, workers: int, bundle: Path,
+            extra_env: dict[str, str] | None = None) -> Iterator[Service]:
     """`python -m service` with DSPP_WORKERS=workers; its multiprocess metrics files in
     tmp/metrics, so that tests can read each worker's own counts."""
     port, metrics_dir, log = free_port(), tmp / "metrics", tmp / "service.log"
     env = {"DSPP_HOST": "127.0.0.1", "DSPP_PORT": str(port), "DSPP_WORKERS": str(workers),
            "DSPP_BUNDLE": str(bundle), "DSPP_DEVICE": "cpu", "DSPP_LOG_LEVEL": "warning",
-           "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir)}
+           "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir), **(extra_env or {})}
     with process([sys.executable, "-m", "service"], log, env) as child:
         yield Service(f"http://127.0.0.1:{port}", metrics_dir, log, child)
 
