@@ -115,10 +115,13 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(422, api.code, api.message, errors=api.errors)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_: Request, error: StarletteHTTPException):
+    async def http_error(request: Request, error: StarletteHTTPException):
         if error.status_code == CLIENT_CLOSED:
             return Response(status_code=CLIENT_CLOSED)  # nobody is listening
-        if error.status_code == 400:  # FastAPI could not decode the body (not UTF-8 JSON)
+        if error.status_code == 400:  # the framework could not parse the body's bytes
+            if request.headers.get("content-type", "").lower().startswith("multipart/"):
+                return error_response(422, "invalid_multipart",
+                                      "The multipart/form-data body cannot be parsed.")
             return error_response(422, "invalid_json",
                                   "The request body is not valid JSON (UTF-8).")
         code = STATUS_CODES.get(error.status_code, "http_error")

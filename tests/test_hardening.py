@@ -161,6 +161,16 @@ def test_bytes_that_do_not_parse_are_422_everywhere(client, path, body):
     assert error["message"] == "The request body is not valid JSON (UTF-8)."
 
 
+@pytest.mark.parametrize("content_type, body", [
+    ("multipart/form-data", b"--x\r\n"),
+    ("multipart/form-data; boundary=x", b"--x\r\nContent-Disposition: form-data\r\n\r\n"),
+])
+def test_multipart_that_does_not_parse_is_422(client, content_type, body):
+    response = client.post("/v1/reconstruct", content=body, headers={"Content-Type": content_type})
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["code"] == "invalid_multipart"
+
+
 @pytest.mark.parametrize("body, field", [
     ({"what": "pose", "count": "3"}, "count"),
     ({"what": "pose", "with_body": 0}, "with_body"),
