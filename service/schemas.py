@@ -4,7 +4,7 @@ outside the float32 range are 422s; types are strict (no "3" for 3, no 0 for fal
 from typing import Annotated, Literal
 
 from fastapi import Request
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 from pydantic_core import PydanticCustomError
 
 from service.errors import ApiError
@@ -26,10 +26,10 @@ def _no_text_or_bool(value):
 
 
 # A JSON integer: 3 or 3.0 (JSON Schema's "integer" admits both), never "3", true or 3.5.
-Integer = Annotated[int, Strict(False), BeforeValidator(_no_text_or_bool)]
+Integer = Annotated[int, Field(strict=False), BeforeValidator(_no_text_or_bool)]
 # Flat, not Annotated[Integer, Field(...)]: nested, pydantic writes "ge"/"le" into the schema
 # instead of "minimum"/"maximum".
-Seed = Annotated[int, Strict(False), Field(ge=0, le=SEED_MAX, description="non-negative integer"),
+Seed = Annotated[int, Field(strict=False, ge=0, le=SEED_MAX, description="non-negative integer"),
                  BeforeValidator(_no_text_or_bool)]
 Format = Literal["glb", "json"]
 

@@ -560,10 +560,11 @@ def test_200_abandoned_uploads_count_no_server_error(tmp_path):
         def counts():
             text = httpx.get(f"{server.url}/metrics", timeout=5).text
             found = {}
-            for status, value in re.findall(
-                    r'dspp_http_request_duration_seconds_count\{[^}]*status="(\d+)"[^}]*\} (\S+)',
-                    text):
-                found[status] = found.get(status, 0) + float(value)
+            for labels, value in re.findall(
+                    r"dspp_http_request_duration_seconds_count\{([^}]*)\} (\S+)", text):
+                if 'route="/v1/' in labels:  # not the 503s of waiting for /readyz
+                    status = re.search(r'status="(\d+)"', labels).group(1)
+                    found[status] = found.get(status, 0) + float(value)
             return found if found.get("499", 0) >= 200 else None
 
         found = wait_until(counts, 30, "200 disconnects counted", server.log)
