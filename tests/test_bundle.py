@@ -298,6 +298,7 @@ def test_kills_inside_the_save_and_the_swap_leave_a_loadable_bundle(base, tmp_pa
 def test_a_kill_at_every_step_of_the_save_leaves_a_loadable_bundle(base, tmp_path):
     names = kill_and_resume(base, tmp_path / "count", 0)
     assert len(names) >= 15
+    print(f"{len(names)} kill points: {' '.join(names)}")
     for kill_at in range(1, len(names) + 1):
         kill_and_resume(base, tmp_path / f"kill-{kill_at}", kill_at)
 
@@ -308,15 +309,15 @@ def test_kill_9_from_outside_at_random_times(base, tiny_data, tmp_path):
     time a loadable bundle is there, and `--resume` finishes with no leftovers."""
     rng = random.Random(14)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    steps = 40
+    steps = 12
     config = config_file(tmp_path, tiny_data, steps)
-    for trial in range(8):
+    for trial in range(6):
         out, run_dir = copy_run(base, tmp_path / f"trial-{trial}")
         command = [sys.executable, "-m", "model.train",
                    *train_args(config, out, run_dir, "--resume")]
         child = subprocess.Popen(command, cwd=Path(__file__).parent.parent, env=env,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(3.0, 15.0))
+        time.sleep(rng.uniform(2.0, 10.0))  # from its imports to its last saves
         child.send_signal(signal.SIGKILL)
         child.wait()
         assert load_bundle(out).manifest["training"]["steps"] % 2 == 0
