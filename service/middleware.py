@@ -90,7 +90,7 @@ class RequestBody:
             error = self.too_large()
             await error_response(413, "payload_too_large", error.detail)(scope, receive, send)
             return
-        deadline = time.monotonic() + self.timeout_s
+        deadline = asyncio.get_running_loop().time() + self.timeout_s
         received, complete = 0, False
 
         async def guarded_receive() -> Message:
@@ -98,7 +98,8 @@ class RequestBody:
             if complete:
                 return await receive()
             try:
-                message = await asyncio.wait_for(receive(), max(deadline - time.monotonic(), 0))
+                async with asyncio.timeout_at(deadline):  # no task per call, as wait_for makes
+                    message = await receive()
             except TimeoutError:
                 raise HTTPException(408, f"The request body did not arrive within "
                                     f"{self.timeout_s:g} s.", {"Connection": "close"}) from None
