@@ -17,6 +17,7 @@ import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -467,3 +468,55 @@ def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
     integrity = {"passed": True, "format_version": version, "method": method,
                  "files": {name: spec["sha256"] for name, spec in sorted(files.items())}}
     return Bundle(path, manifest, model.to(device).eval(), assets, integrity)
+
+
+def upgrade_to_format_2(path: Path) -> dict:
+    """Record a sha256 per file in a format-1 bundle's manifest (rewriting only the manifest,
+    atomically), after checking the bundle as format 1 (its id against its weights). The id then
+    follows the format-2 rule; the old one is kept as `previous_bundle_id`. Returns the manifest."""
+    path = Path(path)
+    bundle = load_bundle(path)
+    manifest = dict(bundle.manifest)
+    if manifest["format_version"] != 1:
+        raise BundleError(path / MANIFEST, f"format version {manifest['format_version']}: "
+                          "nothing to upgrade")
+    files = {file.name: {"sha256": _sha256(data), "bytes": len(data)}
+             for file in sorted(path.iterdir())
+             if file.is_file() and file.name != MANIFEST and not file.name.startswith(".")
+             for data in [file.read_bytes()]}
+    manifest.update(format_version=FORMAT_VERSION, files=files, bundle_id=bundle_id_of(files),
+                    previous_bundle_id=manifest["bundle_id"])
+    manifest.pop("manifest_sha256", None)
+    manifest["manifest_sha256"] = manifest_digest(manifest)
+    tmp = path / f".{MANIFEST}{TEMP_MARK}"
+    _write_file(tmp, (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+    os.replace(tmp, path / MANIFEST)
+    _fsync_directory(path)
+    load_bundle(path)  # and it reads back as format 2
+    return manifest
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m model.bundle", description="Check a "
+                                     "bundle, or upgrade a format-1 manifest to format 2.")
+    parser.add_argument("command", choices=["check", "upgrade"])
+    parser.add_argument("bundle", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "upgrade":
+            manifest = upgrade_to_format_2(args.bundle)
+            print(f"{args.bundle}: format 2, bundle id {manifest['bundle_id']} (was "
+                  f"{manifest['previous_bundle_id']})")
+        else:
+            bundle = load_bundle(args.bundle)
+            print(f"{args.bundle}: {bundle.bundle_id}, {bundle.integrity['method']}")
+        return 0
+    except BundleError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -142,6 +142,25 @@ def test_the_committed_format_1_bundle_loads_and_its_weights_are_checked(tmp_pat
         load_bundle(copy)
 
 
+def test_a_format_1_bundle_upgrades_to_file_hashes_rewriting_only_its_manifest(tmp_path):
+    copy = tmp_path / "default"
+    shutil.copytree(DEFAULT_BUNDLE, copy)
+    assert bundle_module.main(["upgrade", str(copy)]) == 0
+    for file in DEFAULT_BUNDLE.iterdir():
+        if file.name != MANIFEST:
+            assert (copy / file.name).read_bytes() == file.read_bytes(), file.name
+    manifest = json.loads((copy / MANIFEST).read_text())
+    assert manifest["previous_bundle_id"] == json.loads(
+        (DEFAULT_BUNDLE / MANIFEST).read_text())["bundle_id"]
+    assert load_bundle(copy).integrity["format_version"] == 2
+    data = bytearray((copy / ASSETS).read_bytes())
+    data[len(data) // 3] ^= 0x01  # a float bit that no range check would see
+    (copy / ASSETS).write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="assets.safetensors: sha256 differs"):
+        load_bundle(copy)
+    assert bundle_module.main(["check", str(copy)]) == 1
+
+
 def resave(src: Path, dst: Path, edit_assets=None, edit_manifest=None) -> Path:
     """A bundle written with consistent hashes (as by a buggy writer), then optionally a
     manifest edited and re-signed."""
