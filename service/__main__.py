@@ -85,11 +85,12 @@ def main() -> int:
     if not (settings.bundle / "manifest.json").exists():
         print(f"warning: no bundle at {settings.bundle}: /readyz answers 503 until one exists "
               "(`./dev.sh train` builds the data sets and trains it)")
-    if settings.workers == 1:
+    if settings.workers == 1 and not os.environ.get(MULTIPROC_DIR):
         serve(settings)
         return 0
     # The workers are spawned inside the block and inherit the variable: each writes its samples
-    # to its own files there and /metrics in any of them adds all of them up.
+    # to its own files there and /metrics in any of them adds all of them up. A directory given
+    # for one worker is prepared too (prometheus-client cannot create it).
     with multiprocess_dir():
         serve(settings)
     return 0
