@@ -415,9 +415,26 @@ def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
     counts = _field(manifest_path, manifest, "counts", kind=dict)
     bone_names = _field(manifest_path, manifest, "bone_names", kind=list)
     _field(manifest_path, manifest, "bundle_id", kind=str)
-    for key in ("vertices", "faces", "bones"):
-        _field(manifest_path, manifest, "counts", key, kind=int)
+    for keys, kind in ((("counts", "vertices"), int), (("counts", "faces"), int),
+                       (("counts", "bones"), int), (("latent", "shape"), int),
+                       (("latent", "pose"), int), (("joints",), list)):
+        _field(manifest_path, manifest, *keys, kind=kind)
+    for key in ("created", "git_commit"):
+        if key in manifest:
+            _field(manifest_path, manifest, key, kind=str)
+    for key in ("training", "data", "metrics"):
+        if key in manifest:
+            _field(manifest_path, manifest, key, kind=dict)
+    if not all(isinstance(name, str) for name in bone_names + manifest["joints"]):
+        raise BundleError(manifest_path, "not a valid manifest (bone or joint names)")
     files = _files(manifest_path, manifest) if version >= 2 else {}
+    for name, tensors in ((WEIGHTS, _field(manifest_path, specs, WEIGHTS, kind=dict)),
+                          (ASSETS, _field(manifest_path, specs, ASSETS, kind=dict))):
+        for tensor, spec in tensors.items():
+            if not (isinstance(spec, dict) and isinstance(spec.get("dtype"), str)
+                    and isinstance(spec.get("shape"), list)):
+                raise BundleError(manifest_path, f"not a valid manifest (the spec of {name} "
+                                  f"tensor {tensor!r})")
     try:
         config = ModelConfig(**model_fields)
     except TypeError as error:
@@ -458,7 +475,11 @@ def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
         if tensor.dtype.is_floating_point and not bool(torch.isfinite(tensor).all()):
             raise BundleError(path / WEIGHTS, f"tensor {name!r} has NaN or infinite values")
     _check_assets(path / ASSETS, assets, manifest)
-    model = DSPP(config)
+    try:
+        model = DSPP(config)
+    except (TypeError, ValueError, RuntimeError) as error:
+        raise BundleError(manifest_path, "the model settings do not build the networks",
+                          str(error).splitlines()[0] if str(error) else None) from None
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as error:
