@@ -56,8 +56,9 @@ def _problem(detail: dict) -> dict:
                 "message": "The request body is not valid JSON (UTF-8)."}
     message = "unknown field" if kind == "extra_forbidden" else detail.get("msg", "invalid value")
     bound = next(iter((detail.get("ctx") or {}).values()), None) if kind in BOUNDS else None
-    if isinstance(bound, float):  # "less than or equal to 340282346638528860000000000000000000000"
-        message = f"Input should be {BOUNDS[kind]} {bound:g}"
+    if isinstance(bound, (int, float)):  # not "less than or equal to 3402823466385288600..."
+        message = f"Input should be {BOUNDS[kind]} {bound:g}" if isinstance(bound, float) else \
+            f"Input should be {BOUNDS[kind]} {bound}"
     if kind == "value_error":  # our model validators: "Value error, <our sentence>"
         message = message.removeprefix("Value error, ")
     return {"code": "invalid_request", "field": where,

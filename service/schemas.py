@@ -14,6 +14,10 @@ FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
 # validators that compare numbers as doubles); above it a client reading our "seed" back would
 # see another number.
 SEED_MAX = 2**53 - 1
+MAX_COUNT = 64
+# The request's seed leaves room for its count: sample i uses seed + i, and the last one stays
+# within SEED_MAX whatever the count (a bound the schema states, unlike a rule across fields).
+REQUEST_SEED_MAX = SEED_MAX - (MAX_COUNT - 1)
 # Finite in float32: a JSON number like 1e39 is finite as a float64 but infinite once the
 # networks see it as a float32.
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
@@ -29,7 +33,8 @@ def _no_text_or_bool(value):
 Integer = Annotated[int, Field(strict=False), BeforeValidator(_no_text_or_bool)]
 # Flat, not Annotated[Integer, Field(...)]: nested, pydantic writes "ge"/"le" into the schema
 # instead of "minimum"/"maximum".
-Seed = Annotated[int, Field(strict=False, ge=0, le=SEED_MAX, description="non-negative integer"),
+Seed = Annotated[int, Field(strict=False, ge=0, le=REQUEST_SEED_MAX,
+                            description="non-negative integer"),
                  BeforeValidator(_no_text_or_bool)]
 Format = Literal["glb", "json"]
 
@@ -50,7 +55,7 @@ async def require_json(request: Request) -> None:
 
 class SampleRequest(Strict):
     what: Literal["human", "shape", "pose"] = Field("human", description="what to sample")
-    count: Integer = Field(1, ge=1, le=64)
+    count: Integer = Field(1, ge=1, le=MAX_COUNT)
     seed: Seed | None = Field(None, description="sample i uses seed + i; random when absent")
     truncation: float = Field(1.0, gt=0.0, le=4.0, description="scale of z ~ N(0, I)")
     format: Format | None = Field(None, description="default: glb, or json for poses; "
@@ -60,13 +65,6 @@ class SampleRequest(Strict):
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"}]})
-
-    @model_validator(mode="after")
-    def seeds_in_range(self):
-        if self.seed is not None and self.seed + self.count - 1 > SEED_MAX:
-            raise ValueError(f"seed + count - 1 must be at most {SEED_MAX} (sample i uses "
-                             "seed + i)")
-        return self
 
 
 class ShapeInput(Strict):

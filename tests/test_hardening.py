@@ -205,14 +205,16 @@ def test_every_validation_error_in_one_response(client):
 
 
 def test_seeds_stay_within_the_maximum(client):
-    top = 2**53 - 1
-    error = error_of(client.post("/v1/sample", json={"what": "pose", "seed": top, "count": 2,
-                                                     "format": "json"}), 422)
-    assert "seed + count - 1" in error["message"]
-    response = client.post("/v1/sample", json={"what": "pose", "seed": top - 1, "count": 2,
+    top = 2**53 - 1  # exact in every JSON parser
+    response = client.post("/v1/sample", json={"what": "pose", "seed": top - 63, "count": 64,
                                                "format": "json"})
-    assert [s["seed"] for s in response.json()["samples"]] == [top - 1, top]
-    error_of(client.post("/v1/sample", json={"what": "pose", "seed": top + 1}), 422)
+    assert response.json()["samples"][-1]["seed"] == top
+    error = error_of(client.post("/v1/sample", json={"what": "pose", "seed": top - 62,
+                                                     "format": "json"}), 422)
+    assert f"at most {top - 63}" in error["message"]
+    document = json.loads(OPENAPI.read_text())
+    seed = document["components"]["schemas"]["SampleRequest"]["properties"]["seed"]["anyOf"][0]
+    assert seed["maximum"] == top - 63
 
 
 def test_openapi_has_no_dangling_references_and_a_schema_for_every_200():
@@ -538,12 +540,15 @@ def test_200_abandoned_uploads_count_no_server_error(tmp_path):
         wait_until(lambda: httpx.get(f"{server.url}/readyz", timeout=2).status_code == 200, 120,
                    "ready", server.log)
         host, port = server.url.removeprefix("http://").split(":")
-        for i in range(200):  # headers and part of the body, then the client hangs up
+        multipart = (b'--b\r\nContent-Disposition: form-data; name="file"; filename="a.obj"'
+                     b"\r\n\r\nv 0 0 0\n")
+        for i in range(200):  # headers and a well-formed start of the body, then a hang-up
             with socket.create_connection((host, int(port))) as sock:
                 path = ("/v1/sample", "/v1/interpolate", "/v1/reconstruct")[i % 3]
-                kind = "multipart/form-data; boundary=b" if i % 6 == 5 else "application/json"
+                kind, body = (("multipart/form-data; boundary=b", multipart) if i % 6 == 5
+                              else ("application/json", b'{"what": '))
                 sock.sendall(f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: {kind}\r\n"
-                             "Content-Length: 5000\r\n\r\n{\"what\": ".encode())
+                             "Content-Length: 5000\r\n\r\n".encode() + body)
         slow = []
         for _ in range(5):  # and a few that hold on without sending the rest
             sock = socket.create_connection((host, int(port)))
