@@ -128,21 +128,25 @@ def test_a_flipped_bit_in_any_file_is_refused_naming_the_file(base, tmp_path):
     assert checked >= 40
 
 
-def test_the_committed_format_1_bundle_loads_and_its_weights_are_checked(tmp_path):
+def test_the_committed_bundle_loads_and_its_weights_are_checked(tmp_path):
+    """Format 1 until it is retrained: its id is recomputed from the weights."""
     bundle = load_bundle(DEFAULT_BUNDLE)
-    assert bundle.integrity["passed"] and bundle.integrity["format_version"] == 1
+    version = bundle.integrity["format_version"]
+    assert bundle.integrity["passed"]
     copy = tmp_path / "default"
     shutil.copytree(DEFAULT_BUNDLE, copy)
     data = bytearray((copy / WEIGHTS).read_bytes())
     middle = len(data) // 2
     data[middle:middle + 4096] = bytes(b ^ 0xFF for b in data[middle:middle + 4096])
     (copy / WEIGHTS).write_bytes(bytes(data))
-    with pytest.raises(BundleError, match="weights.safetensors: the bundle id .* does not "
-                                          "match"):
+    problem = "the bundle id .* does not match" if version == 1 else "sha256 differs"
+    with pytest.raises(BundleError, match=f"weights.safetensors: {problem}"):
         load_bundle(copy)
 
 
 def test_a_format_1_bundle_upgrades_to_file_hashes_rewriting_only_its_manifest(tmp_path):
+    if json.loads((DEFAULT_BUNDLE / MANIFEST).read_text())["format_version"] != 1:
+        pytest.skip("the committed bundle is already format 2")
     copy = tmp_path / "default"
     shutil.copytree(DEFAULT_BUNDLE, copy)
     assert bundle_module.main(["upgrade", str(copy)]) == 0

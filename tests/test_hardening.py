@@ -255,7 +255,7 @@ def test_error_messages_name_no_local_paths_and_no_library_text(client, tmp_path
 def test_models_reports_the_integrity_check_and_no_local_paths(client):
     models = client.get("/v1/models").json()
     assert models["integrity"]["passed"] is True
-    assert models["integrity"]["format_version"] == 1  # the committed bundle, until retrained
+    assert models["integrity"]["format_version"] in (1, 2)  # 1: the committed one, until retrained
     text = json.dumps(models)
     assert "data/shapes" not in text and "runs/" not in text and not ABSOLUTE_PATH.search(text)
 
