@@ -593,6 +593,7 @@ def test_schemathesis_with_all_checks_finds_nothing(tmp_path):
             capture_output=True, text=True, timeout=3000, check=False, cwd=tmp_path)
         output = result.stdout + result.stderr
         generated = re.search(r"(\d+) generated, (\d+) passed", output)
+        print(generated.group(0) if generated else output[-2000:])
         assert result.returncode == 0 and generated, output[-3000:]
         assert int(generated.group(1)) == int(generated.group(2)) >= 5000, generated.group(0)
         assert "Traceback" not in server.log.read_text()
