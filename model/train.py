@@ -139,6 +139,15 @@ class TrainingData:
         batch = self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
         return (*batch, self.pose_labels[p].to(device)) if with_labels else batch
 
+    def skin_fit_poses(self, count: int = 4096) -> np.ndarray:
+        """(P, C, 4) training poses to re-fit the 4-influence skin over, at most `count` drawn
+        once by seed: all 29k would cost about a minute at every save (6.5 s per 2,398)."""
+        index = self.poses.split("train")
+        if len(index) > count:
+            rng = np.random.default_rng(0)
+            index = np.sort(rng.choice(index, count, replace=False))
+        return self.poses.quats[index]
+
     def pose_category_info(self) -> dict:
         """The manifest's `pose_categories`: names in label order, the upright everyday ones,
         and the clips and frames of each, in all and per split (before mirroring)."""
@@ -428,13 +437,15 @@ def atomic_torch_save(value, path: Path) -> None:
 def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
          average: GeneratorAverage | None, generator, step: int, data: TrainingData, configs,
          wall_seconds: float, last: dict, device) -> dict:
-    """The run state (live networks) and then the bundle, whose generators are the averaged
-    ones when there is an average."""
+    """Run state first (live networks), then the bundle, whose generators are the averaged ones
+    when there is an average. A kill inside the bundle's save leaves the previous bundle in
+    place (model/bundle.py swaps directories atomically) and the run state at this step, from
+    which `--resume` writes the bundle again."""
     model_config, train_config = configs
     atomic_torch_save({"step": step, "model": model.state_dict(),
                        "average": average.state_dict() if average else None,
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
-                       "wall_seconds": wall_seconds}, run_dir / "state.pt")
+                       "wall_seconds": wall_seconds, "last": last}, run_dir / "state.pt")
     with average.swapped_in(model) if average else contextlib.nullcontext(model) as sampler:
         metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
                    for split in ("test", "val")}
@@ -453,8 +464,7 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
         }
         template = data.shapes.template
         regressor = np.load(Path(train_config.shapes) / "regressor.npy")
-        train_poses = data.poses.quats[data.poses.split("train")]
-        return save_bundle(out, sampler, make_assets(template, regressor, train_poses),
+        return save_bundle(out, sampler, make_assets(template, regressor, data.skin_fit_poses()),
                            list(template["bone_names"]), info)
 
 
@@ -497,9 +507,10 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
                             labels=data.pose_labels)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
-    step, wall = 0, 0.0
+    step, wall, last = 0, 0.0, {}
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path = run_dir / "state.pt"
+    state_path.with_name(state_path.name + ".tmp").unlink(missing_ok=True)  # from a killed save
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no run state at {state_path}")
@@ -509,11 +520,11 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
         if average is not None:
             average.load_state_dict(state["average"])
         generator.set_state(state["generator"])
-        step, wall = state["step"], state["wall_seconds"]
+        step, wall, last = state["step"], state["wall_seconds"], state.get("last", {})
         if rank:  # each rank draws its own batches
             generator.manual_seed(config.seed * 1000 + rank + step)
     log_handle, log = open_log(run_dir / "train_log.csv", step) if rank == 0 else (None, None)
-    manifest, last = None, {}
+    manifest = None
     started = time.time() - wall
     bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", disable=rank != 0)
     while step < config.steps:
@@ -542,6 +553,11 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     bar.close()
     if log_handle is not None:
         log_handle.close()
+    if rank == 0 and manifest is None:
+        # resumed from a run state saved at the last step, whose bundle save may have been
+        # killed: write it (the same weights and id if it had landed)
+        manifest = save(out, run_dir, model, optimisers, average, generator, step, data,
+                        (model_config, config), wall, last, device)
     return manifest
 
 

@@ -123,9 +123,9 @@ def read_mesh(data: bytes, fmt: str) -> MeshFile:
 def _read_with_trimesh(data: bytes, fmt: str) -> MeshFile:
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, force=None)
-    except Exception as error:  # noqa: BLE001 - trimesh raises many types on bad input
-        raise invalid(f"Not a readable {fmt.upper()} mesh: "
-                      f"{str(error).splitlines()[0] if str(error) else type(error).__name__}.")
+    except Exception:  # noqa: BLE001 - trimesh raises many types on bad input; its text
+        # ("'NoneType' object is not subscriptable") would tell a client nothing
+        raise invalid(f"Not a readable {fmt.upper()} mesh.") from None
     if isinstance(loaded, trimesh.Scene):
         meshes = [m for m in loaded.geometry.values() if isinstance(m, trimesh.Trimesh)]
         if len(meshes) > 1:

@@ -26,13 +26,21 @@ from model.fit import (
     to_anny_axes,
 )
 from model.humans import HumanModel, Poses
-from service.encode import JSON_OPTIONS, measurement_dicts, pose_dicts
-from service.errors import ApiError, describe_validation_error
+from service.encode import GLB_TYPE, JSON_OPTIONS, measurement_dicts, pose_dicts
+from service.errors import ApiError, require_finite, validation_api_error
 from service.gltf import encode_humans, encode_shapes
 from service.meshes import MeshFile, mesh_format, read_mesh
 from service.metrics import FIT_SECONDS, encode_timer
-from service.routes.sample import glb_response, human_geometries, json_response
-from service.schemas import ErrorResponse, PoseInput, ReconstructJson, ShapeInput
+from service.routes.sample import check_outputs, glb_response, human_geometries, json_response
+from service.schemas import (
+    POST_ERRORS,
+    PoseInput,
+    PoseReconstruction,
+    ReconstructJson,
+    ShapeInput,
+    ShapeReconstruction,
+    error_responses,
+)
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["encode"])
@@ -49,14 +57,14 @@ REQUEST_BODY = {"requestBody": {"required": True, "content": {
                                 "template topology is encoded, any other is fitted)"}}}},
 }}}
 RESPONSES = {
-    200: {"description": "code, reconstruction (rest, and posed when fitted) and error "
-                         "statistics (JSON, or GLB with format=glb for shapes)"},
-    413: {"model": ErrorResponse, "description": "upload over DSPP_MAX_UPLOAD_MB"},
-    415: {"model": ErrorResponse, "description": "neither JSON nor a known mesh file"},
-    422: {"model": ErrorResponse, "description": "invalid input, an unreadable or unsupported "
-          "file (unsupported_extension), axes or units that cannot be told (ambiguous_axes, "
-          "ambiguous_units), no human fits (not_a_human), or fit=never on another topology"},
-    503: {"model": ErrorResponse, "description": "the bundle is not loaded yet"},
+    200: {"model": ShapeReconstruction | PoseReconstruction,
+          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+          "description": "code, reconstruction (rest, and posed when fitted) and error "
+                         "statistics (JSON, or GLB with format=glb for shapes). 422 codes of "
+                         "uploads: invalid_mesh, unsupported_extension, ambiguous_axes, "
+                         "ambiguous_units, implausible_size, not_a_human, or fit=never on "
+                         "another topology"},
+    **error_responses(*POST_ERRORS),
 }
 
 
@@ -74,7 +82,7 @@ async def read_input(request: Request, state: ServiceState):
         try:
             payload = RECONSTRUCT_JSON.validate_json(await request.body())
         except ValidationError as error:
-            raise ApiError(422, "invalid_request", describe_validation_error(error)) from None
+            raise validation_api_error(error) from None
         if isinstance(payload, ShapeInput):
             vertices = np.asarray(payload.vertices, dtype=np.float32)
             if len(vertices) != vertex_count:
@@ -89,7 +97,9 @@ async def read_input(request: Request, state: ServiceState):
             raise ApiError(422, "invalid_request", "multipart body needs a 'file' part")
         data = await upload.read()
         fmt = mesh_format(upload.filename, upload.content_type)
-        return "mesh", await run_in_threadpool(read_mesh, data, fmt)
+        mesh = await run_in_threadpool(read_mesh, data, fmt)
+        require_finite("uploaded mesh", mesh.vertices)  # 1e39 in an OBJ is inf as float32
+        return "mesh", mesh
     raise ApiError(415, "unsupported_media_type",
                    "Send application/json or multipart/form-data with a mesh file.")
 
@@ -102,10 +112,11 @@ def pose_quaternions(rotations: dict[str, list[float]], joints: list[str]) -> np
     quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32), (len(joints), 1))
     for name, q in rotations.items():
         q = np.asarray(q, dtype=np.float64)
-        norm = np.linalg.norm(q)
-        if norm < 1e-6:
+        scale = np.abs(q).max()  # |q / scale| is in [1, 2]: it cannot overflow, as the norm
+        if scale < 1e-6:  # of [1e308, 1e308, 0, 0] did (to inf, which passed a zero check)
             raise ApiError(422, "invalid_rotation", f"The quaternion of {name!r} is zero.")
-        quats[joints.index(name)] = q / norm
+        unit = q / scale
+        quats[joints.index(name)] = unit / np.linalg.norm(unit)
     return quats
 
 
@@ -162,6 +173,8 @@ def reconstruct_shape(state: ServiceState, vertices: np.ndarray, fmt: str,
     start = time.perf_counter() if start is None else start
     humans = state.humans
     shapes, errors = humans.reconstruct_shapes(torch.from_numpy(vertices)[None])
+    check_outputs(shapes, None)
+    require_finite("reconstruction error", *errors.values())
     error = {k: round(float(v[0]), 4) for k, v in errors.items()}
     if fmt == "glb":
         with encode_timer("glb"):
@@ -188,6 +201,7 @@ def fitted_response(state: ServiceState, result: FitResult, placement: Placement
     poses = None
     if result.pose_code is not None:
         poses = Poses(result.pose_code.to(humans.device), result.quats.to(humans.device))
+    check_outputs(shapes, poses)
     error = {"mean_mm": round(result.mean_mm, 4), "p95_mm": round(result.p95_mm, 4)}
     fit = {"cpu_seconds": round(result.seconds, 4),
            "seconds": round(result.wall_seconds, 4), "timed_out": result.timed_out,
@@ -218,6 +232,8 @@ def fitted_response(state: ServiceState, result: FitResult, placement: Placement
 def reconstruct_pose(state: ServiceState, quats: np.ndarray) -> Response:
     humans = state.humans
     poses, degrees = humans.reconstruct_poses(torch.from_numpy(quats)[None])
+    check_outputs(None, poses)
+    require_finite("reconstruction error", degrees)
     degrees = degrees[0].cpu().numpy()
     with encode_timer("json"):
         return json_response(orjson.dumps({
