@@ -224,8 +224,11 @@ class Fitter:
         with torch.no_grad():
             shape_codes = net.shape_gen(torch.randn(1024, config.shape_noise,
                                                     generator=generator).to(humans.device)).cpu()
-            pose_codes = net.pose_gen(torch.randn(1024, config.pose_noise,
-                                                  generator=generator).to(humans.device)).cpu()
+            z = torch.randn(1024, config.pose_noise, generator=generator).to(humans.device)
+            # a conditioned pose generator: codes of every category alike
+            labels = (torch.randint(config.pose_categories, (1024,), generator=generator)
+                      .to(humans.device) if config.pose_categories else None)
+            pose_codes = net.pose_gen(z, labels).cpu()
             identity = torch.eye(3, device=humans.device).expand(1, config.joint_count, 3, 3)
             rest_code = net.pose_ae.encode(identity).cpu()
         self.shape_mean, self.shape_std = shape_codes.mean(0), shape_codes.std(0)
