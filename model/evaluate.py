@@ -46,6 +46,7 @@ FEATURE_VERTEX_STRIDE = 4  # ... over every 4th vertex, which keeps the stored b
 WHITENED_COMPONENTS = 16  # the second shape space: the test bodies' leading directions, whitened
 SPREAD_DIRECTIONS = 32  # the test bodies' principal directions along which spreads are compared
 MEASURES = ("height_m", "waist_m", "mass_kg")
+TRAIN_POSE_FEATURES = 5000  # training poses the samples are also compared with (in-domain)
 POSE_FEATURE_BONES = [*CANONICAL_JOINTS, "finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R"]
 LIMIT_MARGIN_RAD = np.deg2rad(5.0)
 RANGE_QUANTILES = (0.01, 0.99)
@@ -113,7 +114,12 @@ class Reference:
         self.memory_features = self.shape_features(torch.from_numpy(
             np.array(shapes.vertices[np.sort(rest)]))) if len(rest) else None
         self.test_pose_features = self.pose_features(self.posed_heads(self.test_rotations))
-        self.train_pose_features = self.pose_features(self.posed_heads(self.train_rotations))
+        # At most TRAIN_POSE_FEATURES of them: the k-NN radii of all 29k training poses took a
+        # (29k, 29k) distance matrix and 22 GB, and the machine killed the evaluation.
+        some = torch.randperm(len(self.train_rotations), generator=torch.Generator()
+                              .manual_seed(settings.seed))[:TRAIN_POSE_FEATURES]
+        self.train_pose_features = self.pose_features(self.posed_heads(
+            self.train_rotations[some.sort().values]))
 
     def _feature_input(self, vertices: torch.Tensor) -> torch.Tensor:
         return vertices[:, self.feature_index].flatten(1) * 1000.0  # mm
@@ -524,7 +530,7 @@ def evaluate(args) -> dict:
                                                        ref.test_measures)["short_heavy"],
             "real_noise_mm": ref.real_noise_mm, "capsules": ref.capsules.names,
             "test_clips": ", ".join(sorted(set(data.poses.clip[data.poses.split("test")]))),
-            "train_poses": len(ref.train_rotations),
+            "train_poses": len(ref.train_pose_features),
             "command": "python -m model.evaluate " + " ".join(args.argv),
             "seconds": time.time() - started}
     write_json(args.out / "metrics.json", {"info": info, "results": results})
