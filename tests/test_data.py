@@ -37,8 +37,15 @@ def test_splits_are_disjoint_and_cover_everything(tiny_shapes):
 
 
 def test_same_seed_same_bodies(anny_model, tiny_shapes, tmp_path):
-    again = build_shapes(TINY, seed=3, out=tmp_path / "again", model=anny_model)
-    assert again["fingerprint"] == tiny_shapes.meta["fingerprint"]
+    # Same parameters, and the same vertices to float rounding: anny's sums may round in another
+    # order when an earlier test left torch on a different number of threads, so the bytes (the
+    # fingerprint) can differ in the last bit.
+    from model.data.shapes import ShapeData
+
+    build_shapes(TINY, seed=3, out=tmp_path / "again", model=anny_model)
+    again = ShapeData(tmp_path / "again")
+    assert np.array_equal(again.params["local_changes"], tiny_shapes.params["local_changes"])
+    np.testing.assert_allclose(again.vertices, tiny_shapes.vertices, atol=1e-6, rtol=0)
     other = build_shapes(TINY, seed=4, out=tmp_path / "other", model=anny_model)
     assert other["fingerprint"] != tiny_shapes.meta["fingerprint"]
 
