@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_train import write_config
 
 import model.bundle as bundle_module
 from model.bundle import (
@@ -26,34 +27,12 @@ from model.bundle import (
 from model.train import main as train_cli
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
-TINY_CONFIG = """
-seed = 1
-[data]
-shapes = "{shapes}"
-poses = "{poses}"
-[model]
-shape_basis = 16
-shape_latent = 8
-shape_noise = 8
-pose_latent = 6
-pose_noise = 6
-hidden = 32
-geometry_points = 256
-[train]
-steps = {steps}
-batch_size = 8
-save_every = 2
-log_every = 1
-pca_bodies = 32
-eval_shapes = 4
-"""
 
 
 def config_file(tmp: Path, tiny_data: Path, steps: int) -> Path:
-    path = tmp / f"tiny-{steps}.toml"
-    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses",
-                                       steps=steps))
-    return path
+    """Saves at every second step, so a kill lands near a save."""
+    return write_config(tmp, tiny_data, steps, f"tiny-{steps}.toml", batch_size=8, save_every=2,
+                        log_every=1, pca_bodies=3000, eval_shapes=4)
 
 
 def train_args(config: Path, out: Path, run_dir: Path, *extra: str) -> list[str]:

@@ -74,13 +74,10 @@ def test_malformed_pose_category_is_a_422(client, body):
 def conditional_bundle(tiny_data, tmp_path_factory):
     """A few steps on the tiny data (the DeepMimic clips, seven categories) with the pose GAN
     conditioned on the categories."""
-    from tests.test_train import TINY_CONFIG, run
+    from tests.test_train import run, write_config
 
     tmp = tmp_path_factory.mktemp("conditional")
-    config = tmp / "tiny.toml"
-    config.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses",
-                                         steps=20))
-    out, _ = run(tmp, config, "conditional")
+    out, _ = run(tmp, write_config(tmp, tiny_data, 20), "conditional")
     return out
 
 

@@ -28,19 +28,17 @@ pose_noise = 6
 hidden = 32
 geometry_points = 256
 [train]
-steps = {steps}
-batch_size = 16
-save_every = 20
-log_every = 5
-pca_bodies = 32
-eval_shapes = 8
 """
+TINY_TRAIN = {"batch_size": 16, "save_every": 20, "log_every": 5, "pca_bodies": 32,
+              "eval_shapes": 8}
 
 
-def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml"):
+def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml", **train):
+    """A tiny config over the tiny data sets; `train` overrides TINY_TRAIN's [train] values."""
     path = tmp_path / name
-    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses",
-                                       steps=steps))
+    values = {"steps": steps, **TINY_TRAIN, **train}
+    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses")
+                    + "".join(f"{key} = {value}\n" for key, value in values.items()))
     return path
 
 
