@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from model.data.io import atomic_directory, write_json
 from model.networks import DSPP, ModelConfig, PoseAutoEncoder, ShapeAutoEncoder, mlp
+from model.plausibility import PlausibilityCheck, redraw_implausible
 from model.rotations import matrix_to_6d, sixd_to_matrix
 from model.train import TrainConfig, TrainingData
 
@@ -72,10 +73,13 @@ class LatentPrior:
 
 
 class GanPrior(LatentPrior):
-    """A trained DSPP network set (code or geometry discriminator): z -> generator -> decoder."""
+    """A trained DSPP network set (code or geometry discriminator): z -> generator -> decoder.
+    With a plausibility check (a bundle's, as the service applies it), pose samples that fail it
+    are drawn again (`model.plausibility.redraw_implausible`)."""
 
-    def __init__(self, name: str, net: DSPP):
+    def __init__(self, name: str, net: DSPP, check: PlausibilityCheck | None = None):
         self.net = net.eval()
+        self.check = check
         super().__init__(name, net.shape_ae, net.pose_ae)
 
     def shape_codes(self, count, generator):
@@ -83,8 +87,18 @@ class GanPrior(LatentPrior):
                                               generator=generator))
 
     def pose_codes(self, count, generator):
-        z = torch.randn(count, self.net.config.pose_noise, generator=generator)
-        return self.net.sample_pose_codes(z, generator=generator)  # labels, when conditioned
+        width = self.net.config.pose_noise
+        z = torch.randn(count, width, generator=generator)
+        labels = self.net.pose_labels(count, generator) if self.net.config.pose_categories else None
+
+        def draw(rows: torch.Tensor, attempt: int) -> torch.Tensor:
+            noise = z[rows] if attempt == 0 else torch.randn(len(rows), width, generator=generator)
+            return self.net.pose_gen(noise, None if labels is None else labels[rows])
+
+        if self.check is None:
+            return draw(torch.arange(count), 0)
+        return redraw_implausible(draw, lambda codes: self.check.implausible(
+            self.pose_ae.decode(codes)), count)
 
 
 class CodeGaussianPrior(LatentPrior):

@@ -393,6 +393,8 @@ def _check_assets(path: Path, assets: dict[str, torch.Tensor], manifest: dict) -
     need("waist_loop", (None,), torch.int32, 0, vertices)
     need("regressor_indices", (bones, None), torch.int32, 0, vertices)
     need("regressor_weights", tuple(assets["regressor_indices"].shape), torch.float32)
+    if "pose_limits" in assets:  # optional: bundles from before the plausibility check lack it
+        need("pose_limits", (2, len(manifest["joints"]), 3), torch.float32)
 
 
 def _check_file(file: Path, sha256: str | None) -> None:

@@ -22,7 +22,7 @@ import torch
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from model import realism
+from model import plausibility, realism
 from model.baselines import (
     CodeGaussianPrior,
     GanPrior,
@@ -36,6 +36,7 @@ from model.bundle import load_bundle
 from model.data.io import write_json
 from model.measure import BodyMeasure
 from model.networks import ModelConfig
+from model.plausibility import bundle_check, redraw_implausible
 from model.rig import CANONICAL_JOINTS, Rig, place_on_ground
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_axis_angle, quat_to_matrix
 from model.train import TrainConfig, TrainingData, train
@@ -48,7 +49,7 @@ SPREAD_DIRECTIONS = 32  # the test bodies' principal directions along which spre
 MEASURES = ("height_m", "waist_m", "mass_kg")
 TRAIN_POSE_FEATURES = 5000  # training poses the samples are also compared with (in-domain)
 POSE_FEATURE_BONES = [*CANONICAL_JOINTS, "finger3-1.L", "finger3-1.R", "toe3-1.L", "toe3-1.R"]
-LIMIT_MARGIN_RAD = np.deg2rad(5.0)
+LIMIT_MARGIN_RAD = plausibility.LIMIT_MARGIN_RAD
 RANGE_QUANTILES = (0.01, 0.99)
 
 
@@ -261,7 +262,8 @@ def configs_of(bundle) -> tuple[ModelConfig, TrainConfig]:
 
 def load_methods(args, bundle, data: TrainingData, model_config: ModelConfig,
                  train_config: TrainConfig) -> list[Prior]:
-    methods: list[Prior] = [GanPrior("dspp", bundle.model), CodeGaussianPrior(bundle.model, data)]
+    methods: list[Prior] = [GanPrior("dspp", bundle.model, bundle_check(bundle)),
+                            CodeGaussianPrior(bundle.model, data)]
     wanted = [b for b in args.baselines.split(",") if b]
     unknown = sorted(set(wanted) - set(BASELINES))
     if unknown:
@@ -618,14 +620,25 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
 
-    def draw(count: int, label: int | None, labels=None) -> torch.Tensor:
-        z = torch.randn(count, net.config.pose_noise, generator=generator)
-        with torch.no_grad():
-            if not conditional:
-                return net.pose_ae.decode(net.pose_gen(z))
-            if labels is None:
-                labels = torch.full((count,), label, dtype=torch.long)
-            return net.pose_ae.decode(net.pose_gen(z, labels))
+    check = bundle_check(bundle)
+
+    @torch.no_grad()
+    def draw(count: int, label: int | None, labels=None, checked: bool = True) -> torch.Tensor:
+        """Samples as the service draws them (failing the bundle's plausibility check, drawn
+        again), or unchecked: the generator's own first draws."""
+        width = net.config.pose_noise
+        z = torch.randn(count, width, generator=generator)
+        if conditional and labels is None:
+            labels = torch.full((count,), label, dtype=torch.long)
+
+        def attempt(rows: torch.Tensor, i: int) -> torch.Tensor:
+            noise = z[rows] if i == 0 else torch.randn(len(rows), width, generator=generator)
+            return net.pose_gen(noise, None if labels is None else labels[rows])
+
+        if check is None or not checked:
+            return net.pose_ae.decode(attempt(torch.arange(count), 0))
+        return net.pose_ae.decode(redraw_implausible(
+            attempt, lambda codes: check.implausible(net.pose_ae.decode(codes)), count))
 
     train_index, test_index = poses.split("train"), poses.split("test")
     rotations = quat_to_matrix(torch.from_numpy(poses.quats))
@@ -637,8 +650,10 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
                             for n in bundle_names], dtype=float)
         labels = torch.from_numpy(rng.choice(len(bundle_names), samples, p=weights / weights.sum()))
         mixture = draw(samples, None, labels)
+        unchecked = draw(samples, None, labels, checked=False)
     else:
         mixture = draw(samples, None)
+        unchecked = draw(samples, None, checked=False)
     mixture_heads = space.posed_heads(mixture)
     mixture_features = space.features(mixture_heads)
     train_rot = rotations[train_index]
@@ -654,6 +669,11 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
         .double().mean().item(),
         "penetration": space.capsules.penetrating(mixture_heads).double().mean().item(),
         "train_penetration": space.capsules.penetrating(train_heads).double().mean().item(),
+        "checked": check is not None,
+        "unchecked_beyond_limits": realism.beyond_limits(Reference.rotvecs(unchecked), *limits)
+        .double().mean().item(),
+        "unchecked_penetration": space.capsules.penetrating(space.posed_heads(unchecked))
+        .double().mean().item(),
     }
     rows = {}
     for c, name in enumerate(names):
@@ -694,6 +714,11 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
                 row["beyond_limits"] = realism.beyond_limits(
                     Reference.rotvecs(own), *limits).double().mean().item()
                 row["penetration"] = space.capsules.penetrating(own_heads).double().mean().item()
+                raw = draw(samples, bundle_names.index(name), checked=False)
+                row["unchecked_beyond_limits"] = realism.beyond_limits(
+                    Reference.rotvecs(raw), *limits).double().mean().item()
+                row["unchecked_penetration"] = space.capsules.penetrating(
+                    space.posed_heads(raw)).double().mean().item()
                 row["train_penetration"] = space.capsules.penetrating(
                     train_heads[np.isin(train_index, cat_train)]).double().mean().item()
         rows[name] = row
@@ -716,7 +741,9 @@ POSE_CATEGORY_COLUMNS = [
     ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
     ("nearest_own", "nearest is own", 3), ("train_share", "training share", 3),
     ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
-    ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3)]
+    ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3),
+    ("unchecked_beyond_limits", "unchecked: beyond limits", 3),
+    ("unchecked_penetration", "unchecked: penetration", 3)]
 
 
 def pose_category_report(result: dict) -> str:
@@ -732,7 +759,11 @@ def pose_category_report(result: dict) -> str:
               f"{o['recall_train']:.3f}); {o['beyond_limits']:.1%} beyond the learned rotation "
               "limits; "
               f"penetration {o['penetration']:.1%} (training data "
-              f"{o['train_penetration']:.1%})."), ""]
+              f"{o['train_penetration']:.1%})"
+              + (f"; the generator's unchecked first draws: {o['unchecked_beyond_limits']:.1%} "
+                 f"beyond the limits, penetration {o['unchecked_penetration']:.1%}. Samples "
+                 "that fail the plausibility check are drawn again, as the service does"
+                 if o.get("checked") else "; the bundle has no plausibility check") + "."), ""]
     used = [c for c in POSE_CATEGORY_COLUMNS
             if any(c[0] in row for row in result["categories"].values())]
     lines.append("| category | " + " | ".join(label for _, label, _ in used) + " |")

@@ -17,6 +17,7 @@ from functools import cached_property
 
 import torch
 
+from model import plausibility
 from model.bundle import Bundle
 from model.measure import BodyMeasure
 from model.rig import CANONICAL_JOINTS
@@ -84,6 +85,10 @@ class HumanModel:
         self.head_mean, self.head_basis = self._compose_head_regressor()
         self.categories = PoseCategories.from_manifest(bundle.manifest)
         self.conditional = getattr(self.config, "pose_categories", 0) > 0
+        # Pose samples beyond the learned rotation limits or penetrating themselves are drawn
+        # again (model/plausibility.py); None for bundles saved without the limits.
+        self.plausibility = plausibility.bundle_check(bundle)
+        self.pose_redraws = plausibility.REDRAWS
 
     def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
@@ -159,11 +164,35 @@ class HumanModel:
         # The pose noise follows the shape noise in each seed's stream.
         z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
         names = self.resolve_categories(categories)
+        labels = None
+        if names is not None:
+            labels = torch.tensor([self.categories.names.index(n)
+                                   for n in self.category_labels(seeds, names)], device=self.device)
+
+        def draw(rows: torch.Tensor, attempt: int) -> torch.Tensor:
+            noise = z[rows] if attempt == 0 else self.redraw_noise(
+                [seeds[r] for r in rows.tolist()], attempt, truncation)
+            return self.net.pose_gen(noise, None if labels is None else labels[rows])
+
         with self.timer("pose", "sample"):
-            if names is None:
-                return self.net.pose_gen(z)
-            labels = [self.categories.names.index(n) for n in self.category_labels(seeds, names)]
-            return self.net.pose_gen(z, torch.tensor(labels, device=self.device))
+            if self.plausibility is None or self.pose_redraws == 0:
+                return draw(torch.arange(len(seeds)), 0)
+            return plausibility.redraw_implausible(
+                draw, lambda codes: self.plausibility.implausible(self.net.pose_ae.decode(codes)),
+                len(seeds), self.pose_redraws)
+
+    def redraw_noise(self, seeds: list[int], attempt: int, truncation: float) -> torch.Tensor:
+        """(B, pose_noise) noise of a pose's `attempt`-th redraw: its seed's stream goes on past
+        the shape noise, the first pose noise and the category draw."""
+        rows = []
+        for seed in seeds:
+            generator = torch.Generator().manual_seed(seed)
+            torch.randn(self.config.shape_noise + self.config.pose_noise, generator=generator)
+            torch.rand(1, generator=generator, dtype=torch.float64)
+            for _ in range(attempt):
+                row = torch.randn(self.config.pose_noise, generator=generator)
+            rows.append(row)
+        return (torch.stack(rows) * truncation).to(self.device)
 
     # --- decoding --------------------------------------------------------------------------
 

@@ -58,6 +58,24 @@ class Rig:
                 depth[j] = depth[p] + 1
         self.levels = [torch.from_numpy(np.flatnonzero(depth == d)) for d in range(1, depth.max() + 1)]
 
+    def canonical_tree(self) -> tuple[list[int], torch.Tensor]:
+        """The canonical joints as a skeleton of their own. Only they rotate, so every other bone
+        moves with its nearest canonical ancestor-or-self, its owner. Returns each canonical
+        joint's canonical parent (-1 for the root; parents come first) and the (J,) owner of
+        every bone, as canonical indices."""
+        canonical = {int(b): c for c, b in enumerate(self.canonical_bones.tolist())}
+        owner = [0] * len(self.bone_names)
+        parents = [-1] * len(canonical)
+        for j, p in enumerate(self.parents.tolist()):  # parents first
+            if j in canonical:
+                parents[canonical[j]] = -1 if p < 0 else owner[p]
+                owner[j] = canonical[j]
+            else:
+                owner[j] = owner[p] if p >= 0 else 0
+        if parents.count(-1) != 1:
+            raise ValueError("the canonical joints must have one root")
+        return parents, torch.tensor(owner)
+
     @classmethod
     def from_sparse_weights(cls, bone_names, parents, indices, weights, vertex_count=None):
         """Build from per-vertex (V, K) bone indices and weights."""

@@ -32,6 +32,7 @@ from model.bundle import make_assets, save_bundle
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
 from model.networks import DSPP, ModelConfig
+from model.plausibility import learned_limits
 from model.rotations import geodesic_deg, quat_to_matrix
 
 LOG_COLUMNS = ["step", "seconds", "shape_rec_mm", "pose_rec", "d_shape", "g_shape", "d_pose",
@@ -464,8 +465,9 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
         }
         template = data.shapes.template
         regressor = np.load(Path(train_config.shapes) / "regressor.npy")
-        return save_bundle(out, sampler, make_assets(template, regressor, data.skin_fit_poses()),
-                           list(template["bone_names"]), info)
+        assets = make_assets(template, regressor, data.skin_fit_poses())
+        assets["pose_limits"] = learned_limits(data.pose_rotations.cpu())
+        return save_bundle(out, sampler, assets, list(template["bone_names"]), info)
 
 
 def open_log(path: Path, resume_step: int):

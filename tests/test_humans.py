@@ -10,6 +10,7 @@ import torch
 from model.bundle import load_bundle
 from model.humans import HumanModel
 from model.measure import BODY_DENSITY_KG_M3, volume_m3
+from model.plausibility import REDRAWS
 from model.rotations import euler_to_quat, quat_to_euler_xyz_deg, wxyz_to_xyzw
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
@@ -62,3 +63,27 @@ def test_euler_angles_are_bit_identical_to_roma():
     for quats in (random, locked, -locked, torch.eye(4), random.view(-1, 20, 4)):
         expected = roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(quats), degrees=True)
         assert torch.equal(quat_to_euler_xyz_deg(quats), expected)
+
+
+def test_pose_samples_pass_the_plausibility_check_and_keep_their_seed(humans):
+    """Acrobatics fails the check on about a quarter of first draws: those seeds are drawn
+    again from their own stream, so a seed gives the same pose alone and in any batch."""
+    assert humans.plausibility is not None  # the default bundle carries its learned limits
+    seeds = list(range(200))
+    served = humans.pose_codes_from_seeds(seeds, categories=["acrobatics"])
+    humans.pose_redraws = 0
+    try:
+        first = humans.pose_codes_from_seeds(seeds, categories=["acrobatics"])
+    finally:
+        humans.pose_redraws = REDRAWS
+    with torch.no_grad():
+        failing = humans.plausibility.implausible(humans.net.pose_ae.decode(first))
+        assert not humans.plausibility.implausible(humans.net.pose_ae.decode(served)).any()
+    assert 10 < int(failing.sum()) < 150
+    redrawn = failing.nonzero()[:, 0]
+    kept = (~failing).nonzero()[:, 0]
+    torch.testing.assert_close(served[kept], first[kept], rtol=0, atol=1e-6)
+    assert (served[redrawn] - first[redrawn]).abs().amax(1).min() > 1e-3
+    for seed in redrawn[:5].tolist():
+        alone = humans.pose_codes_from_seeds([seed], categories=["acrobatics"])
+        torch.testing.assert_close(alone[0], served[seed], rtol=0, atol=1e-6)

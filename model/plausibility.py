@@ -1,0 +1,134 @@
+"""Is a pose plausible? Inside the rotation limits learned from the training poses, and free of
+capsule self-penetration on the mean body: the two checks of the evaluation (`model.realism`), made
+cheap enough to run on every sample the prior hands out, which redraws the poses that fail.
+
+The check works on the canonical joints alone (20 transforms, not one per bone): every other bone
+keeps its rest orientation relative to its parent, so a capsule's end moves rigidly with its
+nearest canonical ancestor-or-self (`Rig.canonical_tree`).
+"""
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from model import realism
+from model.rig import Rig
+from model.rotations import matrix_to_quat, quat_to_axis_angle
+
+# The learned limits: the training poses' range of each rotation-vector component, widened by this
+# margin (the evaluation's `beyond limits` uses the same).
+LIMIT_MARGIN_RAD = math.radians(5.0)
+# Redraws of a sample that fails the check; after them the last draw is kept. On the default
+# bundle the worst category (acrobatics) fails 25% of first draws, so 8 redraws leave about 4e-6.
+REDRAWS = 8
+
+
+def rotation_vectors(rotations: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors (axis times angle)."""
+    return quat_to_axis_angle(matrix_to_quat(rotations))
+
+
+def learned_limits(rotations: torch.Tensor) -> torch.Tensor:
+    """(2, C, 3): the low and high rotation-vector limits of (N, C, 3, 3) training poses."""
+    low, high = realism.rotation_limits(rotation_vectors(rotations), LIMIT_MARGIN_RAD)
+    return torch.stack([low, high])
+
+
+class PlausibilityCheck:
+    """Rotation limits and capsule self-penetration of (B, C, 3, 3) poses on one body."""
+
+    def __init__(self, limits: torch.Tensor, rig: Rig, rest_heads: torch.Tensor,
+                 rest_vertices: torch.Tensor):
+        """`limits`: (2, C, 3) from `learned_limits`; `rest_heads` (J, 3) and `rest_vertices`
+        (V, 3): the body the capsules are measured on (the mean body)."""
+        self.low, self.high = limits.float()
+        parents, owner = rig.canonical_tree()
+        self.parents = parents
+        self.joint_heads = rest_heads[rig.canonical_bones].float()  # (C, 3)
+        self.offsets = [self.joint_heads[c] - self.joint_heads[p] for c, p in enumerate(parents)]
+
+        capsules = realism.build_capsules(rig.bone_names, rest_heads, rest_vertices)
+        used = sorted({b for start, stop in capsules.ends for b in (*start, *stop)})
+        self.end_heads = rest_heads[used].float()  # (U, 3)
+        self.end_owner = owner[used]
+        column = {b: u for u, b in enumerate(used)}
+
+        def averaging(ends) -> torch.Tensor:
+            matrix = torch.zeros(len(ends), len(used))
+            for i, bones in enumerate(ends):
+                matrix[i, [column[b] for b in bones]] = 1.0 / len(bones)
+            return matrix
+
+        self.starts = averaging([start for start, _ in capsules.ends])  # (K, U)
+        self.stops = averaging([stop for _, stop in capsules.ends])
+        self.pairs = capsules.pairs
+        i, j = capsules.pairs.unbind(1)
+        self.contact = (1.0 - realism.DEPTH) * (capsules.radii[i] + capsules.radii[j])
+
+    def beyond_limits(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B,) True where a joint's rotation vector leaves the learned box."""
+        return realism.beyond_limits(rotation_vectors(rotations.float()), self.low, self.high)
+
+    def end_positions(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, U, 3) posed positions of the bone heads at the capsules' ends (root in place)."""
+        # One joint at a time, parents first: 20 small products cost less than indexed
+        # writes into a (B, C, 3, 3) tensor level by level (1.6 ms against 0.3 ms at B = 1).
+        local = rotations.float().unbind(1)
+        world: list[torch.Tensor] = []
+        heads: list[torch.Tensor] = []
+        for c, p in enumerate(self.parents):
+            if p < 0:
+                world.append(local[c])
+                heads.append(self.joint_heads[c].expand(len(rotations), 3))
+            else:
+                world.append(world[p] @ local[c])
+                heads.append(heads[p] + world[p] @ self.offsets[c])
+        # A point x moving with joint c goes to world_c (x - head_c) + posed head_c.
+        owner = self.end_owner
+        offsets = (self.end_heads - self.joint_heads[owner])[..., None]
+        return (torch.stack(world, 1)[:, owner] @ offsets)[..., 0] + torch.stack(heads, 1)[:, owner]
+
+    def penetrating(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B,) True where two capsules that do not meet at a joint overlap by more than
+        `realism.DEPTH` of their radii."""
+        ends = self.end_positions(rotations)
+        starts, stops = self.starts @ ends, self.stops @ ends  # (B, K, 3)
+        i, j = self.pairs.unbind(1)
+        distances = realism.segment_distances(starts[:, i], stops[:, i], starts[:, j], stops[:, j])
+        return (distances < self.contact).any(1)
+
+    def implausible(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B,) True where a pose is beyond the limits or penetrates itself."""
+        return self.beyond_limits(rotations) | self.penetrating(rotations)
+
+
+def redraw_implausible(draw: Callable[[torch.Tensor, int], torch.Tensor],
+                       implausible: Callable[[torch.Tensor], torch.Tensor], count: int,
+                       redraws: int = REDRAWS) -> torch.Tensor:
+    """`count` samples, each the first of its draws that passes the check.
+
+    `draw(rows, attempt)` returns the samples of those rows at that attempt (0 first, then 1, 2, ...;
+    each row's attempts must not depend on the other rows, so that a sample is the same whatever
+    it is drawn with); `implausible(samples)` flags the ones to redraw. After `redraws` redraws
+    the last draw is kept."""
+    samples = draw(torch.arange(count), 0)
+    failing = implausible(samples).nonzero()[:, 0]
+    for attempt in range(1, redraws + 1):
+        if len(failing) == 0:
+            break
+        fresh = draw(failing, attempt)
+        samples[failing] = fresh
+        failing = failing[implausible(fresh)]
+    return samples
+
+
+def bundle_check(bundle) -> PlausibilityCheck | None:
+    """The check a bundle's pose samples pass, on its mean body; None for a bundle saved
+    without learned limits (trained before the check existed: its samples go unchecked)."""
+    if "pose_limits" not in bundle.assets:
+        return None
+    net = bundle.model
+    vertices = net.shape_ae.mean.detach().cpu().unflatten(0, (-1, 3))
+    heads = bundle.regress_bone_heads(vertices[None])[0]
+    return PlausibilityCheck(bundle.assets["pose_limits"].cpu(), bundle.rig(), heads, vertices)
