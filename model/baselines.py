@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
-from model.data.io import atomic_directory, write_json
+from model.io import atomic_directory, write_json
 from model.networks import DSPP, ModelConfig, PoseAutoEncoder, ShapeAutoEncoder, mlp
 from model.rotations import matrix_to_6d, sixd_to_matrix
 from model.train import TrainConfig, TrainingData

@@ -1,27 +1,20 @@
 """The checkpoint bundle: a directory with manifest.json, weights.safetensors, assets.safetensors.
 
-Written atomically: into a temporary sibling, fsynced, then exchanged with the old directory in
-one step (renameat2 RENAME_EXCHANGE), so that a reader or a killed writer always finds one whole
-bundle at the path. Loading needs only torch, numpy and safetensors. It checks every file's
+Written atomically (`model.io.atomic_directory`): into a temporary sibling, fsynced, then
+renamed into place or exchanged with the old directory in one step (renameat2 RENAME_EXCHANGE),
+so that a reader or a killed writer always finds one whole bundle at the path. Loading needs only torch, numpy and safetensors. It checks every file's
 sha256 against the manifest (and the bundle id against the files), every tensor's name, shape and
 dtype, and the assets the code indexes with (face, skin and regressor indices in range, finite
 floats, bones ordered parents first); any problem is a BundleError whose one-line message names
 the file and the problem.
 """
 
-import ctypes
-import errno
 import hashlib
 import json
-import logging
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -32,6 +25,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as dump_safetensors
 
+from model.io import TEMP_MARK, atomic_directory, fsync_directory
 from model.networks import DSPP, ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig
 from model.skinning import refit_influences
@@ -39,9 +33,7 @@ from model.skinning import refit_influences
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)  # format 1: no file hashes; its id is checked against the weights
 MANIFEST, WEIGHTS, ASSETS = "manifest.json", "weights.safetensors", "assets.safetensors"
-TEMP_MARK = ".tmp-"  # temporaries are ".<name>.tmp-XXXX" siblings of the bundle
 
-log = logging.getLogger("dspp.bundle")
 
 
 class BundleError(ValueError):
@@ -133,81 +125,9 @@ def manifest_digest(manifest: dict) -> str:
 
 # --- writing ---------------------------------------------------------------------------------
 
-AT_FDCWD, RENAME_EXCHANGE = -100, 2
-
-
-def exchange(a: Path, b: Path) -> bool:
-    """Swap two existing paths in one atomic step (Linux >= 3.15: renameat2 RENAME_EXCHANGE on
-    ext4, xfs, btrfs, tmpfs, overlayfs). False where the system or filesystem lacks it."""
-    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
-    if renameat2 is None:
-        return False
-    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
-        return True
-    code = ctypes.get_errno()
-    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
-        return False
-    raise OSError(code, os.strerror(code), str(b))
-
-
-def _fsync_directory(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _write_file(path: Path, data: bytes) -> None:
-    with open(path, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    path.chmod(0o644)
-
-
-def remove_stale_temporaries(out: Path) -> list[Path]:
-    """Remove the temporaries a killed save left beside `out` (its new files not yet swapped
-    in, or the old bundle swapped out but not yet deleted). One writer per bundle path."""
-    stale = sorted(Path(out).parent.glob(f".{Path(out).name}{TEMP_MARK}*"))
-    for path in stale:
-        shutil.rmtree(path, ignore_errors=True)
-    return stale
-
-
-def swap_in(tmp: Path, out: Path) -> None:
-    """Put the finished directory `tmp` at `out`: a rename when `out` is new, an exchange when it
-    exists (the old bundle then sits at `tmp` and is removed). A kill at any point leaves either
-    the old or the new bundle at `out`, and at worst a temporary that the next save removes."""
-    if not out.exists():
-        os.rename(tmp, out)
-    elif exchange(tmp, out):
-        shutil.rmtree(tmp)
-    else:  # no atomic exchange here: a kill between these two renames leaves no bundle
-        log.warning("%s: this filesystem cannot exchange directories; the swap is not atomic",
-                    out)
-        old = tmp.with_name(tmp.name + "-old")
-        os.rename(out, old)
-        os.rename(tmp, out)
-        shutil.rmtree(old)
-    _fsync_directory(out.parent)
-
-
-@contextmanager
-def atomic_bundle_directory(out: Path) -> Iterator[Path]:
-    """Yield a fresh temporary sibling of `out` to write into; on success swap it in."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}{TEMP_MARK}", dir=out.parent))
-    try:
-        yield tmp
-        tmp.chmod(0o755)
-        _fsync_directory(tmp)
-        swap_in(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    """One file of a bundle being written; `atomic_directory` fsyncs it before the swap."""
+    path.write_bytes(data)
 
 
 def save_bundle(out: Path, model: DSPP, assets: dict[str, torch.Tensor], bone_names: list[str],
@@ -238,7 +158,7 @@ def save_bundle(out: Path, model: DSPP, assets: dict[str, torch.Tensor], bone_na
         **info,
     }
     manifest["manifest_sha256"] = manifest_digest(manifest)
-    with atomic_bundle_directory(out) as tmp:
+    with atomic_directory(out) as tmp:
         for name, data in blobs.items():
             _write_file(tmp / name, data)
         _write_file(tmp / MANIFEST, (json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -523,9 +443,13 @@ def upgrade_to_format_2(path: Path) -> dict:
     manifest.pop("manifest_sha256", None)
     manifest["manifest_sha256"] = manifest_digest(manifest)
     tmp = path / f".{MANIFEST}{TEMP_MARK}"
-    _write_file(tmp, (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+    with open(tmp, "wb") as handle:
+        handle.write((json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+        handle.flush()
+        os.fsync(handle.fileno())
+    tmp.chmod(0o644)
     os.replace(tmp, path / MANIFEST)
-    _fsync_directory(path)
+    fsync_directory(path)
     load_bundle(path)  # and it reads back as format 2
     return manifest
 

@@ -33,7 +33,7 @@ from model.baselines import (
     train_vae,
 )
 from model.bundle import load_bundle
-from model.data.io import write_json
+from model.io import write_json
 from model.measure import BodyMeasure
 from model.networks import ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig, place_on_ground

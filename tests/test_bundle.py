@@ -15,6 +15,7 @@ import torch
 from test_train import write_config
 
 import model.bundle as bundle_module
+import model.io as io_module
 from model.bundle import (
     ASSETS,
     MANIFEST,
@@ -188,8 +189,8 @@ def test_an_existing_bundle_is_exchanged_and_stale_temporaries_are_removed(base,
         path.mkdir()
         (path / "weights.safetensors").write_bytes(b"half")
     exchanged = []
-    real_exchange = bundle_module.exchange
-    monkeypatch.setattr(bundle_module, "exchange",
+    real_exchange = io_module.exchange
+    monkeypatch.setattr(io_module, "exchange",
                         lambda a, b: exchanged.append((a, b)) or real_exchange(a, b))
     resave(base[0], target)
     assert len(exchanged) == 1 and exchanged[0][1] == target
@@ -200,7 +201,7 @@ def test_an_existing_bundle_is_exchanged_and_stale_temporaries_are_removed(base,
 def test_without_an_exchange_the_swap_still_lands(base, tmp_path, monkeypatch):
     target = tmp_path / "b"
     shutil.copytree(base[0], target)
-    monkeypatch.setattr(bundle_module, "exchange", lambda a, b: False)
+    monkeypatch.setattr(io_module, "exchange", lambda a, b: False)
     resave(base[0], target)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]
     load_bundle(target)
@@ -209,7 +210,7 @@ def test_without_an_exchange_the_swap_still_lands(base, tmp_path, monkeypatch):
 # --- training killed at every point of a save -------------------------------------------------
 
 IO_CALLS = [(os, "fsync"), (os, "rename"), (os, "replace"), (shutil, "rmtree"),
-            (bundle_module, "exchange"), (bundle_module, "_write_file"), (torch, "save")]
+            (io_module, "exchange"), (bundle_module, "_write_file"), (torch, "save")]
 
 
 def install_kill_points(kill_at: int, log: Path) -> None:

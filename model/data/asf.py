@@ -418,7 +418,7 @@ def write_compact(source: Path | str, out: Path | str, source_rate: float, frame
     """Keep every k-th frame (k = source_rate / frame_rate, a whole number: Euler angles are not
     interpolated) of the AMC clips under `source` as float32, with copies of their ASF files.
     Written atomically; returns the index."""
-    from model.data.io import atomic_directory, fingerprint, write_json
+    from model.io import atomic_directory, fingerprint, write_json
 
     step = source_rate / frame_rate
     if abs(step - round(step)) > 1e-9 or round(step) < 1:

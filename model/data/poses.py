@@ -17,8 +17,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from model.data.io import atomic_directory, fingerprint, write_json
 from model.data.retarget import Retargeter, SourceSkeleton, axes_matrix, resample
+from model.io import atomic_directory, fingerprint, write_json
 from model.rig import CANONICAL_JOINTS, mirror_poses
 from model.rotations import axis_angle_to_quat
 

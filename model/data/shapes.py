@@ -9,7 +9,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.data.io import atomic_directory, fingerprint, split_indices, write_json
+from model.data.io import split_indices
+from model.io import atomic_directory, fingerprint, write_json
 from model.measure import measurements
 from model.rig import fit_joint_regressor
 
