@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from model.device import pick_device
 from model.networks import DSPP, ModelConfig
 from model.rotations import quat_to_matrix
 from model.train import GeneratorAverage, Optimisers, load_config, train_step
@@ -65,11 +66,11 @@ def main() -> None:
                         help="the training configuration to time (default: the shipped one)")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     parser.add_argument("--no-anny", action="store_true", help="skip the anny baseline")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = pick_device(args.device)
     model_config, shipped = load_config(args.config)
     model = DSPP(model_config).to(device).train()
     generator = torch.Generator().manual_seed(0)

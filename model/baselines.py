@@ -24,7 +24,7 @@ from tqdm import tqdm
 from model.io import atomic_directory, write_json
 from model.networks import DSPP, ModelConfig, PoseAutoEncoder, ShapeAutoEncoder, mlp
 from model.rotations import matrix_to_6d, sixd_to_matrix
-from model.train import TrainConfig, TrainingData
+from model.train import TrainConfig, TrainingData, fit_pca, pose_error, shape_error
 
 
 class Prior(Protocol):
@@ -130,10 +130,7 @@ class LinearGaussian:
 
     @classmethod
     def fit(cls, x: torch.Tensor, size: int, seed: int = 0) -> "LinearGaussian":
-        mean = x.mean(0)
-        torch.manual_seed(seed)
-        _, _, v = torch.pca_lowrank(x - mean, q=min(size + 8, *x.shape), center=False, niter=4)
-        components = v[:, :size].T.contiguous()
+        mean, components = fit_pca(x, size, seed)
         std = ((x - mean) @ components.T).std(0)
         return cls(mean, components, std)
 
@@ -230,15 +227,14 @@ def vae_step(nets: VaeNets, optimiser, coeffs: torch.Tensor, rotations: torch.Te
     mean, log_var = nets.shape.distribution(coeffs)
     code = mean + torch.randn_like(mean) * (0.5 * log_var).exp()
     ae = nets.shape.ae
-    error = (ae.decoder(code) - coeffs) * ae.coeff_std
-    rec_shape = error.pow(2).sum(1).mean() * 1e6 / c.vertex_count
+    rec_shape = shape_error(ae.decoder(code), coeffs, ae.coeff_std, c.vertex_count)
     kl_shape = kl_divergence(mean, log_var)
     shape_weight = 2 * shape_sigma_mm**2 / c.vertex_count
 
     sixd = matrix_to_6d(rotations).flatten(1)
     mean, log_var = nets.pose.distribution(sixd)
     decoded = nets.pose.decode(mean + torch.randn_like(mean) * (0.5 * log_var).exp())
-    rec_pose = (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
+    rec_pose = pose_error(decoded, rotations)
     kl_pose = kl_divergence(mean, log_var)
     pose_weight = 2 * pose_sigma**2
 

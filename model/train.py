@@ -31,6 +31,7 @@ from model import realism
 from model.bundle import make_assets, save_bundle
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
+from model.device import pick_device
 from model.networks import DSPP, ModelConfig
 from model.rotations import geodesic_deg, quat_to_matrix
 
@@ -86,6 +87,17 @@ def load_config(path: Path, overrides: dict | None = None) -> tuple[ModelConfig,
 
 # --- data ------------------------------------------------------------------------------------
 
+def fit_pca(x: torch.Tensor, size: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, D) samples -> their (D,) mean and (<= size, D) leading principal directions, as
+    orthonormal rows. Randomised (torch.pca_lowrank, 8 extra directions, 4 power iterations;
+    seeded, so the same data give the same basis): for 2,000 bodies of 41,154 coordinates a
+    fraction of a full SVD's time."""
+    mean = x.mean(0)
+    torch.manual_seed(seed)
+    _, _, v = torch.pca_lowrank(x - mean, q=min(size + 8, *x.shape), center=False, niter=4)
+    return mean, v[:, :size].T.contiguous()
+
+
 class TrainingData:
     """Training shapes as whitened PCA coefficients, training poses as rotation matrices.
 
@@ -102,11 +114,7 @@ class TrainingData:
         pca_index = train[torch.randperm(len(train), generator=generator)[:config.pca_bodies]
                           .sort().values.numpy()]
         sample = torch.from_numpy(np.array(vertices[pca_index])).flatten(1)
-        self.mean = sample.mean(0)
-        torch.manual_seed(config.seed)
-        q = min(basis_size + 8, len(sample))
-        _, _, v = torch.pca_lowrank(sample - self.mean, q=q, center=False, niter=4)
-        self.basis = v[:, :basis_size].T.contiguous()
+        self.mean, self.basis = fit_pca(sample, basis_size, config.seed)
         if self.basis.shape[0] < basis_size:  # tiny data sets: pad with zero directions
             pad = torch.zeros(basis_size - self.basis.shape[0], self.basis.shape[1])
             self.basis = torch.cat([self.basis, pad])
@@ -157,17 +165,29 @@ class TrainingData:
 
 # --- one training cycle ----------------------------------------------------------------------
 
+def shape_error(decoded: torch.Tensor, coeffs: torch.Tensor, coeff_std: torch.Tensor,
+                vertex_count: int) -> torch.Tensor:
+    """Mean squared per-vertex error in mm^2 (equation 1) of decoded whitened PCA coefficients
+    against the real ones (the basis is orthonormal, so this is the vertex error up to the PCA's
+    fixed residual)."""
+    error = (decoded - coeffs) * coeff_std
+    return error.pow(2).sum(1).mean() * 1e6 / vertex_count
+
+
+def pose_error(decoded: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+    """Squared Frobenius error of the (B, J, 3, 3) joint rotation matrices, summed over joints
+    (equation 2)."""
+    return (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
+
+
 def shape_rec_loss(model: DSPP, coeffs: torch.Tensor) -> torch.Tensor:
-    """Mean squared per-vertex error in mm^2 (equation 1), through the PCA coefficients."""
     ae = model.shape_ae
-    error = (ae.decoder(ae.encoder(coeffs)) - coeffs) * ae.coeff_std
-    return error.pow(2).sum(1).mean() * 1e6 / model.config.vertex_count
+    return shape_error(ae.decoder(ae.encoder(coeffs)), coeffs, ae.coeff_std,
+                       model.config.vertex_count)
 
 
 def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
-    """Squared Frobenius error of the joint rotation matrices, summed over joints (equation 2)."""
-    decoded = model.pose_ae.decode(model.pose_ae.encode(rotations))
-    return (decoded - rotations).pow(2).sum((1, 2, 3)).mean()
+    return pose_error(model.pose_ae.decode(model.pose_ae.encode(rotations)), rotations)
 
 
 def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None):
@@ -478,14 +498,6 @@ def open_log(path: Path, resume_step: int):
     writer.writeheader()
     writer.writerows(rows)
     return handle, writer
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and dist.is_initialized():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-    return torch.device(name)
 
 
 def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Path,
