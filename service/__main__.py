@@ -1,11 +1,12 @@
-"""python -m service: run the server with the DSPP_* settings."""
+"""python -m service (or dspp-serve): run the DSPP humans service with the DSPP_* settings."""
 
+import argparse
 import errno
 import os
 import socket
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -76,7 +77,25 @@ def startup_problem(settings: Settings) -> str | None:
     return problem
 
 
-def main() -> int:
+def settings_help() -> str:
+    """The environment variables, their defaults and descriptions, from the Settings model."""
+    lines = ["settings (environment variables):"]
+    for name, field in Settings.model_fields.items():
+        default = field.default if field.default not in ("", None) else "empty"
+        lines.append(f"  DSPP_{name.upper():<26} default {default}")
+        if field.description:
+            lines.append(f"      {field.description}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] = ()) -> int:
+    """Run the server (`argv`: the command line's arguments; only --help is known)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m service", description=__doc__.splitlines()[0] + " It loads the bundle "
+        "in the background; /readyz answers 200 once it is warm. The ASGI app is "
+        "service.app:app for any other server.", epilog=settings_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.parse_args(list(argv))
     settings = Settings()
     problem = startup_problem(settings)
     if problem:
@@ -96,5 +115,10 @@ def main() -> int:
     return 0
 
 
+def cli() -> int:
+    """The dspp-serve console script."""
+    return main(sys.argv[1:])
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

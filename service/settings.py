@@ -3,8 +3,10 @@
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
 def split_list(value: str) -> list[str]:
@@ -14,7 +16,9 @@ def split_list(value: str) -> list[str]:
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DSPP_")
 
-    bundle: Path = Path("checkpoints/default")
+    bundle: Path = Field(Path("checkpoints/default"), validate_default=True,
+                         description="the bundle directory; a relative path not found from the "
+                         "working directory is taken from the project")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
@@ -36,12 +40,20 @@ class Settings(BaseSettings):
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS; "
                               "empty: CORS off")
 
-    def resolved_device(self) -> str:
-        if self.device == "auto":
-            import torch
+    @field_validator("bundle")
+    @classmethod
+    def _bundle_from_the_project(cls, path: Path) -> Path:
+        """A relative bundle path is read from the working directory when it is there, else from
+        the project's root, so that `python -m service` started elsewhere still finds
+        `checkpoints/default` (it stayed at 503 for good)."""
+        if path.is_absolute() or path.exists() or not (PROJECT_ROOT / path).exists():
+            return path
+        return PROJECT_ROOT / path
 
-            return "cuda" if torch.cuda.is_available() else "cpu"
-        return self.device
+    def resolved_device(self) -> str:
+        from model.device import pick_device
+
+        return str(pick_device(self.device))
 
     @property
     def api_key_list(self) -> list[str]:
