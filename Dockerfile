@@ -1,6 +1,7 @@
 # syntax=docker/dockerfile:1
 # The DSPP humans service with the committed default bundle.
 #   docker build -t dspp-humans .                     CPU build of torch on python:3.11-slim
+#   deploy/build-image.sh                             the same with podman, no Docker or registry
 #   docker build -t dspp-humans:cuda \
 #     --build-arg BASE_IMAGE=nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04 \
 #     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 .
@@ -21,7 +22,7 @@ ENV PATH=/opt/venv/bin:$PATH
 # torch first, from its own index: PyPI's default wheel is the multi-GB CUDA build.
 RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}"
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
 COPY model ./model
 COPY service ./service
 RUN pip install .
@@ -44,6 +45,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     DSPP_WORKERS=1
 USER 10001:10001
 EXPOSE 8000
+# The probe reads DSPP_PORT, so that a container started with another port (say, on the host's
+# network) stays healthy.
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('DSPP_PORT', '8000'), timeout=2)"]
 CMD ["python", "-m", "service"]

@@ -71,7 +71,9 @@ def test_the_image_runs_the_default_bundle_as_a_non_root_user():
     assert env["DSPP_BUNDLE"] == "/app/checkpoints/default" and env["DSPP_HOST"] == "0.0.0.0"
     assert values(runtime, "EXPOSE") == [env["DSPP_PORT"]]
     [healthcheck] = values(runtime, "HEALTHCHECK")
-    assert f"http://127.0.0.1:{env['DSPP_PORT']}/healthz" in healthcheck
+    # the probe follows DSPP_PORT, the image's port by default
+    assert "http://127.0.0.1:%s/healthz" in healthcheck
+    assert f"os.environ.get('DSPP_PORT', '{env['DSPP_PORT']}')" in healthcheck
     assert values(runtime, "CMD") == ['["python", "-m", "service"]']
     assert (ROOT / "checkpoints" / "default" / "manifest.json").exists()
 
