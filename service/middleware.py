@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import CLIENT_CLOSED, ClientDisconnected, error_response
+from service.logs import REQUEST_ID
 from service.metrics import REQUEST_DURATION
 
 access_log = logging.getLogger("dspp.access")
@@ -25,10 +26,23 @@ def new_request_id() -> str:
     return f"{random.getrandbits(128):032x}"
 
 
+def error_code(status: int, body: bytes) -> str | None:
+    """The `error.code` of an error response's JSON body (service/errors.py writes them all)."""
+    if status == CLIENT_CLOSED:
+        return "client_closed"
+    try:
+        code = json.loads(body)["error"]["code"]
+    except (ValueError, KeyError, TypeError):
+        return "internal_error" if status >= 500 else None
+    return code if isinstance(code, str) else None
+
+
 class RequestMetrics:
     """Sets X-Request-ID and X-Content-Type-Options: nosniff, observes
-    dspp_http_request_duration_seconds by route template, and logs route, status and duration
-    as one JSON line. A client that hung up before its body arrived is status 499."""
+    dspp_http_request_duration_seconds by route template, and logs one JSON line per request
+    (docs/logs.md). A client that hung up before its body arrived is status 499."""
+
+    ERROR_BODY_BYTES = 8192  # error bodies are short; the code is all a log line takes
 
     def __init__(self, app: ASGIApp):
         self.app = app
@@ -40,16 +54,20 @@ class RequestMetrics:
         start = time.perf_counter()
         headers = dict(scope.get("headers") or [])
         request_id = headers.get(b"x-request-id", b"").decode("latin-1")[:128] or new_request_id()
-        status = 500
+        REQUEST_ID.set(request_id)  # each request is a task of its own: no reset needed
+        status, error_body = 500, b""
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, error_body
             if message["type"] == "http.response.start":
                 status = message["status"]
                 message.setdefault("headers", [])
                 message["headers"] = [*message["headers"],
                                       (b"x-request-id", request_id.encode("latin-1")),
                                       (b"x-content-type-options", b"nosniff")]
+            elif (message["type"] == "http.response.body" and status >= 400
+                  and len(error_body) < self.ERROR_BODY_BYTES):
+                error_body += message.get("body", b"")
             if status != CLIENT_CLOSED:  # else nobody is there to send it to
                 await send(message)
 
@@ -59,10 +77,17 @@ class RequestMetrics:
             duration = time.perf_counter() - start
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
-            REQUEST_DURATION.labels(template, scope["method"], str(status)).observe(duration)
-            access_log.info(json.dumps({"route": template, "method": scope["method"],
-                                        "status": status, "duration_ms": round(duration * 1e3, 2),
-                                        "request_id": request_id}))
+            method = scope["method"]
+            REQUEST_DURATION.labels(template, method, str(status)).observe(duration)
+            client = scope.get("client")
+            fields = {"method": method, "path": scope["path"][:1024], "route": template,
+                      "status": status, "duration_ms": round(duration * 1e3, 2),
+                      "client": client[0] if client else None,
+                      "user_agent": headers.get(b"user-agent", b"").decode("latin-1")[:256]}
+            if status >= 400:
+                fields["error_code"] = error_code(status, error_body)
+            access_log.log(logging.ERROR if status >= 500 else logging.INFO,
+                           "%s %s %d", method, fields["path"], status, extra=fields)
 
 
 class RequestBody:
