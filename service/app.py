@@ -1,16 +1,14 @@
-"""The ASGI app, `service.app:app`: routers, error handlers, middleware, and a lifespan that
-loads the bundle in the background."""
+"""The ASGI app, `service.app:app`: routers, the API docs, error handlers, middleware, and a
+lifespan that loads the bundle in the background."""
 
-import atexit
-import logging
-import queue
 from contextlib import asynccontextmanager
-from logging.handlers import QueueHandler, QueueListener
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
+from service import docs, openapi
 from service.errors import install_error_handlers
+from service.logs import configure_logging
 from service.middleware import AccessControl, RequestBody, RequestMetrics
 from service.routes import health, interpolate, reconstruct, sample
 from service.settings import Settings
@@ -31,12 +29,16 @@ def create_app(settings: Settings | None = None, load: bool = True) -> FastAPI:
             state.start_loading()
         yield
 
-    app = FastAPI(title="DSPP humans", version="1.0.0", description=DESCRIPTION,
-                  lifespan=lifespan)
+    # The docs pages and /openapi.json are routes of service/docs.py (assets served here).
+    app = FastAPI(title="DSPP humans", version=openapi.project_version(),
+                  description=DESCRIPTION, lifespan=lifespan, docs_url=None, redoc_url=None,
+                  openapi_url=None, generate_unique_id_function=openapi.operation_id)
     app.state.service = state
     install_error_handlers(app)
-    for module in (health, sample, reconstruct, interpolate):
+    for module in (health, sample, reconstruct, interpolate, docs):
+        openapi.add_summaries(module.router)
         app.include_router(module.router)
+    openapi.install(app)
     # Outermost last: metrics and logs see every answer, CORS answers preflights before the
     # key check, and the body reader wraps the app's receive().
     app.add_middleware(RequestBody, max_mb=settings.max_upload_mb,
@@ -53,23 +55,6 @@ def create_app(settings: Settings | None = None, load: bool = True) -> FastAPI:
                            expose_headers=["X-Request-ID", "Retry-After", "Content-Disposition"])
     app.add_middleware(RequestMetrics)
     return app
-
-
-def configure_logging() -> None:
-    """Our loggers print their message alone (the access log is already JSON), from a thread of
-    their own: a write on the event loop lets go of the GIL and waits to get it back from a busy
-    model thread (0.7 ms a request under load)."""
-    logger = logging.getLogger("dspp")
-    if not logger.handlers:
-        handler = logging.StreamHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        records = queue.SimpleQueue()
-        listener = QueueListener(records, handler)
-        listener.start()
-        atexit.register(listener.stop)
-        logger.addHandler(QueueHandler(records))
-        logger.setLevel(logging.INFO)
-        logger.propagate = False
 
 
 configure_logging()

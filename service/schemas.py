@@ -247,6 +247,17 @@ class ModelInfo(BaseModel):
     device: str
 
 
+class Health(BaseModel):
+    """GET /healthz (documented in service/openapi.py)."""
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    """GET /readyz when ready (documented in service/openapi.py)."""
+    status: Literal["ready"]
+    bundle_id: str
+
+
 class ErrorItem(BaseModel):
     code: str
     field: str = Field(description="where in the request, dotted; empty for the whole body")
