@@ -1,5 +1,6 @@
-"""three.js in headless Chromium for tests: load GLBs with tools/glb_viewer.html and read back
-what three.js made of them (its title: the skinned bounding box and counts), or a screenshot.
+"""Headless Chromium for tests (`chromium_page`), and three.js in it (`viewer`): load GLBs with
+tools/glb_viewer.html and read back what three.js made of them (its title: the skinned bounding
+box and counts), or a screenshot.
 
 Needs Debian's `chromium` (`apt-get install chromium`) and npm (three@0.170 is installed once
 into `.cache/three` of the repository root, gitignored). Chromium is driven over the DevTools
@@ -64,10 +65,11 @@ class _Quiet(http.server.SimpleHTTPRequestHandler):
 
 
 class _Page:
-    """One Chromium tab over the DevTools protocol."""
+    """One Chromium tab over the DevTools protocol; `events` keeps the events it sent (after
+    `Network.enable`: every request the page made)."""
 
     def __init__(self, socket):
-        self.socket, self.next_id = socket, 0
+        self.socket, self.next_id, self.events = socket, 0, []
 
     def call(self, method: str, **params) -> dict:
         self.next_id += 1
@@ -78,9 +80,30 @@ class _Page:
                 if "error" in message:
                     raise RuntimeError(f"{method}: {message['error']}")
                 return message["result"]
+            if "method" in message:
+                self.events.append(message)
+
+    def evaluate(self, expression: str):
+        """The value of a JavaScript expression in the page."""
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        return result["result"].get("value")
 
     def title(self) -> str:
-        return self.call("Runtime.evaluate", expression="document.title")["result"]["value"]
+        return self.evaluate("document.title")
+
+    def wait_for(self, expression: str, seconds: float = 60.0):
+        """The first truthy value of expression, polled until the deadline."""
+        deadline = time.time() + seconds
+        while time.time() < deadline:
+            value = self.evaluate(expression)
+            if value:
+                return value
+            time.sleep(0.1)
+        raise AssertionError(f"not within {seconds} s: {expression}")
+
+    def screenshot(self, path: Path) -> None:
+        data = self.call("Page.captureScreenshot", format="png")["data"]
+        Path(path).write_bytes(base64.b64decode(data))
 
 
 class Viewer:
@@ -107,28 +130,28 @@ class Viewer:
         raise AssertionError(f"three.js did not finish loading {name} in {seconds} s")
 
     def screenshot(self, path: Path) -> None:
-        data = self.page.call("Page.captureScreenshot", format="png")["data"]
-        Path(path).write_bytes(base64.b64decode(data))
+        self.page.screenshot(path)
+
+
+# Flags for headless Chromium on these machines: without the background-networking ones it
+# keeps trying (and failing) to reach Google's hosts at every start.
+QUIET_FLAGS = ["--headless", "--no-sandbox", "--no-first-run", "--disable-quic",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+# Every host name resolves to nothing, loopback excepted: a page that needs a CDN shows it.
+OFFLINE_FLAGS = ["--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"]
+WEBGL_FLAGS = ["--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
 
 
 @contextmanager
-def viewer():
-    """A Chromium tab on a local server of a temporary folder holding the viewer and three."""
+def chromium_page(width: int = 900, height: int = 600, flags: tuple[str, ...] = ()):
+    """A headless Chromium tab (a _Page) with the viewport width x height."""
     from websockets.sync.client import connect
 
-    binary, modules = chromium(), three_modules()
+    binary = chromium()
     with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp) / "site"
-        folder.mkdir()
-        shutil.copy(VIEWER, folder / "glb_viewer.html")
-        (folder / "node_modules").symlink_to(modules)
-        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
-                                                 partial(_Quiet, directory=str(folder)))
-        threading.Thread(target=server.serve_forever, daemon=True).start()
         process = subprocess.Popen(
-            [binary, "--headless", "--no-sandbox", "--enable-unsafe-swiftshader",
-             "--use-angle=swiftshader", "--window-size=900,600", "--remote-debugging-port=0",
-             f"--user-data-dir={tmp}/profile", "about:blank"],
+            [binary, *QUIET_FLAGS, *flags, f"--window-size={width},{height}",
+             "--remote-debugging-port=0", f"--user-data-dir={tmp}/profile", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             port = None
@@ -147,15 +170,33 @@ def viewer():
                 target = next(t for t in json.load(response) if t["type"] == "page")
             with connect(target["webSocketDebuggerUrl"], max_size=None) as socket:
                 page = _Page(socket)
-                # the viewer's 900 x 600 canvas: headless windows keep room for absent toolbars
-                page.call("Emulation.setDeviceMetricsOverride", width=900, height=600,
+                # headless windows keep room for absent toolbars: set the viewport itself
+                page.call("Emulation.setDeviceMetricsOverride", width=width, height=height,
                           deviceScaleFactor=1, mobile=False)
-                yield Viewer(folder, page, server.server_address[1])
+                yield page
         finally:
             process.terminate()
             try:
                 process.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 process.kill()
+
+
+@contextmanager
+def viewer():
+    """A Chromium tab on a local server of a temporary folder holding the viewer and three."""
+    modules = three_modules()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "site"
+        folder.mkdir()
+        shutil.copy(VIEWER, folder / "glb_viewer.html")
+        (folder / "node_modules").symlink_to(modules)
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
+                                                 partial(_Quiet, directory=str(folder)))
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        try:
+            with chromium_page(900, 600, tuple(WEBGL_FLAGS)) as page:  # the viewer's canvas
+                yield Viewer(folder, page, server.server_address[1])
+        finally:
             server.shutdown()
             server.server_close()
