@@ -1,4 +1,6 @@
-"""Shared fixtures."""
+"""Shared fixtures: small data sets and bundles made once per session."""
+
+import hashlib
 
 import numpy as np
 import pytest
@@ -77,3 +79,44 @@ def tiny_poses(tiny_data):
     from model.data.poses import PoseData
 
     return PoseData(tiny_data / "poses")
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tiny_data, tmp_path_factory):
+    """A bundle of 20 steps on the tiny data sets (its pose GAN conditioned on the DeepMimic
+    categories), shared by every test that only reads one. Copy it before changing it."""
+    from test_train import run, write_config
+
+    tmp = tmp_path_factory.mktemp("tiny-bundle")
+    return run(tmp, write_config(tmp, tiny_data, steps=20), "dspp")[0]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def refit_once_per_input():
+    """Every bundle save re-fits the 4-influence skin over the training poses (7.6 s of a 16 s
+    tiny training run of 20 steps, cProfile), and the tiny runs all save the same template and
+    poses: in-process, each distinct input is fitted once and the result reused (copies of the
+    same arrays). The function itself is tested as it is (tests/test_gltf.py)."""
+    import model.bundle
+    from model.skinning import refit_influences
+
+    results: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def key(args, kwargs) -> str:
+        digest = hashlib.sha256()
+        for value in [*args, *sorted(kwargs.items())]:
+            array = np.asarray(value[1] if isinstance(value, tuple) else value)
+            digest.update(repr((array.dtype, array.shape)).encode())
+            digest.update(np.ascontiguousarray(array).tobytes() if array.dtype != object
+                          else repr(value).encode())
+        return digest.hexdigest()
+
+    def refit(*args, **kwargs):
+        found = key(args, kwargs)
+        if found not in results:
+            results[found] = refit_influences(*args, **kwargs)
+        return tuple(np.copy(a) for a in results[found])
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(model.bundle, "refit_influences", refit)
+        yield

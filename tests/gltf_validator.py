@@ -1,6 +1,7 @@
 """The Khronos glTF validator (npm package `gltf-validator`) for tests.
 
-It is installed once into `.cache/gltf-validator` of the repository root (gitignored) with npm;
+It is installed once into `.cache/gltf-validator` of the repository root (gitignored) with npm,
+by `./dev.sh test-tools` (or here, on first use);
 `validate_glb(data)` runs it with node on GLB bytes and returns its JSON report. When node, npm or
 the npm registry is unavailable, tests are skipped, or fail when the `CI` environment variable is
 set, so that a CI run never passes without validating.

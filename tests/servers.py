@@ -2,7 +2,7 @@
 
 Both listen on free loopback ports, write their output to a file (an unread pipe would fill up
 and block them), are waited for with a deadline and always stopped, their whole process group
-with them. Prometheus is the Debian package's binary (`./dev.sh test` installs it when missing);
+with them. Prometheus is the Debian package's binary (`./dev.sh test-tools` installs it);
 without it tests are skipped, or fail when the `CI` environment variable is set, so that a CI run
 never passes without a real scrape.
 """

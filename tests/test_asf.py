@@ -254,6 +254,7 @@ def test_raw_cmu_walk_keeps_its_feet_on_the_ground():
 
 
 @needs_raw_cmu
+@pytest.mark.slow  # 28 raw clips read at 120 fps: 22 s
 def test_compact_set_is_the_raw_clips_at_30_fps():
     raw = {amc.stem: (asf, amc) for asf, amc in amc_paths(RAW_CMU)}
     compact = read_compact(CMU_COMPACT)

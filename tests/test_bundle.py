@@ -283,6 +283,7 @@ def test_resume_writes_the_final_bundle_when_the_state_is_already_at_the_end(bas
     assert load_bundle(out).manifest["training"]["steps"] == 4
 
 
+@pytest.mark.slow
 def test_kills_inside_the_save_and_the_swap_leave_a_loadable_bundle(base, tmp_path):
     """The points that matter most: while the run state is written, halfway through the
     weights, just before the exchange, and just after it (the old bundle then sits at the

@@ -73,6 +73,7 @@ def test_measurements_match_anny(anny_model, tiny_shapes):
     torch.testing.assert_close(ours["mass_kg"], expected["mass"], rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_regressor_predicts_test_bone_heads(anny_model, tmp_path):
     meta = build_shapes(160, seed=1, out=tmp_path / "shapes", model=anny_model)
     assert meta["regressor_error_mm"]["mean"] < 3.0, meta["regressor_error_mm"]

@@ -165,6 +165,7 @@ def test_panels_use_the_provisioned_data_source():
         assert panel["targets"], panel["title"]
 
 
+@pytest.mark.slow
 def test_promtool_accepts_the_prometheus_config():
     promtool = Path(prometheus_binary()).with_name("promtool")
     promtool = str(promtool) if promtool.exists() else shutil.which("promtool")

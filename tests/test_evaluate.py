@@ -5,7 +5,6 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
-from test_train import run, write_config
 
 from model.baselines import LinearGaussian, kl_divergence
 from model.evaluate import main as evaluate_cli
@@ -13,12 +12,7 @@ from model.evaluate import main as evaluate_cli
 METHODS = {"codes gaussian", "training data", "dspp", "pca", "geometry", "vae"}
 
 
-@pytest.fixture(scope="module")
-def tiny_bundle(tiny_data, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("evaluate")
-    return run(tmp, write_config(tmp, tiny_data, steps=20), "dspp")[0]
-
-
+@pytest.mark.slow
 def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle, tmp_path):
     out, work = tmp_path / "report", tmp_path / "work"
     assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(out), "--work", str(work),
@@ -58,6 +52,7 @@ def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle
     assert features["components"].shape[1] == features["vertex_index"].numel() * 3
 
 
+@pytest.mark.slow
 def test_given_baselines_are_loaded_not_trained(tiny_bundle, tmp_path):
     first = tmp_path / "first"
     assert evaluate_cli(["--bundle", str(tiny_bundle), "--out", str(tmp_path / "a"),

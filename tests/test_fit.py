@@ -173,6 +173,7 @@ def test_the_fit_keeps_its_time_bound(humans, fitter):
     assert result.timed_out and result.seconds < 1.5
 
 
+@pytest.mark.slow
 def test_a_non_human_mesh_is_refused(fitter):
     box = trimesh.creation.box(extents=(0.5, 0.4, 1.7))  # body-sized, with its up axis
     with pytest.raises(FitError) as error:
@@ -247,6 +248,7 @@ def shape_sample(client, seed: int) -> tuple[bytes, np.ndarray, np.ndarray]:
     return glb.content, np.array(rest.json()["samples"][0]["vertices"]), faces
 
 
+@pytest.mark.slow
 def test_the_services_own_glb_takes_the_template_path(client):
     glb, truth, _ = shape_sample(client, 31)
     response = client.post("/v1/reconstruct", files={"file": ("shape.glb", glb)})
@@ -259,6 +261,7 @@ def test_the_services_own_glb_takes_the_template_path(client):
     assert shape_error_mm(np.array(result["vertices"]), truth) < 5.0
 
 
+@pytest.mark.slow
 def test_a_reordered_mesh_is_fitted_and_reported(client):
     _, truth, faces = shape_sample(client, 32)
     order = np.random.default_rng(0).permutation(len(truth))
@@ -277,6 +280,7 @@ def test_a_reordered_mesh_is_fitted_and_reported(client):
     assert "dspp_fit_seconds_count" in client.get("/metrics").text
 
 
+@pytest.mark.slow
 def test_fit_never_and_always(client):
     glb, truth, faces = shape_sample(client, 33)
     order = np.random.default_rng(1).permutation(len(truth))

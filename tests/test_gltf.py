@@ -524,6 +524,7 @@ def encodings(template, bodies, tiny_shapes):
     return encoded
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", [*VARIANTS, "sequence"])
 def test_khronos_validator_accepts(kind, encodings):
     report = validate_glb(encodings[kind])
@@ -535,6 +536,7 @@ def test_khronos_validator_accepts(kind, encodings):
     assert report["info"]["totalVertexCount"] > 0
 
 
+@pytest.mark.slow
 def test_khronos_validator_sees_broken_data(template, bodies):
     """The validator reads the binary data: non-unit normals are an error."""
     data = bytearray(encode_humans(template, bodies[:1]))
@@ -632,6 +634,7 @@ def refit4(tiny_shapes, tiny_poses):
                             t["skin_indices"], t["skin_weights"], train[::3])
 
 
+@pytest.mark.slow
 def test_four_refitted_influences_beat_the_largest_four(tiny_shapes, tiny_poses, refit4):
     """Re-fitted 4-influence weights stay within a few mm of anny's full skin over the training
     poses (measured on the full data: 1.8 mm train, 2.7 mm validation, against 34.5 and 39.8 mm
@@ -746,6 +749,7 @@ def test_layout_keeps_boxes_apart():
             assert (offsets[:, 1] == 0).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["row", "grid"])
 def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout):
     """64 bodies in 64 poses spread over the clips (the wide ones included): no two meshes

@@ -63,6 +63,7 @@ def get_status(url: str) -> int:
     return httpx.get(url, timeout=30).status_code  # a connection of its own: any worker
 
 
+@pytest.mark.slow
 def test_two_workers_count_every_request_once(two_workers):
     url, metrics_dir = two_workers.url, two_workers.metrics_dir
     served_before = worker_values(metrics_dir, "histogram", REQUESTS, route="/healthz")
@@ -89,6 +90,7 @@ def test_two_workers_count_every_request_once(two_workers):
     assert total(url, "dspp_batch_size_sum") - batches_before[1] == 18
 
 
+@pytest.mark.slow
 def test_the_model_info_is_one_series_across_workers(two_workers):
     [family] = [f for f in scrape(two_workers.url) if f.name == "dspp_model_info"]
     [info] = family.samples
@@ -124,6 +126,7 @@ def test_metric_names_of_promql():
                                                                                      "b_count"}
 
 
+@pytest.mark.slow
 def test_the_dashboard_reads_only_metrics_the_service_exports(two_workers):
     exported = {s.name for family in scrape(two_workers.url) for s in family.samples}
     read = set()
@@ -137,6 +140,7 @@ def test_the_dashboard_reads_only_metrics_the_service_exports(two_workers):
 
 # --- a real Prometheus ---------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_real_prometheus_scrapes_the_service(two_workers, tmp_path):
     url = two_workers.url
     with prometheus(PROMETHEUS_CONFIG, "dspp", url.removeprefix("http://"), tmp_path) as prom:

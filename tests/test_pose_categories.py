@@ -71,14 +71,10 @@ def test_malformed_pose_category_is_a_422(client, body):
 # --- a tiny bundle trained with pose categories ----------------------------------------------
 
 @pytest.fixture(scope="module")
-def conditional_bundle(tiny_data, tmp_path_factory):
+def conditional_bundle(tiny_bundle):
     """A few steps on the tiny data (the DeepMimic clips, seven categories) with the pose GAN
-    conditioned on the categories."""
-    from tests.test_train import run, write_config
-
-    tmp = tmp_path_factory.mktemp("conditional")
-    out, _ = run(tmp, write_config(tmp, tiny_data, 20), "conditional")
-    return out
+    conditioned on the categories (the default): the session's tiny bundle."""
+    return tiny_bundle
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +169,7 @@ def test_service_pose_category(conditional_client):
     assert error["code"] == "unknown_pose_category"
 
 
+@pytest.mark.slow
 def test_per_category_evaluation_runs(conditional_bundle, tiny_data, tmp_path):
     from model.evaluate import main as evaluate_cli
 

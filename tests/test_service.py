@@ -72,7 +72,9 @@ def test_model_routes_answer_503_until_ready():
 def test_a_missing_bundle_says_so(tmp_path):
     app = create_app(Settings(bundle=tmp_path / "nothing", device="cpu"))
     with TestClient(app) as client:
-        time.sleep(0.5)
+        deadline = time.time() + 60  # the load runs in a thread: wait for its verdict
+        while "still loading" in client.get("/readyz").text and time.time() < deadline:
+            time.sleep(0.05)
         assert_error(client.get("/readyz"), 503, "not_ready", "manifest.json")
 
 
@@ -365,6 +367,7 @@ def test_openapi_document_matches_the_app(client):
         "openapi/openapi.json is stale: regenerate it with `python -m service.openapi`")
 
 
+@pytest.mark.slow
 def test_glb_from_every_endpoint_passes_the_khronos_validator(client):
     from gltf_validator import validate_glb
 

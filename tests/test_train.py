@@ -187,6 +187,7 @@ def test_regressed_skeleton_of_a_decoded_body_is_close_to_the_data(trained, tiny
     assert error_mm.mean() < 10.0
 
 
+@pytest.mark.slow
 def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path, monkeypatch):
     import model.train as train_module
 
@@ -310,13 +311,15 @@ def test_geometry_discriminator_baseline_trains(tiny_data, tmp_path):
     assert bundle.model.geometry_index.shape == (256,)
 
 
+@pytest.mark.slow
 def test_data_parallel_with_two_gloo_processes(tiny_data, tmp_path):
     config = write_config(tmp_path, tiny_data, 10)
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-         "--master_port", "29517", "-m", "model.train", "--config", str(config), "--out",
+        # --standalone: a rendezvous on a free port of its own, not a fixed one
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         "-m", "model.train", "--config", str(config), "--out",
          str(out), "--run-dir", str(tmp_path / "runs" / "ddp"), "--device", "cpu"],
         capture_output=True, text=True, timeout=300, env=env, check=False)
     assert result.returncode == 0, result.stderr[-3000:]
