@@ -80,8 +80,8 @@ class RequestMetrics:
             method = scope["method"]
             REQUEST_DURATION.labels(template, method, str(status)).observe(duration)
             client = scope.get("client")
-            fields = {"method": method, "path": scope["path"][:1024], "route": template,
-                      "status": status, "duration_ms": round(duration * 1e3, 2),
+            fields = {"request_id": request_id, "method": method, "path": scope["path"][:1024],
+                      "route": template, "status": status, "duration_ms": round(duration * 1e3, 2),
                       "client": client[0] if client else None,
                       "user_agent": headers.get(b"user-agent", b"").decode("latin-1")[:256]}
             if status >= 400:
