@@ -93,7 +93,7 @@ def _add_component(schemas: dict, name: str, schema: dict) -> None:
     schemas[name] = schema
 
 
-def _named(schemas: dict, schema: dict, name: str | None) -> dict:
+def _named(schemas: dict, schema: dict, name: str) -> dict:
     """A $ref to schema as a named component; inline members of oneOf/anyOf with a title
     become components of their own, with a discriminator when each fixes one property."""
     for key in ("oneOf", "anyOf"):
@@ -104,8 +104,6 @@ def _named(schemas: dict, schema: dict, name: str | None) -> dict:
             discriminator = _discriminator(schemas, members)
             if discriminator:
                 schema["discriminator"] = discriminator
-    if name is None:
-        return schema
     _add_component(schemas, name, schema)
     return {"$ref": COMPONENTS + name}
 
