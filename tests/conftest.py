@@ -104,9 +104,9 @@ def refit_once_per_input():
 
     def key(args, kwargs) -> str:
         digest = hashlib.sha256()
-        for value in [*args, *sorted(kwargs.items())]:
-            array = np.asarray(value[1] if isinstance(value, tuple) else value)
-            digest.update(repr((array.dtype, array.shape)).encode())
+        for name, value in [*enumerate(args), *sorted(kwargs.items())]:
+            array = np.asarray(value)
+            digest.update(repr((name, array.dtype, array.shape)).encode())
             digest.update(np.ascontiguousarray(array).tobytes() if array.dtype != object
                           else repr(value).encode())
         return digest.hexdigest()
