@@ -25,20 +25,26 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import roma
 import torch
 import trimesh
 from scipy.spatial import cKDTree
 
 from model.humans import HumanModel
-from model.rotations import matrix_to_quat, sixd_to_matrix
+from model.rotations import matrix_to_6d, matrix_to_quat, sixd_to_matrix
 
+# Limbs whose rotations are swapped for the candidate poses' after the starts (an arm stuck
+# across the chest is a local minimum no gradient leaves).
+LIMBS = (("upperarm01.L", "lowerarm01.L", "wrist.L"), ("upperarm01.R", "lowerarm01.R", "wrist.R"),
+         ("upperleg01.L", "lowerleg01.L", "foot.L"), ("upperleg01.R", "lowerleg01.R", "foot.R"))
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # (x, y, z) Y-up -> (x, -z, y) Z-up: the inverse of the service's glTF export, a proper rotation.
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 BODY_SIZE_M = (0.4, 2.6)  # the largest extent of a body (height or arm span), any age
 UP_RATIO = 1.4  # the up axis' extent over the other candidate's, at least
-NOT_HUMAN_MM = 50.0  # a fit whose mean surface distance is above this is no human: rest bodies
-# fit within 3 mm, the weakest posed fits measured 24 mm (one reached 55), a 0.5 x 0.4 x 1.7 m box 65
+NOT_HUMAN_MM = 25.0  # a fit whose mean surface distance is above this is no human: rest bodies
+# fit within 3 mm, posed ones (bench/fit.py) within 10 mm; boxes of 0.5 x 0.4 x 1.7, 0.6 x 0.3 x 1.8
+# and 0.4 x 0.4 x 1.5 m fit at 46, 42 and 37 mm, a 0.2 m x 1.7 m cylinder at 37
 NOT_HUMAN_CODE = 4.0  # nor one whose shape code is this many standard deviations out (RMS)
 
 
@@ -204,6 +210,8 @@ class Fitter:
     LEVELS = (120, 250, 800, 2500, None)  # template vertices per stage; None: all of them
     CANDIDATE_POSES = 64  # generator poses tried as starting points, besides the rest pose
     HEADINGS = 8  # starting headings, 45 degrees apart
+    CANDIDATES = "kmeans"
+    KEEP = 3
 
     def __init__(self, humans: HumanModel, seed: int = 0):
         self.humans = humans
@@ -213,6 +221,10 @@ class Fitter:
         self.shape_encoder = _frozen_copy(ae.encoder)
         self.coeff_std = ae.coeff_std.detach().cpu()
         self.pose_decoder = _frozen_copy(net.pose_ae.decoder)
+        self.pose_encoder = _frozen_copy(net.pose_ae.encoder)
+        joints = list(humans.joints)
+        self.limbs = [[joints.index(name) for name in limb] for limb in LIMBS]
+        self.limb_free = list(range(len(joints)))  # joints with a free turn
         self.mean = ae.mean.detach().cpu().unflatten(0, (-1, 3))  # (V, 3)
         self.basis = (ae.basis * ae.coeff_std[:, None]).detach().cpu().unflatten(1, (-1, 3))
         self.faces = humans.faces.cpu().numpy()
@@ -235,7 +247,10 @@ class Fitter:
         self.pose_mean, self.pose_std = pose_codes.mean(0), pose_codes.std(0)
         # Starting poses: the rest pose, then generator poses spread over the pose space
         # (farthest-point order on the codes).
-        picked = _farthest(pose_codes.numpy(), self.CANDIDATE_POSES)
+        if self.CANDIDATES == "kmeans":
+            picked = _cluster_medoids(pose_codes.numpy(), self.CANDIDATE_POSES, seed)
+        else:
+            picked = _farthest(pose_codes.numpy(), self.CANDIDATE_POSES)
         self.candidate_codes = torch.cat([rest_code, pose_codes[picked]])
         with torch.no_grad():
             self.candidate_rotations = self.rotations(self.candidate_codes)
@@ -243,6 +258,7 @@ class Fitter:
         # Gathered now, not in the first fit: it cost that fit 0.7 s of its 2 s bound.
         for index in self.subsets:
             self.level_basis(index)
+        self.orthonormal_basis  # and this (0.35 s)
 
     def _collapse_rig(self, humans: HumanModel) -> None:
         """Only the canonical joints rotate, so every other bone moves with its nearest
@@ -274,38 +290,37 @@ class Fitter:
 
         A file places a body anywhere (the service's own shape GLBs stand it on the ground),
         but the encoder reads absolute positions, and the rest frame is no fixed point of the
-        body (the pelvis height varies by 6 cm between bodies). The shift is the one whose
-        auto-encoder reconstruction is closest, searched from the mean body's centroid; a body
-        the shift would improve by less than KEEP_FRAME_MM stays where it is (it is in the
-        rest frame already: the search lands about 12 mm from the true frame, with a 0.4 mm
-        better reconstruction, 1.4 mm against 1.8).
+        body (no bone head is: the feet vary by 28 mm in height between bodies, the lowest
+        point by 27 mm). The bodies the bundle knows lie in its PCA span, a shifted body does
+        not: the shift is the one that leaves the least outside the span, a 3 x 3 least-squares
+        problem (exact for a decoded body: within 0.01 mm; the earlier search of the
+        auto-encoder's reconstruction landed 15-60 mm off, as that reconstruction is better
+        a little off the true frame). A body the shift would bring closer to the span by less
+        than KEEP_FRAME_MM (RMS) stays where it is.
         """
-        points = torch.from_numpy(np.asarray(vertices, dtype=np.float32))
-        index = self.subsets[3]  # the projection sees the whole body; the error, a subset
+        points = torch.from_numpy(np.asarray(vertices, dtype=np.float64))
+        basis = self.orthonormal_basis  # (K, V * 3), float64
+        mean = self.mean.double()
 
-        def residual(shift: torch.Tensor) -> torch.Tensor:  # mean squared, mm^2
-            moved = points - shift
-            coefficients = self.shape_decoder(self.shape_encoder(self.project(moved)[None]))
-            decoded, _ = self.rest(coefficients, index)
-            return (decoded[0] - moved[index]).pow(2).sum(-1).mean() * 1e6
+        def outside(x: torch.Tensor) -> torch.Tensor:  # (..., V * 3) -> the part off the span
+            return x - (x @ basis.T) @ basis
 
-        shift = (points.mean(0) - self.mean.mean(0)).requires_grad_()
-        optimizer = torch.optim.LBFGS([shift], max_iter=15, line_search_fn="strong_wolfe")
-
-        def closure():
-            optimizer.zero_grad()
-            loss = residual(shift)
-            loss.backward()
-            return loss
-
-        optimizer.step(closure)
-        with torch.no_grad():
-            kept, moved = residual(torch.zeros(3)).sqrt(), residual(shift).sqrt()
+        offset = outside((points - mean).flatten())  # (V * 3,)
+        axes = outside(torch.eye(3, dtype=torch.float64).repeat(1, len(points)))  # (3, V * 3)
+        shift = torch.linalg.lstsq(axes.T, offset[:, None]).solution[:, 0]
+        kept = offset.pow(2).mean().sqrt() * 1000.0
+        moved = (offset - shift @ axes).pow(2).mean().sqrt() * 1000.0
         if kept - moved < self.KEEP_FRAME_MM:
-            return points.numpy()
-        return (points - shift.detach()).numpy()
+            return np.asarray(vertices, dtype=np.float32)
+        return (points - shift).numpy().astype(np.float32)
 
-    KEEP_FRAME_MM = 1.0
+    KEEP_FRAME_MM = 0.1
+
+    @cached_property
+    def orthonormal_basis(self) -> torch.Tensor:
+        """(K, V * 3) the shape basis with orthonormal rows, float64."""
+        q, _ = torch.linalg.qr(self.basis.flatten(1).double().T)
+        return q.T.contiguous()
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """(V, 3) vertices -> (K,) whitened basis coefficients."""
@@ -422,7 +437,8 @@ class Fitter:
             points = vertices
             normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
             target = KnownTarget(torch.from_numpy(points).float(),
-                                 torch.from_numpy(np.asarray(normals)).float(), self.subsets[0])
+                                 torch.from_numpy(np.asarray(normals)).float(), self.subsets[0],
+                                 self.subsets[1])
         else:
             points, normals = sample_surface(vertices, faces, samples, seed)
             target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
@@ -432,28 +448,33 @@ class Fitter:
         # the stages run in turn, a 2 s bound on a loaded machine left 17.7 mm where 6 s gave
         # 4.3 mm).
         begin = cpu_clock()
-        shares = np.cumsum((0.15,) + self.SHARES)
+        shares = np.cumsum((self.START_SHARE,) + self.SHARES)
         stage_ends = [begin + share * (deadline - begin) for share in shares]
         best, rounds = None, 0
-        starts = self._starts(target, pose)
+        starts = self._starts(target, pose, self.KEEP)
+        level, count, trim, prior = self.START
         for i, state in enumerate(starts):
             # Every start gets its round, late or not: which one wins must not depend on
             # how busy the machine is.
             end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
-            loss, done = self._rounds(state, target, 1, 1, 0.25, 1e-2, end + 1e-3)
-            if state["pose"] is None:
-                loss *= 0.9  # the rest pose, unless a pose fits clearly better
-            rounds += done
-            if best is None or loss < best[0]:
-                best = (loss, state)
+            rounds += self._rounds(state, target, level, count, trim, prior, end + 1e-3)
+            with torch.no_grad():
+                placed = self._points(state["x"], state["posed"], self.subsets[level])
+            cost = float(target.start_cost(placed[None])[0])
+            if not state["posed"]:
+                cost *= 0.9  # the rest pose, unless a pose fits clearly better
+            if best is None or cost < best[0]:
+                best = (cost, state)
         state = best[1]
+        if self.LIMB_SEARCH:
+            self._limb_search(state, target)
         for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
-            rounds += self._rounds(state, target, level, count, trim, prior, end)[1]
-        timed_out = rounds < len(starts) + sum(stage[1] for stage in self.SCHEDULE)
-        code = self._code(state["coefficients"].detach())
+            rounds += self._rounds(state, target, level, count, trim, prior, end)
+        timed_out = rounds < len(starts) * self.START[1] + sum(s[1] for s in self.SCHEDULE)
+        code, pose_code, heading, translation = self._unpack(state["x"], state["posed"])
+        code = code[None].clone()
         with torch.no_grad():
-            state["coefficients"] = self.shape_decoder(code)
-            posed = self.model_points(state, None)
+            posed = self._points(state["x"], state["posed"], None)
         posed_np = posed.numpy().astype(np.float64)
         spread = self.subsets[3].numpy()
         there = surface_distances(posed_np[spread], vertices, FaceRing(faces, len(vertices)))
@@ -470,107 +491,222 @@ class Fitter:
                 f"No human body fits this mesh: the closest fit lies {both.mean():.0f} mm from "
                 f"its surface on average (bodies fit within {NOT_HUMAN_MM:.0f} mm). Is it a "
                 "human body, with its up axis and unit right?"))
-        pose_code = None if state["pose"] is None else state["pose"].detach()
-        quats = None if pose_code is None else matrix_to_quat(self.rotations(pose_code))
-        return FitResult(code, pose_code, quats,
-                         math.degrees(float(state["heading"][0].detach())) % 360.0,
-                         state["translation"][0].detach().numpy().copy(), posed[None],
+        quats = None
+        if pose_code is not None:
+            rotations = self.pose_rotations(pose_code[None])
+            quats = matrix_to_quat(rotations)
+            pose_code = self._pose_code_of(rotations, pose_code[: self.pose_mean.numel()])
+        return FitResult(code, pose_code, quats, math.degrees(float(heading)) % 360.0,
+                         translation.numpy().astype(np.float64), posed[None],
                          float(both.mean()), float(np.percentile(both, 95)),
                          cpu_clock() - start, time.perf_counter() - wall, rounds, timed_out)
 
-    # (level, rounds, trim distance in m, shape prior: metres of residual that one standard
-    # deviation of a coefficient costs); the prior loosens as the pose settles.
-    SCHEDULE = ((1, 2, 0.12, 5e-3), (2, 3, 0.06, 3e-3), (3, 4, 0.03, 1e-3))
-    SHARES = (0.2, 0.25, 0.4)  # of the time bound per stage; the starts take 0.15
+    # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
+    START = (0, 3, 0.25, 4.0)
+    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.5))
+    START_SHARE = 0.3  # of the time bound for the starts
+    SHARES = (0.15, 0.2, 0.35)  # per stage
+    SHAPE_PRIOR = 1e-3  # metres of residual that one standard deviation of a shape code costs
+    POSE_PRIOR = 1e-3  # the same for the pose code
+    JOINT_PRIOR = 3e-2  # metres of residual that a joint's turn off its decoding costs per radian
+    POINT_WEIGHT = 0.1  # point-to-point beside point-to-plane (squared residual's share)
+    LM_STEPS = 2  # Levenberg-Marquardt steps per correspondence round
+    BACK_RATIO = 2.0
 
-    def _rounds(self, state, target, level, count, trim, prior, deadline) -> tuple[float, int]:
-        """Rounds of: correspondences, the shape by linear least squares, a few gradient
-        steps on the pose, heading and translation."""
+    def _unpack(self, x: torch.Tensor, posed: bool):
+        """Flat parameters (..., N) -> shape codes (..., L), pose parameters (..., M + 3C) or
+        None, headings (...,), translations (..., 3). The pose parameters are a pose code
+        and a rotation vector per joint that turns its decoded rotation further."""
+        n = self.shape_mean.numel()
+        m = self.pose_mean.numel() + 3 * len(self.limb_free) if posed else 0
+        return (x[..., :n], (x[..., n:n + m] if posed else None), x[..., n + m],
+                x[..., n + m + 1:n + m + 4])
+
+    def pose_rotations(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, M + 3C) pose parameters -> (B, C, 3, 3) joint rotations."""
+        m = self.pose_mean.numel()
+        turn = roma.rotvec_to_rotmat(pose[:, m:].unflatten(1, (-1, 3)))
+        return self.rotations(pose[:, :m]) @ turn
+
+    def _points(self, x: torch.Tensor, posed: bool, index) -> torch.Tensor:
+        """(B, N) flat parameters -> (B, P, 3) the placed model points of a subset; (N,) ->
+        (P, 3)."""
+        if x.dim() == 1:
+            return self._points(x[None], posed, index)[0]
+        code, pose_code, heading, translation = self._unpack(x, posed)
+        points, heads = self.rest(self.shape_decoder(code), index)
+        if posed:
+            points = self.skin(points, heads, self.pose_rotations(pose_code), index)
+        return points @ heading_matrices(heading).transpose(-1, -2) + translation[:, None]
+
+    def _steps(self, posed: bool) -> torch.Tensor:
+        """(N,) finite-difference steps: a thousandth of each code's spread, 0.1 mm, 1e-4 rad."""
+        parts = [self.shape_std * 1e-3] + ([self.pose_std * 1e-3, torch.full(
+            (3 * len(self.limb_free),), 1e-3)] if posed else [])
+        return torch.cat(parts + [torch.tensor([1e-4]), torch.full((3,), 1e-4)])
+
+    @torch.no_grad()
+    def _normals(self, x: torch.Tensor, posed: bool, index) -> torch.Tensor:
+        """(P, 3) unit vertex normals of the placed model at a subset's vertices."""
+        full = self._points(x, posed, None)
+        corners = full[self.faces_t]  # (F, 3, 3)
+        face_normals = torch.linalg.cross(corners[:, 1] - corners[:, 0],
+                                          corners[:, 2] - corners[:, 0])
+        normals = torch.zeros_like(full).index_add_(0, self.faces_t.flatten(),
+                                                    face_normals.repeat_interleave(3, 0))
+        normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return normals if index is None else normals[index]
+
+    def _rounds(self, state, target, level, count, trim, prior, deadline) -> int:
+        """Rounds of: correspondences both ways, then Levenberg-Marquardt steps on all the
+        parameters at once (shape code, pose code, heading, translation)."""
         index = self.subsets[level]
-        if state["pose"] is not None:
-            prior = prior * self.POSED_PRIOR
-        loss, done = float("inf"), 0
+        done = 0
         for _ in range(count):
             if cpu_clock() > deadline:
                 break
             done += 1
-            normals = self.model_normals(state, index)
-            self._solve_shape(state, target, index, trim, prior, normals)
-            steps = self.POSE_STEPS if state["pose"] is not None else self.PLACE_STEPS
-            loss = self._pose_steps(state, target, index, trim, steps, normals)
-        return loss, done
+            x, posed = state["x"], state["posed"]
+            with torch.no_grad():
+                model = self._points(x, posed, index)
+            normals = self._normals(x, posed, index)
+            there, keep_there, back, keep_back = target.correspondences(model, trim, normals)
+            # the mesh -> model direction sees at most BACK_RATIO samples per model point
+            # (all 4,000 against 800 points cost as much as the rest of the round)
+            stride = max(1, len(keep_back) // int(self.BACK_RATIO * len(model)))
+            if stride > 1:
+                thinned = torch.zeros_like(keep_back)
+                thinned[::stride] = True
+                keep_back = keep_back & thinned
+            pairs = _Pairs(there[keep_there], keep_there, back[keep_back], keep_back,
+                           target, normals)
+            self._lm(state, index, pairs, prior)
+        return done
 
-    # A posed body's shape is held closer to the mean: it otherwise takes up the pose's errors
-    # (4 posed bodies: 22.5 mm with the rest pose's prior, 17.2 mm with 3 times, 20.0 with 8).
-    POSED_PRIOR = 3.0
-    POSE_STEPS = 12  # gradient steps on the pose per round (6: 18.4 degrees, 12: 15.8, 4 bodies)
-    PLACE_STEPS = 3  # on the heading and translation alone, for a body in the rest pose
+    def _residuals(self, model, x, posed, pairs, prior, jacobian=None) -> torch.Tensor:
+        """Each direction's mean squared distance (point-to-plane plus a little point-to-point)
+        and the priors, as one residual vector whose squared norm is the loss. Linear in the
+        model points: given their (N, P, 3) derivatives it returns the (N, R) Jacobian."""
+        alpha = math.sqrt(self.POINT_WEIGHT)
+        rows = []
+        d = model if jacobian is None else jacobian
+        if len(pairs.there):
+            offset = d[..., pairs.keep_there, :]
+            if jacobian is None:
+                offset = offset - pairs.there_points
+            scale = 1.0 / math.sqrt(len(pairs.there))
+            rows += [scale * (offset * pairs.there_normals).sum(-1),
+                     (scale * alpha) * offset.flatten(-2)]
+        if len(pairs.back):
+            offset = d[..., pairs.back, :]
+            if jacobian is None:
+                offset = offset - pairs.back_points
+            scale = 1.0 / math.sqrt(len(pairs.back))
+            rows += [scale * (offset * pairs.back_normals).sum(-1),
+                     (scale * alpha) * offset.flatten(-2)]
+        # the priors, on every parameter (none on the heading and translation)
+        joints = 3 * len(self.limb_free)
+        weights = torch.cat([(prior * self.SHAPE_PRIOR) / self.shape_std]
+                            + ([(prior * self.POSE_PRIOR) / self.pose_std,
+                                torch.full((joints,), prior * self.JOINT_PRIOR)] if posed else [])
+                            + [torch.zeros(4)])
+        if jacobian is None:
+            centre = torch.cat([self.shape_mean] + ([self.pose_mean, torch.zeros(joints)]
+                                                    if posed else []) + [torch.zeros(4)])
+            rows.append(weights * (x - centre))
+        else:
+            rows.append(torch.diag(weights))
+        return torch.cat(rows, -1)
 
     @torch.no_grad()
-    def _solve_shape(self, state, target, index, trim, shape_prior, normals) -> None:
-        linear, constant = self.linear_model(state, index)  # (K, P, 3), (P, 3)
-        model = torch.einsum("k,kpi->pi", state["coefficients"][0], linear) + constant
-        model = model + state["translation"][0]
-        there, keep_there, back, keep_back = target.correspondences(model, trim, normals, index)
-        k = linear.shape[0]
-        # Unknowns: K coefficients and the translation. Rows: model -> mesh along the mesh
-        # normal (and a little along all axes), mesh -> model along all axes.
-        eye = torch.eye(3).expand(len(constant), 3, 3)
-        design = torch.cat([linear.permute(1, 2, 0), eye], -1)  # (P, 3, K + 3)
-        normal = target.normals[there][keep_there]
-        rows_there = torch.einsum("pi,pij->pj", normal, design[keep_there])
-        rhs_there = (normal * (target.points[there][keep_there]
-                               - constant[keep_there])).sum(-1)
-        point_weight = math.sqrt(0.1)
-        rows_point = point_weight * design[keep_there].flatten(0, 1)
-        rhs_point = point_weight * (target.points[there][keep_there]
-                                    - constant[keep_there]).flatten()
-        scale = math.sqrt(len(rows_there) / max(int(keep_back.sum()), 1))
-        rows_back = scale * design[back][keep_back].flatten(0, 1)
-        rhs_back = scale * (target.points[keep_back] - constant[back][keep_back]).flatten()
-        rows = torch.cat([rows_there, rows_point, rows_back]).double()
-        rhs = torch.cat([rhs_there, rhs_point, rhs_back]).double()
-        gram = rows.T @ rows
-        prior = torch.zeros(k + 3, dtype=torch.float64)
-        prior[:k] = shape_prior ** 2 * len(rows_there)
-        solution = torch.linalg.solve(gram + torch.diag(prior), rows.T @ rhs).float()
-        state["coefficients"].data.copy_(solution[:k][None])
-        state["translation"].data.copy_(solution[k:][None])
+    def _lm(self, state, index, pairs, prior) -> None:
+        """Levenberg-Marquardt steps with the correspondences fixed. The Jacobian comes from
+        one batched forward pass of the model at N + 1 parameter sets (forward differences):
+        torch.func.jacfwd took 97 ms per call at 2,500 points, most of it vmap overhead."""
+        x, posed = state["x"], state["posed"]
+        steps = self._steps(posed)
+        r = self._residuals(self._points(x, posed, index), x, posed, pairs, prior)
+        cost = float(r.pow(2).sum())
+        damping = state["damping"]
+        for _ in range(self.LM_STEPS):
+            batch = torch.cat([x[None], x + torch.diag(steps)])
+            model = self._points(batch, posed, index)  # (1 + N, P, 3)
+            derivative = (model[1:] - model[:1]) / steps[:, None, None]
+            jacobian = self._residuals(model[0], x, posed, pairs, prior, derivative)
+            # (N, N) in float32 (in float64 the conversion alone took a tenth of the fit)
+            hessian = (jacobian @ jacobian.T).double()  # the Jacobian here is (N, R)
+            gradient = (jacobian @ r).double()
+            diagonal = torch.diag(hessian).clamp_min(1e-12)
+            for _ in range(6):
+                step = torch.linalg.solve(hessian + torch.diag(damping * diagonal), -gradient)
+                candidate = x + step.float()
+                r_new = self._residuals(self._points(candidate, posed, index), candidate,
+                                        posed, pairs, prior)
+                new_cost = float(r_new.pow(2).sum())
+                if new_cost < cost:
+                    x, r, cost = candidate, r_new, new_cost
+                    damping = max(damping / 3.0, 1e-7)
+                    break
+                damping *= 4.0
+            else:
+                break
+        state["x"], state["damping"] = x, damping
 
-    def _pose_steps(self, state, target, index, trim, steps, normals) -> float:
-        optimizer = state["optimizer"]
-        loss = float("inf")
-        with torch.no_grad():
-            fixed = target.correspondences(self.model_points(state, index), trim, normals, index)
-        for _ in range(steps):
-            optimizer.zero_grad()
-            fit = target.fixed_loss(self.model_points(state, index), fixed)
-            total = fit
-            if state["pose"] is not None:
-                prior = (((state["pose"][0] - self.pose_mean) / self.pose_std) ** 2).mean()
-                total = fit + 1e-2 * prior
-            total.backward()
-            optimizer.step()
-            loss = float(fit.detach())
-        return loss
+    LIMB_SEARCH = True
 
-    def _code(self, coefficients: torch.Tensor) -> torch.Tensor:
-        """The shape code whose decoding is nearest to the fitted coefficients in vertex
-        space: the encoder's code, refined by a few steps."""
-        with torch.no_grad():
-            code = self.shape_encoder(coefficients).clone()
-        code.requires_grad_()
-        weight = self.coeff_std ** 2
-        optimizer = torch.optim.LBFGS([code], max_iter=20, line_search_fn="strong_wolfe")
+    @torch.no_grad()
+    def _limb_search(self, state: dict, target: "Target") -> None:
+        """Each limb in turn takes the rotations of the candidate pose that fits best there (all
+        candidates in one batch, the rest of the body as fitted); the mixed pose is encoded to
+        a code and kept when its decoding fits better than the pose before."""
+        if not state["posed"]:
+            return
+        x = state["x"]
+        code, pose, heading, translation = self._unpack(x, True)
+        index = self.subsets[1]
+        points, heads = self.rest(self.shape_decoder(code[None]), index)
+        turn = heading_matrices(heading)
+
+        def cost(rotations: torch.Tensor) -> torch.Tensor:
+            posed = self.skin(points.expand(len(rotations), -1, -1),
+                              heads.expand(len(rotations), -1, -1), rotations, index)
+            return torch.cat([target.limb_cost(chunk) for chunk in
+                              (posed @ turn.T + translation).split(16)])
+
+        before = self.pose_rotations(pose[None])
+        current, best = before, float(cost(before)[0])
+        candidates = self.candidate_rotations
+        for joints in self.limbs:
+            trial = current.expand(len(candidates), -1, -1, -1).clone()
+            trial[:, joints] = candidates[:, joints]
+            costs = cost(trial)
+            k = int(torch.argmin(costs))
+            if float(costs[k]) < best:
+                current, best = trial[k:k + 1], float(costs[k])
+        if current is before:
+            return
+        # the pose code stays; the joints' turns take the swapped limbs there
+        m = self.pose_mean.numel()
+        decoded = self.rotations(pose[None, :m])
+        turns = roma.rotmat_to_rotvec(decoded.transpose(-1, -2) @ current)[0]  # (C, 3)
+        n = self.shape_mean.numel()
+        state["x"] = torch.cat([x[:n + m], turns.flatten(), x[n + len(pose):]])
+
+    def _pose_code_of(self, rotations: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """(1, M) the pose code whose decoding is nearest (1, C, 3, 3) rotations, from
+        `start` (M,)."""
+        code = start.clone().requires_grad_()
+        optimizer = torch.optim.LBFGS([code], max_iter=30, line_search_fn="strong_wolfe")
 
         def closure():
             optimizer.zero_grad()
-            loss = (((self.shape_decoder(code) - coefficients) ** 2) * weight).sum() * 1e4
+            loss = (self.rotations(code[None]) - rotations).pow(2).sum()
             loss.backward()
             return loss
 
-        optimizer.step(closure)
-        return code.detach()
+        with torch.enable_grad():
+            optimizer.step(closure)
+        return code.detach()[None]
 
     @torch.no_grad()
     def _starts(self, target: "Target", pose: bool | None, keep: int = 3) -> list[dict]:
@@ -578,7 +714,7 @@ class Fitter:
         one batch: each candidate centred on the mesh and scaled to its spread."""
         rotations = self.candidate_rotations[:1] if pose is False else self.candidate_rotations
         index = self.subsets[0]  # the coarsest: scoring is the cost of the fit's first step
-        points, heads = self.rest(torch.zeros(1, self.basis.shape[0]), index)
+        points, heads = self.rest(self.shape_decoder(self.shape_mean[None]), index)
         posed = self.skin(points.expand(len(rotations), -1, -1),
                           heads.expand(len(rotations), -1, -1), rotations, index)  # (N, P, 3)
         angles = torch.arange(self.HEADINGS) * (2 * math.pi / self.HEADINGS)
@@ -602,19 +738,25 @@ class Fitter:
         return starts
 
     def _state(self, pose_code, heading: float, target: "Target") -> dict:
-        state = {"coefficients": torch.zeros(1, self.basis.shape[0]),
-                 "pose": None if pose_code is None else pose_code[None].clone().requires_grad_(),
-                 "heading": torch.tensor([heading], requires_grad=True),
-                 "translation": torch.zeros(1, 3)}
-        with torch.no_grad():
-            centre = self.model_points(state, self.subsets[1]).mean(0)
-        state["translation"] = (target.coarse.mean(0) - centre)[None].clone().requires_grad_()
-        params = [{"params": [state["heading"]], "lr": 0.03},
-                  {"params": [state["translation"]], "lr": 0.005}]
-        if state["pose"] is not None:
-            params.append({"params": [state["pose"]], "lr": 0.05})
-        state["optimizer"] = torch.optim.Adam(params)
-        return state
+        posed = pose_code is not None
+        parts = [self.shape_mean] + ([pose_code, torch.zeros(3 * len(self.limb_free))]
+                                     if posed else [])
+        x = torch.cat(parts + [torch.tensor([heading]), torch.zeros(3)])
+        centre = self._points(x, posed, self.subsets[1]).mean(0)
+        x[-3:] = target.coarse.mean(0) - centre
+        return {"x": x, "posed": posed, "damping": 1e-3}
+
+
+class _Pairs:
+    """One round's correspondences, gathered once: kept model points' mesh samples and normals
+    (model -> mesh) and kept mesh samples' model points and the model's normals there."""
+
+    def __init__(self, there, keep_there, back, keep_back, target, model_normals):
+        self.there, self.keep_there = there, torch.nonzero(keep_there)[:, 0]
+        self.there_points, self.there_normals = target.points[there], target.normals[there]
+        self.back = back
+        self.back_points = target.points[keep_back]
+        self.back_normals = model_normals[back]
 
 
 class Target:
@@ -624,10 +766,15 @@ class Target:
         self.points, self.normals = points, normals
         self.tree = cKDTree(points.numpy())
         self.coarse = points[:: max(1, len(points) // coarse)]
+        self.medium = points[:: max(1, len(points) // 1000)]
 
     def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) placed coarse model points -> (B,) chamfer distances to the mesh."""
         return _chamfer(placed, self.coarse)
+
+    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) -> (B,) chamfer distances to a finer sample of the mesh."""
+        return _chamfer(placed, self.medium)
 
     def correspondences(self, model: torch.Tensor, trim: float,
                         normals: torch.Tensor | None = None, index=None, agree: float = 0.3):
@@ -660,12 +807,17 @@ class KnownTarget(Target):
     """A posed mesh in the template's vertex order: model vertex i pairs with mesh vertex i,
     with no search and nothing dropped (the back direction adds nothing)."""
 
-    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor):
+    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor,
+                 medium_index: torch.Tensor):
         self.points, self.normals = points, normals
         self.coarse = points[coarse_index]
+        self.medium = points[medium_index]
 
     def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.coarse).norm(dim=-1).mean(1)
+
+    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        return (placed - self.medium).norm(dim=-1).mean(1)
 
     def correspondences(self, model, trim, normals=None, index=None, agree: float = 0.3):
         there = torch.arange(len(self.points)) if index is None else index
@@ -678,6 +830,15 @@ def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B, P, 3) against (Q, 3): mean nearest distances both ways, (B,)."""
     distance = torch.cdist(a, b.expand(len(a), -1, -1))
     return distance.amin(2).mean(1) + distance.amin(1).mean(1)
+
+
+def _cluster_medoids(points: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """Indices of the points nearest the centres of `count` k-means clusters: typical poses
+    of each region of the pose space (farthest-point order picks the extremes)."""
+    from scipy.cluster.vq import kmeans2
+
+    centres, _ = kmeans2(points.astype(np.float64), count, minit="++", seed=seed)
+    return np.unique(cKDTree(points).query(centres)[1])
 
 
 def _farthest(points: np.ndarray, count: int) -> np.ndarray:
