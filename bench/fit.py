@@ -29,12 +29,18 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from model import fit as current_fit  # noqa: E402
-from model.bundle import load_bundle  # noqa: E402
-from model.humans import HumanModel  # noqa: E402
-from test_fit import (  # noqa: E402
-    body, pose_error_deg, remesh, shape_error_mm, to_file, upright_seeds,
+from test_fit import (
+    body,
+    pose_error_deg,
+    remesh,
+    shape_error_mm,
+    to_file,
+    upright_seeds,
 )
+
+from model import fit as current_fit
+from model.bundle import load_bundle
+from model.humans import HumanModel
 
 POSED_KINDS = ["shuffled", "decimated", "noisy+cut"]
 REST_KINDS = ["decimated", "retriangulated+shuffled", "decimated+noisy+cut"]
@@ -103,8 +109,13 @@ def main() -> None:
         row = f"{('posed ' if posed else 'rest ') + kind + f' {seed}':34s}"
         for name, module, fitter in fitters:
             placement = module.detect_placement(posted)
-            result = fitter.fit(module.to_anny_axes(posted, placement), faces,
-                                seconds=args.seconds)
+            try:
+                result = fitter.fit(module.to_anny_axes(posted, placement), faces,
+                                    seconds=args.seconds)
+            except module.FitError as error:  # a human refused: the worst outcome
+                totals[name].append((posed, float("inf"), float("inf"), float("nan")))
+                row += f" | {'refused: ' + error.code:>22s}"
+                continue
             rest = humans.decode_shapes(result.shape_code).rest_vertices[0].numpy()
             mm = shape_error_mm(rest, truth)
             deg = (pose_error_deg(result, quats) if posed and result.quats is not None
@@ -117,12 +128,15 @@ def main() -> None:
     for name, rows in totals.items():
         for posed in (True, False):
             picked = np.array([r[1:] for r in rows if r[0] == posed])
-            if len(picked):
-                print(f"{name:>22s} {'posed' if posed else 'rest':5s}: shape {picked[:, 0].mean():5.1f}"
-                      f" mm (worst {picked[:, 0].max():5.1f}), pose {np.nanmean(picked[:, 1]):5.1f} deg"
-                      f" (worst {np.nanmax(picked[:, 1]) if posed else float('nan'):5.1f}),"
-                      f" cpu {picked[:, 2].mean():4.2f} s (worst {picked[:, 2].max():4.2f})")
-
+            if not len(picked):
+                continue
+            line = (f"{name:>22s} {'posed' if posed else 'rest':5s}: shape "
+                    f"{picked[:, 0].mean():5.1f} mm (worst {picked[:, 0].max():5.1f})")
+            if posed:
+                line += (f", pose {np.nanmean(picked[:, 1]):5.1f} deg (worst "
+                         f"{np.nanmax(picked[:, 1]):5.1f})")
+            print(line + f", cpu {np.nanmean(picked[:, 2]):4.2f} s (worst "
+                  f"{np.nanmax(picked[:, 2]):4.2f})")
 
 if __name__ == "__main__":
     main()

@@ -31,7 +31,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from model.humans import HumanModel
-from model.rotations import matrix_to_6d, matrix_to_quat, sixd_to_matrix
+from model.rotations import matrix_to_quat, sixd_to_matrix
 
 # Limbs whose rotations are swapped for the candidate poses' after the starts (an arm stuck
 # across the chest is a local minimum no gradient leaves).
@@ -210,18 +210,15 @@ class Fitter:
     LEVELS = (120, 250, 800, 2500, None)  # template vertices per stage; None: all of them
     CANDIDATE_POSES = 64  # generator poses tried as starting points, besides the rest pose
     HEADINGS = 8  # starting headings, 45 degrees apart
-    CANDIDATES = "kmeans"
-    KEEP = 3
+    KEEP = 5  # starts refined (bench/fit.py, 9 posed cases: 3 starts of 3 rounds, worst 12.8 mm
+    # and 9.8 degrees; 5 of 2, 8.2 mm and 4.1 degrees, in the same CPU time)
 
     def __init__(self, humans: HumanModel, seed: int = 0):
         self.humans = humans
         net, config = humans.net, humans.config
         ae = net.shape_ae
         self.shape_decoder = _frozen_copy(ae.decoder)
-        self.shape_encoder = _frozen_copy(ae.encoder)
-        self.coeff_std = ae.coeff_std.detach().cpu()
         self.pose_decoder = _frozen_copy(net.pose_ae.decoder)
-        self.pose_encoder = _frozen_copy(net.pose_ae.encoder)
         joints = list(humans.joints)
         self.limbs = [[joints.index(name) for name in limb] for limb in LIMBS]
         self.limb_free = list(range(len(joints)))  # joints with a free turn
@@ -247,10 +244,7 @@ class Fitter:
         self.pose_mean, self.pose_std = pose_codes.mean(0), pose_codes.std(0)
         # Starting poses: the rest pose, then generator poses spread over the pose space
         # (farthest-point order on the codes).
-        if self.CANDIDATES == "kmeans":
-            picked = _cluster_medoids(pose_codes.numpy(), self.CANDIDATE_POSES, seed)
-        else:
-            picked = _farthest(pose_codes.numpy(), self.CANDIDATE_POSES)
+        picked = _cluster_medoids(pose_codes.numpy(), self.CANDIDATE_POSES, seed)
         self.candidate_codes = torch.cat([rest_code, pose_codes[picked]])
         with torch.no_grad():
             self.candidate_rotations = self.rotations(self.candidate_codes)
@@ -258,7 +252,7 @@ class Fitter:
         # Gathered now, not in the first fit: it cost that fit 0.7 s of its 2 s bound.
         for index in self.subsets:
             self.level_basis(index)
-        self.orthonormal_basis  # and this (0.35 s)
+        _ = self.orthonormal_basis  # and this (0.35 s)
 
     def _collapse_rig(self, humans: HumanModel) -> None:
         """Only the canonical joints rotate, so every other bone moves with its nearest
@@ -322,10 +316,6 @@ class Fitter:
         q, _ = torch.linalg.qr(self.basis.flatten(1).double().T)
         return q.T.contiguous()
 
-    def project(self, points: torch.Tensor) -> torch.Tensor:
-        """(V, 3) vertices -> (K,) whitened basis coefficients."""
-        return (self.basis.flatten(1) @ (points - self.mean).flatten()) / self.coeff_std ** 2
-
     @cached_property
     def subsets(self) -> list[torch.Tensor | None]:
         """Template vertex subsets per level, spread evenly over the mean body."""
@@ -381,45 +371,6 @@ class Fitter:
         blended = (weights @ transforms).unflatten(-1, (3, 4))  # (B, P, 3, 4)
         return (blended[..., :3] @ points[..., None])[..., 0] + blended[..., 3]
 
-    def model_points(self, state: dict, index) -> torch.Tensor:
-        """(P, 3) the model's points of a subset, placed."""
-        points, heads = self.rest(state["coefficients"], index)
-        if state["pose"] is not None:
-            points = self.skin(points, heads, self.rotations(state["pose"]), index)
-        turn = heading_matrices(state["heading"][0])
-        return points[0] @ turn.T + state["translation"][0]
-
-    @torch.no_grad()
-    def model_normals(self, state: dict, index) -> torch.Tensor:
-        """(P, 3) unit vertex normals of the placed model at a subset's vertices."""
-        full = self.model_points(state, None)
-        corners = full[self.faces_t]  # (F, 3, 3)
-        face_normals = torch.linalg.cross(corners[:, 1] - corners[:, 0],
-                                          corners[:, 2] - corners[:, 0])
-        normals = torch.zeros_like(full).index_add_(0, self.faces_t.flatten(),
-                                                    face_normals.repeat_interleave(3, 0))
-        normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return normals if index is None else normals[index]
-
-    @torch.no_grad()
-    def linear_model(self, state: dict, index) -> tuple[torch.Tensor, torch.Tensor]:
-        """With the pose and heading fixed, the placed points are affine in the coefficients:
-        (K, P, 3) and (P, 3) such that points = coefficients @ A + b (translation aside)."""
-        basis, mean = self.level_basis(index)
-        basis = basis.unflatten(1, (-1, 3))  # (K, P, 3)
-        turn = heading_matrices(state["heading"][0])
-        if state["pose"] is None:
-            return basis @ turn.T, mean @ turn.T
-        rotations = self.rotations(state["pose"])
-        heads = torch.cat([self.head_mean[None], self.head_basis.unflatten(1, (-1, 3))])
-        world_rot, shift = self.bone_transforms(heads, rotations)  # (1 + K, C, ...)
-        weights = self.weights if index is None else self.weights[index]  # (P, C)
-        blended = torch.einsum("pc,cij->pij", weights, world_rot[0])  # (P, 3, 3)
-        moved = torch.einsum("pc,kci->kpi", weights, shift)  # (1 + K, P, 3)
-        linear = torch.einsum("pij,kpj->kpi", blended, basis) + moved[1:]
-        constant = torch.einsum("pij,pj->pi", blended, mean) + moved[0]
-        return linear @ turn.T, constant @ turn.T
-
     # --- fitting -----------------------------------------------------------------------------
 
     def fit(self, vertices: np.ndarray, faces: np.ndarray, pose: bool | None = None,
@@ -430,10 +381,15 @@ class Fitter:
         `template_order`: the vertices are the template's, in its order, but posed (a skinned
         file): each vertex is its own correspondence."""
         start, wall = cpu_clock(), time.perf_counter()
-        deadline = start + 0.85 * seconds  # the rest goes to measuring the result
+        deadline = start + 0.82 * seconds  # the rest goes to measuring the result
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
+        prior_scale = 1.0
         if template_order:
+            # known correspondences pin the surface: the priors only need to hold the
+            # twists (3 posed bodies: 6.4-8.8 mm and 2.3-3.5 degrees with the surface
+            # priors, 0.7-0.9 mm and 0.2 degrees with a tenth of them)
+            prior_scale = self.KNOWN_PRIOR
             points = vertices
             normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
             target = KnownTarget(torch.from_numpy(points).float(),
@@ -457,7 +413,8 @@ class Fitter:
             # Every start gets its round, late or not: which one wins must not depend on
             # how busy the machine is.
             end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
-            rounds += self._rounds(state, target, level, count, trim, prior, end + 1e-3)
+            rounds += self._rounds(state, target, level, count, trim, prior * prior_scale,
+                                   end + 1e-3)
             with torch.no_grad():
                 placed = self._points(state["x"], state["posed"], self.subsets[level])
             cost = float(target.start_cost(placed[None])[0])
@@ -466,10 +423,9 @@ class Fitter:
             if best is None or cost < best[0]:
                 best = (cost, state)
         state = best[1]
-        if self.LIMB_SEARCH:
-            self._limb_search(state, target)
+        self._limb_search(state, target)
         for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
-            rounds += self._rounds(state, target, level, count, trim, prior, end)
+            rounds += self._rounds(state, target, level, count, trim, prior * prior_scale, end)
         timed_out = rounds < len(starts) * self.START[1] + sum(s[1] for s in self.SCHEDULE)
         code, pose_code, heading, translation = self._unpack(state["x"], state["posed"])
         code = code[None].clone()
@@ -502,7 +458,7 @@ class Fitter:
                          cpu_clock() - start, time.perf_counter() - wall, rounds, timed_out)
 
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
-    START = (0, 3, 0.25, 4.0)
+    START = (0, 2, 0.25, 4.0)
     SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.5))
     START_SHARE = 0.3  # of the time bound for the starts
     SHARES = (0.15, 0.2, 0.35)  # per stage
@@ -511,6 +467,7 @@ class Fitter:
     JOINT_PRIOR = 3e-2  # metres of residual that a joint's turn off its decoding costs per radian
     POINT_WEIGHT = 0.1  # point-to-point beside point-to-plane (squared residual's share)
     LM_STEPS = 2  # Levenberg-Marquardt steps per correspondence round
+    KNOWN_PRIOR = 0.1  # the priors' scale when the correspondences are known
     BACK_RATIO = 2.0
 
     def _unpack(self, x: torch.Tensor, posed: bool):
@@ -539,12 +496,6 @@ class Fitter:
             points = self.skin(points, heads, self.pose_rotations(pose_code), index)
         return points @ heading_matrices(heading).transpose(-1, -2) + translation[:, None]
 
-    def _steps(self, posed: bool) -> torch.Tensor:
-        """(N,) finite-difference steps: a thousandth of each code's spread, 0.1 mm, 1e-4 rad."""
-        parts = [self.shape_std * 1e-3] + ([self.pose_std * 1e-3, torch.full(
-            (3 * len(self.limb_free),), 1e-3)] if posed else [])
-        return torch.cat(parts + [torch.tensor([1e-4]), torch.full((3,), 1e-4)])
-
     @torch.no_grad()
     def _normals(self, x: torch.Tensor, posed: bool, index) -> torch.Tensor:
         """(P, 3) unit vertex normals of the placed model at a subset's vertices."""
@@ -570,53 +521,149 @@ class Fitter:
             with torch.no_grad():
                 model = self._points(x, posed, index)
             normals = self._normals(x, posed, index)
-            there, keep_there, back, keep_back = target.correspondences(model, trim, normals)
             # the mesh -> model direction sees at most BACK_RATIO samples per model point
             # (all 4,000 against 800 points cost as much as the rest of the round)
-            stride = max(1, len(keep_back) // int(self.BACK_RATIO * len(model)))
-            if stride > 1:
-                thinned = torch.zeros_like(keep_back)
-                thinned[::stride] = True
-                keep_back = keep_back & thinned
-            pairs = _Pairs(there[keep_there], keep_there, back[keep_back], keep_back,
-                           target, normals)
+            there, keep_there, back, samples = target.correspondences(
+                model, trim, normals, index, int(self.BACK_RATIO * len(model)))
+            pairs = _Pairs(there[keep_there], keep_there, back, samples, target, normals)
             self._lm(state, index, pairs, prior)
         return done
 
-    def _residuals(self, model, x, posed, pairs, prior, jacobian=None) -> torch.Tensor:
+    def _residuals(self, model, x, posed, pairs, prior) -> torch.Tensor:
         """Each direction's mean squared distance (point-to-plane plus a little point-to-point)
-        and the priors, as one residual vector whose squared norm is the loss. Linear in the
-        model points: given their (N, P, 3) derivatives it returns the (N, R) Jacobian."""
+        and the priors, as one residual vector whose squared norm is the loss."""
         alpha = math.sqrt(self.POINT_WEIGHT)
         rows = []
-        d = model if jacobian is None else jacobian
-        if len(pairs.there):
-            offset = d[..., pairs.keep_there, :]
-            if jacobian is None:
-                offset = offset - pairs.there_points
-            scale = 1.0 / math.sqrt(len(pairs.there))
-            rows += [scale * (offset * pairs.there_normals).sum(-1),
-                     (scale * alpha) * offset.flatten(-2)]
-        if len(pairs.back):
-            offset = d[..., pairs.back, :]
-            if jacobian is None:
-                offset = offset - pairs.back_points
-            scale = 1.0 / math.sqrt(len(pairs.back))
-            rows += [scale * (offset * pairs.back_normals).sum(-1),
-                     (scale * alpha) * offset.flatten(-2)]
-        # the priors, on every parameter (none on the heading and translation)
+        for chosen, points, normals in ((pairs.keep_there, pairs.there_points,
+                                         pairs.there_normals),
+                                        (pairs.back, pairs.back_points, pairs.back_normals)):
+            if not len(chosen):
+                continue
+            offset = model[chosen].T - points  # (3, Q)
+            scale = 1.0 / math.sqrt(len(chosen))
+            rows += [scale * (offset * normals).sum(0), (scale * alpha) * offset.flatten()]
+        centre = torch.cat([self.shape_mean] + ([self.pose_mean, torch.zeros(
+            3 * len(self.limb_free))] if posed else []) + [torch.zeros(4)])
+        rows.append(self._prior_weights(posed, prior) * (x - centre))
+        return torch.cat(rows)
+
+    def _normal_equations(self, model, derivative, x, posed, pairs, prior):
+        """J^T J (N, N) and J^T r (N,) of `_residuals`, float64, without forming J: the pairs'
+        3 x 3 metrics s^2 (n n^T + w I) are summed per model point, then three products of
+        (N, P) blocks (gathering J's 21,000 rows per pair took more than the Jacobian)."""
+        metric = torch.zeros(len(model), 3, 3)
+        pull = torch.zeros(len(model), 3)
+        eye = self.POINT_WEIGHT * torch.eye(3)
+        for chosen, points, normals in ((pairs.keep_there, pairs.there_points,
+                                         pairs.there_normals),
+                                        (pairs.back, pairs.back_points, pairs.back_normals)):
+            if not len(chosen):
+                continue
+            n = normals.T  # (Q, 3)
+            each = (n[:, :, None] * n[:, None, :] + eye) / len(chosen)  # (Q, 3, 3)
+            metric.index_add_(0, chosen, each)
+            offset = model[chosen] - points.T
+            pull.index_add_(0, chosen, (each @ offset[..., None])[..., 0])
+        d = derivative.permute(2, 0, 1).contiguous()  # (3, N, P)
+        hessian = torch.zeros(len(x), len(x))
+        gradient = torch.zeros(len(x))
+        for j in range(3):
+            weighted = d[0] * metric[:, 0, j] + d[1] * metric[:, 1, j] + d[2] * metric[:, 2, j]
+            hessian += weighted @ d[j].T
+            gradient += d[j] @ pull[:, j]
+        weights = self._prior_weights(posed, prior)
+        centre = torch.cat([self.shape_mean] + ([self.pose_mean, torch.zeros(
+            3 * len(self.limb_free))] if posed else []) + [torch.zeros(4)])
+        hessian += torch.diag(weights ** 2)
+        gradient += weights ** 2 * (x - centre)
+        return hessian.double(), gradient.double()
+
+    def _prior_weights(self, posed: bool, prior: float) -> torch.Tensor:
+        """(N,) the priors' weight per parameter (none on the heading and translation)."""
         joints = 3 * len(self.limb_free)
-        weights = torch.cat([(prior * self.SHAPE_PRIOR) / self.shape_std]
-                            + ([(prior * self.POSE_PRIOR) / self.pose_std,
-                                torch.full((joints,), prior * self.JOINT_PRIOR)] if posed else [])
-                            + [torch.zeros(4)])
-        if jacobian is None:
-            centre = torch.cat([self.shape_mean] + ([self.pose_mean, torch.zeros(joints)]
-                                                    if posed else []) + [torch.zeros(4)])
-            rows.append(weights * (x - centre))
+        return torch.cat([(prior * self.SHAPE_PRIOR) / self.shape_std]
+                         + ([(prior * self.POSE_PRIOR) / self.pose_std,
+                             torch.full((joints,), prior * self.JOINT_PRIOR)] if posed else [])
+                         + [torch.zeros(4)])
+
+    @torch.no_grad()
+    def _point_jacobian(self, x: torch.Tensor, posed: bool, index):
+        """(P, 3) model points and their (N, P, 3) derivatives by the flat parameters.
+
+        The shape columns by forward differences (one batched pass over the L codes); the
+        pose columns analytically: turning joint c by a small world rotation a moves every
+        point by a x (A_pc - S_pc j_c), where A_pc is the point's weighted sum of the
+        transforms of c and its descendants, S_pc their total weight and j_c the posed joint.
+        (Forward differences over all N = 120 parameters cost 29 ms per Jacobian at 2,500
+        points, this 6 ms.)"""
+        code, pose, heading, translation = self._unpack(x, posed)
+        turn = heading_matrices(heading)
+        steps = self.shape_std * 1e-3
+        coefficients = self.shape_decoder(torch.cat([code[None], code + torch.diag(steps)]))
+        slope = (coefficients[1:] - coefficients[:1]) / steps[:, None]  # (L, K)
+        points, heads = self.rest(coefficients[:1], index)  # (1, P, 3), (1, C, 3)
+        basis, _ = self.level_basis(index)
+        shape_points = (slope @ basis).unflatten(1, (-1, 3))  # (L, P, 3) rest-point slopes
+        columns = []
+        if posed:
+            m = self.pose_mean.numel()
+            rotations = self.pose_rotations(pose[None])  # (1, C, 3, 3)
+            world, shift = self.bone_transforms(heads, rotations)  # (1, C, 3, 3), (1, C, 3)
+            world, shift = world[0], shift[0]
+            weights = self.weights if index is None else self.weights[index]  # (P, C)
+            # skinning is linear in the rest points and heads for fixed rotations
+            shape_heads = (slope @ self.head_basis).unflatten(1, (-1, 3))  # (L, C, 3)
+            _, shape_shift = self.bone_transforms(shape_heads, rotations)  # (L, C, 3)
+            blended = torch.einsum("pc,cij->pij", weights, world)  # (P, 3, 3)
+            columns.append(torch.einsum("pij,lpj->lpi", blended, shape_points)
+                           + weights @ shape_shift)
+            # local rotations' right derivatives by the pose code, by forward differences
+            h = 1e-3
+            local = self.rotations(torch.cat([pose[None, :m], pose[:m] + h * torch.eye(m)]))
+            delta = local[:1].transpose(-1, -2) @ (local[1:] - local[:1]) / h  # (M, C, 3, 3)
+            eta = 0.5 * torch.stack([delta[..., 2, 1] - delta[..., 1, 2],
+                                     delta[..., 0, 2] - delta[..., 2, 0],
+                                     delta[..., 1, 0] - delta[..., 0, 1]], -1)  # (M, C, 3)
+            turns = roma.rotvec_to_rotmat(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
+            joints = (world @ heads[0, :, :, None])[..., 0] + shift  # (C, 3) posed joints
+            moved = torch.einsum("dij,pj->pdi", world, points[0]) + shift  # (P, C, 3)
+            weighted = weights[..., None] * moved
+            below = self.descendants  # (C, C): c's row marks c and its descendants
+            total = torch.einsum("cd,pdi->pci", below, weighted)  # (P, C, 3)
+            lever = total - (weights @ below.T)[..., None] * joints  # (P, C, 3)
+            # a x lever = -[lever]x a: one product per column kind
+            zero = torch.zeros_like(lever[..., 0])
+            skew = -torch.stack([zero, -lever[..., 2], lever[..., 1],
+                                 lever[..., 2], zero, -lever[..., 0],
+                                 -lever[..., 1], lever[..., 0], zero], -1).unflatten(-1, (3, 3))
+            # world axes: a code step turns joint c about W_c E_c^T eta, a step of its turn
+            # about W_c J_c (J_c the right Jacobian of the rotation vector)
+            code_axes = torch.einsum("cij,ckj,mck->mci", world, turns, eta)  # (M, C, 3)
+            flat = skew.permute(0, 2, 1, 3).flatten(2).flatten(0, 1)  # (P * 3, C * 3)
+            columns.append((code_axes.flatten(1) @ flat.T).unflatten(1, (-1, 3)))
+            turn_axes = world @ _right_jacobian(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
+            moved_by = torch.einsum("pcij,cjk->ckpi", skew, turn_axes)  # (C, 3, P, 3)
+            columns.append(moved_by.flatten(0, 1))
+            base = weighted.sum(1)  # (P, 3) skinned
         else:
-            rows.append(torch.diag(weights))
-        return torch.cat(rows, -1)
+            columns.append(shape_points)
+            base = points[0]
+        derivative = torch.cat(columns) @ turn.T  # (N - 4, P, 3) placed
+        placed = base @ turn.T + translation
+        spin = torch.stack([-(placed[:, 1] - translation[1]), placed[:, 0] - translation[0],
+                            torch.zeros(len(placed))], -1)  # d/d heading: e_z x (H p)
+        eye = torch.eye(3)[:, None].expand(3, len(placed), 3)
+        return placed, torch.cat([derivative, spin[None], eye])
+
+    @cached_property
+    def descendants(self) -> torch.Tensor:
+        """(C, C) 1 where column d is row c or below it in the canonical hierarchy."""
+        count = len(self.canonical_parent)
+        below = torch.eye(count)
+        for d, p in enumerate(self.canonical_parent):  # parents first
+            if p >= 0:
+                below[:, d] += below[:, p]
+        return below.clamp(max=1.0)
 
     @torch.no_grad()
     def _lm(self, state, index, pairs, prior) -> None:
@@ -624,18 +671,13 @@ class Fitter:
         one batched forward pass of the model at N + 1 parameter sets (forward differences):
         torch.func.jacfwd took 97 ms per call at 2,500 points, most of it vmap overhead."""
         x, posed = state["x"], state["posed"]
-        steps = self._steps(posed)
         r = self._residuals(self._points(x, posed, index), x, posed, pairs, prior)
         cost = float(r.pow(2).sum())
         damping = state["damping"]
         for _ in range(self.LM_STEPS):
-            batch = torch.cat([x[None], x + torch.diag(steps)])
-            model = self._points(batch, posed, index)  # (1 + N, P, 3)
-            derivative = (model[1:] - model[:1]) / steps[:, None, None]
-            jacobian = self._residuals(model[0], x, posed, pairs, prior, derivative)
-            # (N, N) in float32 (in float64 the conversion alone took a tenth of the fit)
-            hessian = (jacobian @ jacobian.T).double()  # the Jacobian here is (N, R)
-            gradient = (jacobian @ r).double()
+            model, derivative = self._point_jacobian(x, posed, index)  # (P, 3), (N, P, 3)
+            hessian, gradient = self._normal_equations(model, derivative, x, posed, pairs,
+                                                       prior)
             diagonal = torch.diag(hessian).clamp_min(1e-12)
             for _ in range(6):
                 step = torch.linalg.solve(hessian + torch.diag(damping * diagonal), -gradient)
@@ -651,8 +693,6 @@ class Fitter:
             else:
                 break
         state["x"], state["damping"] = x, damping
-
-    LIMB_SEARCH = True
 
     @torch.no_grad()
     def _limb_search(self, state: dict, target: "Target") -> None:
@@ -748,15 +788,17 @@ class Fitter:
 
 
 class _Pairs:
-    """One round's correspondences, gathered once: kept model points' mesh samples and normals
-    (model -> mesh) and kept mesh samples' model points and the model's normals there."""
+    """One round's correspondences, gathered once, component-major ((3, Q) arrays): kept model
+    points' indices with their mesh samples and normals (model -> mesh), and kept mesh
+    samples' model points with the samples and the model's normals there (mesh -> model)."""
 
-    def __init__(self, there, keep_there, back, keep_back, target, model_normals):
-        self.there, self.keep_there = there, torch.nonzero(keep_there)[:, 0]
-        self.there_points, self.there_normals = target.points[there], target.normals[there]
+    def __init__(self, there, keep_there, back, samples, target, model_normals):
+        self.keep_there = torch.nonzero(keep_there)[:, 0]
+        self.there_points = target.points[there].T.contiguous()
+        self.there_normals = target.normals[there].T.contiguous()
         self.back = back
-        self.back_points = target.points[keep_back]
-        self.back_normals = model_normals[back]
+        self.back_points = target.points[samples].T.contiguous()
+        self.back_normals = model_normals[back].T.contiguous()
 
 
 class Target:
@@ -776,31 +818,24 @@ class Target:
         """(B, P, 3) -> (B,) chamfer distances to a finer sample of the mesh."""
         return _chamfer(placed, self.medium)
 
-    def correspondences(self, model: torch.Tensor, trim: float,
-                        normals: torch.Tensor | None = None, index=None, agree: float = 0.3):
-        """Nearest mesh sample of each model point and nearest model point of each sample,
-        with masks that drop pairs farther than `trim` (parts missing from the mesh, or from
-        a coarse model, pull nothing) or, given the model's normals, facing apart (an arm
-        against the chest)."""
+    def correspondences(self, model: torch.Tensor, trim: float, normals: torch.Tensor,
+                        index=None, back_count: int | None = None, agree: float = 0.3):
+        """Nearest mesh sample of each model point and nearest model point of each of about
+        `back_count` samples (every k-th), with masks that drop pairs farther than `trim`
+        (parts missing from the mesh, or from a coarse model, pull nothing) or facing apart
+        by the model's normals (an arm against the chest)."""
         detached = model.detach().numpy()
         distance, there = self.tree.query(detached)
         there = torch.from_numpy(there)
         keep_there = torch.from_numpy(distance < trim)
-        distance, back = cKDTree(detached).query(self.points.numpy())
+        keep_there &= (normals * self.normals[there]).sum(-1) > agree
+        stride = max(1, len(self.points) // back_count) if back_count else 1
+        samples = torch.arange(0, len(self.points), stride)
+        distance, back = cKDTree(detached).query(self.points[samples].numpy())
         back = torch.from_numpy(back)
         keep_back = torch.from_numpy(distance < trim)
-        if normals is not None:
-            keep_there &= (normals * self.normals[there]).sum(-1) > agree
-            keep_back &= (normals[back] * self.normals).sum(-1) > agree
-        return there, keep_there, back, keep_back
-
-    def fixed_loss(self, model, fixed):
-        there, keep_there, back, keep_back = fixed
-        offset = model - self.points[there]
-        plane = (offset * self.normals[there]).sum(-1)
-        loss_there = (plane ** 2 + 0.1 * (offset ** 2).sum(-1))[keep_there].mean()
-        loss_back = ((self.points - model[back]) ** 2).sum(-1)[keep_back].sum()
-        return (loss_there + loss_back / max(int(keep_back.sum()), 1)) * 1e4  # cm^2
+        keep_back &= (normals[back] * self.normals[samples]).sum(-1) > agree
+        return there, keep_there, back[keep_back], samples[keep_back]
 
 
 class KnownTarget(Target):
@@ -819,17 +854,31 @@ class KnownTarget(Target):
     def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.medium).norm(dim=-1).mean(1)
 
-    def correspondences(self, model, trim, normals=None, index=None, agree: float = 0.3):
+    def correspondences(self, model, trim, normals, index=None, back_count=None,
+                        agree: float = 0.3):
         there = torch.arange(len(self.points)) if index is None else index
-        keep = torch.ones(len(there), dtype=torch.bool)
-        return (there, keep, torch.zeros(len(self.points), dtype=torch.long),
-                torch.zeros(len(self.points), dtype=torch.bool))
+        none = torch.zeros(0, dtype=torch.long)
+        return there, torch.ones(len(there), dtype=torch.bool), none, none
 
 
 def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B, P, 3) against (Q, 3): mean nearest distances both ways, (B,)."""
     distance = torch.cdist(a, b.expand(len(a), -1, -1))
     return distance.amin(2).mean(1) + distance.amin(1).mean(1)
+
+
+def _right_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3) right Jacobians of the exponential map:
+    exp(r + e) = exp(r) exp(J e) to first order."""
+    theta = rotvec.norm(dim=-1, keepdim=True)[..., None].clamp_min(1e-8)
+    zero = torch.zeros_like(rotvec[..., 0])
+    skew = torch.stack([zero, -rotvec[..., 2], rotvec[..., 1], rotvec[..., 2], zero,
+                        -rotvec[..., 0], -rotvec[..., 1], rotvec[..., 0], zero],
+                       -1).unflatten(-1, (3, 3))
+    small = theta < 1e-4
+    a = torch.where(small, 0.5, (1 - torch.cos(theta)) / theta ** 2)
+    b = torch.where(small, 1.0 / 6.0, (theta - torch.sin(theta)) / theta ** 3)
+    return torch.eye(3) - a * skew + b * skew @ skew
 
 
 def _cluster_medoids(points: np.ndarray, count: int, seed: int) -> np.ndarray:
@@ -839,15 +888,6 @@ def _cluster_medoids(points: np.ndarray, count: int, seed: int) -> np.ndarray:
 
     centres, _ = kmeans2(points.astype(np.float64), count, minit="++", seed=seed)
     return np.unique(cKDTree(points).query(centres)[1])
-
-
-def _farthest(points: np.ndarray, count: int) -> np.ndarray:
-    chosen = [0]
-    distance = ((points - points[0]) ** 2).sum(1)
-    for _ in range(count - 1):
-        chosen.append(int(np.argmax(distance)))
-        distance = np.minimum(distance, ((points - points[chosen[-1]]) ** 2).sum(1))
-    return np.array(chosen)
 
 
 def _frozen_copy(module: torch.nn.Module) -> torch.nn.Module:

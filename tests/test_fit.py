@@ -183,11 +183,27 @@ def test_a_non_human_mesh_is_refused(fitter):
 def test_a_placed_template_body_is_moved_into_the_rest_frame(humans, fitter):
     truth, _, _ = body(humans, 14, False)
     np.testing.assert_array_equal(fitter.to_rest_frame(truth), truth.astype(np.float32))
-    moved = fitter.to_rest_frame(truth + np.array([0.3, -0.2, 0.9]))  # from 1 m away
-    _, errors = humans.reconstruct_shapes(torch.from_numpy(moved)[None])
-    assert float(errors["mean_mm"][0]) < 5.0  # the encoder reads it as well as in its frame
-    # The frame itself is found to a few centimetres (it is no fixed point of the body).
-    assert np.linalg.norm(moved - truth, axis=1).mean() * 1000.0 < 60.0
+    for shift in ([0.3, -0.2, 0.9], [0.0, 0.0, -truth[:, 2].min()]):  # 1 m away; grounded
+        moved = fitter.to_rest_frame(truth + np.array(shift))
+        _, errors = humans.reconstruct_shapes(torch.from_numpy(moved)[None])
+        assert float(errors["mean_mm"][0]) < 1.0  # the encoder reads it as in its frame
+        # A decoded body lies in the PCA span only in its frame: the frame is found exactly.
+        assert np.linalg.norm(moved - truth, axis=1).max() * 1000.0 < 0.1
+    noisy = truth + np.random.default_rng(0).normal(0, 0.001, truth.shape)  # a 1 mm scan
+    moved = fitter.to_rest_frame(noisy - np.array([0.0, 0.0, noisy[:, 2].min()]))
+    assert np.linalg.norm((moved - noisy).mean(0)) * 1000.0 < 2.0
+
+
+def test_a_posed_template_order_body_is_fitted_exactly(humans, fitter):
+    """A skinned file of the template (correspondences known): shape and pose come back."""
+    seed = upright_seeds(humans, 1, start=20_000)[0]
+    truth, surface, quats = body(humans, seed, True)
+    result = fitter.fit(surface, humans.faces.numpy(), pose=True, template_order=True,
+                        seconds=FIT_SECONDS)
+    rest = humans.decode_shapes(result.shape_code).rest_vertices[0].numpy()
+    assert shape_error_mm(rest, truth) < 2.0, shape_error_mm(rest, truth)
+    assert pose_error_deg(result, quats) < 1.0, pose_error_deg(result, quats)
+    assert result.seconds < FIT_SECONDS
 
 
 # --- fitting: the full matrix (slow) -----------------------------------------------------
@@ -209,8 +225,6 @@ def test_rest_bodies_of_any_mesh(humans, fitter, kind, up, unit):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="posed fits miss the targets: see the issue's closing note for the "
-                          "measured errors", strict=False)
 @pytest.mark.parametrize("kind", ["shuffled", "decimated", "noisy+cut"])
 @pytest.mark.parametrize("index", range(3))
 def test_posed_bodies_of_any_mesh(humans, fitter, kind, index):
@@ -222,6 +236,7 @@ def test_posed_bodies_of_any_mesh(humans, fitter, kind, index):
     assert result.quats is not None
     assert shape_error_mm(rest, truth) <= SHAPE_MM, shape_error_mm(rest, truth)
     assert pose_error_deg(result, quats) <= POSE_DEG, pose_error_deg(result, quats)
+    assert result.seconds <= FIT_SECONDS + 0.1, result.seconds
 
 
 # --- through the service -----------------------------------------------------------------
