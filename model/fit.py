@@ -3,15 +3,16 @@
 A mesh from another tool or a scan shares neither the template's topology nor its vertex order,
 so its code cannot come from the encoder: it is found by optimisation instead. The model is the
 decoded body (shape code -> PCA coefficients -> vertices, bone heads), skinned with a decoded
-pose (pose code -> joint rotations), turned about the vertical by a heading and moved by a
-translation. The loss is a symmetric point-to-surface distance between the model's vertices and
-points sampled on the mesh (nearest neighbours from k-d trees, point-to-plane towards the mesh),
-plus priors: on the whitened shape coefficients, and on the pose code against the codes the
-pose generator draws. With the pose fixed the body is affine in the shape coefficients, so each
-round solves the shape (and translation) by linear least squares, then takes gradient steps on
-the pose and heading; the shape code is the one whose decoding is nearest the solved
-coefficients. It runs coarse to fine (250, 800 and 2,500 template vertices) within a time
-bound, from the best few of 65 starting poses x 8 headings, and is measured on all vertices.
+pose (pose code -> joint rotations, each turned a little further by its own rotation vector),
+turned about the vertical by a heading and moved by a translation. The loss is a symmetric
+point-to-plane distance between the model's vertices and points sampled on the mesh (nearest
+neighbours from k-d trees, plus a little point-to-point), with priors on the shape and pose
+codes (against the codes the generators draw) and on the turns. Each round fixes the
+correspondences and takes Levenberg-Marquardt steps on all the parameters at once (analytic
+Jacobian of the pose, normal equations summed per model point). It runs coarse to fine (120,
+250, 800 and 2,500 template vertices) within a CPU-time bound, from the best few of 65 typical
+poses x 8 headings, with a search that swaps each limb for the candidates' after the starts,
+and is measured on all vertices (bench/fit.py: docs/evaluation.md).
 
 Axes and units are found from the body before fitting: the up axis is its long one among Y and Z
 and the unit is the one that makes it between 0.4 and 2.6 m across; evidence that points nowhere
@@ -252,7 +253,6 @@ class Fitter:
         # Gathered now, not in the first fit: it cost that fit 0.7 s of its 2 s bound.
         for index in self.subsets:
             self.level_basis(index)
-        _ = self.orthonormal_basis  # and this (0.35 s)
 
     def _collapse_rig(self, humans: HumanModel) -> None:
         """Only the canonical joints rotate, so every other bone moves with its nearest
@@ -312,9 +312,8 @@ class Fitter:
 
     @cached_property
     def orthonormal_basis(self) -> torch.Tensor:
-        """(K, V * 3) the shape basis with orthonormal rows, float64."""
-        q, _ = torch.linalg.qr(self.basis.flatten(1).double().T)
-        return q.T.contiguous()
+        """(K, V * 3) the shape basis (orthonormal rows, the bundle's PCA), float64."""
+        return self.humans.net.shape_ae.basis.detach().cpu().double()
 
     @cached_property
     def subsets(self) -> list[torch.Tensor | None]:
@@ -458,6 +457,8 @@ class Fitter:
                          cpu_clock() - start, time.perf_counter() - wall, rounds, timed_out)
 
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
+    # The prior loosens as the fit settles. On the 9 posed cases at a 6 s bound, 3, 3 and 4
+    # rounds with the prior at 1.0 to the end gave 8.5 mm and 4.2 degrees; these 5.8 and 2.4.
     START = (0, 2, 0.25, 4.0)
     SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.5))
     START_SHARE = 0.3  # of the time bound for the starts
@@ -468,7 +469,7 @@ class Fitter:
     POINT_WEIGHT = 0.1  # point-to-point beside point-to-plane (squared residual's share)
     LM_STEPS = 2  # Levenberg-Marquardt steps per correspondence round
     KNOWN_PRIOR = 0.1  # the priors' scale when the correspondences are known
-    BACK_RATIO = 2.0
+    BACK_RATIO = 2.0  # mesh samples per model point in the mesh -> model direction
 
     def _unpack(self, x: torch.Tensor, posed: bool):
         """Flat parameters (..., N) -> shape codes (..., L), pose parameters (..., M + 3C) or
@@ -667,9 +668,10 @@ class Fitter:
 
     @torch.no_grad()
     def _lm(self, state, index, pairs, prior) -> None:
-        """Levenberg-Marquardt steps with the correspondences fixed. The Jacobian comes from
-        one batched forward pass of the model at N + 1 parameter sets (forward differences):
-        torch.func.jacfwd took 97 ms per call at 2,500 points, most of it vmap overhead."""
+        """Levenberg-Marquardt steps with the correspondences fixed (Marquardt's diagonal
+        scaling; a step that does not lower the loss raises the damping and is retried).
+        torch.func.jacfwd took 97 ms per Jacobian at 2,500 points, most of it vmap overhead;
+        forward differences in one batched pass 29 ms; `_point_jacobian` 17 ms."""
         x, posed = state["x"], state["posed"]
         r = self._residuals(self._points(x, posed, index), x, posed, pairs, prior)
         cost = float(r.pow(2).sum())
