@@ -68,11 +68,12 @@ def variant_class(spec: str):
     return name, type(f"Fitter_{name}", (current_fit.Fitter,), overrides)
 
 
-def cases(humans: HumanModel, which: str) -> list[tuple[str, int, bool]]:
+def cases(humans: HumanModel, which: str, start: int = 20_000,
+          count: int = 3) -> list[tuple[str, int, bool]]:
     out = []
     if which in ("posed", "all"):
         for kind in POSED_KINDS:
-            out += [(kind, seed, True) for seed in upright_seeds(humans, 3, start=20_000)]
+            out += [(kind, seed, True) for seed in upright_seeds(humans, count, start=start)]
     if which in ("rest", "all"):
         out += [(kind, 20 + i, False) for i, kind in enumerate(REST_KINDS)]
     return out
@@ -86,6 +87,10 @@ def main() -> None:
     parser.add_argument("--variant", action="append", default=[],
                         help="NAME:ATTR=VALUE;... the current Fitter with attributes changed")
     parser.add_argument("--cases", choices=["posed", "rest", "all"], default="all")
+    parser.add_argument("--pose-seeds", type=int, default=20_000,
+                        help="the first seed searched for upright posed bodies (the tests': "
+                             "20000; others check that the fit is not tuned to those)")
+    parser.add_argument("--bodies", type=int, default=3, help="posed bodies per kind")
     args = parser.parse_args()
     torch.set_num_threads(1)  # as the service runs (DSPP_TORCH_THREADS=1)
 
@@ -102,7 +107,7 @@ def main() -> None:
     header = f"{'case':34s}" + "".join(f" | {name[:22]:>22s}" for name, _, _ in fitters)
     print(header + "\n" + " " * 34 + " | mm    deg   surf  cpu s" * len(fitters))
     totals = {name: [] for name, _, _ in fitters}
-    for kind, seed, posed in cases(humans, args.cases):
+    for kind, seed, posed in cases(humans, args.cases, args.pose_seeds, args.bodies):
         truth, surface, quats = body(humans, seed, posed)
         vertices, faces = remesh(surface, humans.faces.numpy(), kind, seed)
         posted = to_file(vertices, "y", "cm")
