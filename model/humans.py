@@ -1,8 +1,15 @@
 """Humans from a bundle: sample, decode, encode, interpolate and pose. No HTTP here.
 
 Noise is drawn on the CPU from a generator seeded per sample (sample i of a request with seed s
-uses seed s + i), so a seed gives the same human alone or in a batch (to float rounding: batched
-matrix products may differ in the last bit), on any device.
+uses seed s + i), so a seed gives the same human alone or in a batch, on any device.
+
+Batch invariance: every network and basis product runs on blocks of exactly `ROWS` rows (the
+last block padded with zeros), so a row's bits never depend on what else is in the batch. The
+CPU's BLAS (MKL) picks its kernel by the row count: a row came out different at batch 1 than
+at 2-10, and different again from 11 rows up, but a fixed block shape gives the same bits at
+every position (tests/test_batching.py checks every batch size 1-64). 8 rows cost about what
+1 does: the (128, 41,154) basis product reads 21 MB whatever the rows (1.0-1.6 ms at 1 or 8
+rows, 18 ms at 64 in one block on this 2-core machine; 8 blocks of 8: about 12 ms).
 
 A bundle trained with pose categories (`ModelConfig.pose_categories` > 0) draws a pose for a
 category; asked for several, each sample's category is drawn from its own seed's stream, after
@@ -23,6 +30,21 @@ from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
+MEASURES = ("height_m", "waist_m", "mass_kg")
+ROWS = 8  # the fixed block shape of every batched product (see the module docstring)
+
+
+def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor
+              ) -> tuple[torch.Tensor, ...]:
+    """`function` over blocks of exactly ROWS rows of `inputs` (the last block padded with
+    zeros), its outputs' rows concatenated and cut back to the batch: batch-invariant bits."""
+    count = len(inputs[0])
+    padded = -(-count // ROWS) * ROWS
+    if padded != count:
+        inputs = tuple(torch.cat([x, x.new_zeros((padded - count, *x.shape[1:]))]) for x in inputs)
+    blocks = [function(*(x[start:start + ROWS] for x in inputs))
+              for start in range(0, padded, ROWS)]
+    return tuple(torch.cat(parts)[:count] for parts in zip(*blocks, strict=True))
 
 
 def no_timer(network: str, op: str) -> contextlib.AbstractContextManager:
@@ -101,21 +123,26 @@ class HumanModel:
 
     # --- noise and codes -------------------------------------------------------------------
 
-    def noise(self, seeds: list[int], size: int, truncation: float, offset: int = 0):
-        """(B, size) z ~ N(0, I) * truncation, one CPU generator per seed."""
+    def noise(self, seeds: list[int], size: int, truncation: float | list[float],
+              offset: int = 0) -> torch.Tensor:
+        """(B, size) z ~ N(0, I) * truncation (one number, or one per seed), one CPU generator
+        per seed."""
         rows = []
+        generator = torch.Generator()
         for seed in seeds:
-            generator = torch.Generator().manual_seed(seed)
+            generator.manual_seed(seed)
             if offset:
                 torch.randn(offset, generator=generator)
             rows.append(torch.randn(size, generator=generator))
-        return (torch.stack(rows) * truncation).to(self.device)
+        scale = torch.as_tensor(truncation, dtype=torch.float32)
+        return (torch.stack(rows) * (scale[:, None] if scale.dim() else scale)).to(self.device)
 
     @torch.no_grad()
-    def shape_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0) -> torch.Tensor:
+    def shape_codes_from_seeds(self, seeds: list[int],
+                               truncation: float | list[float] = 1.0) -> torch.Tensor:
         z = self.noise(seeds, self.config.shape_noise, truncation)
         with self.timer("shape", "sample"):
-            return self.net.shape_gen(z)
+            return in_blocks(lambda z: (self.net.shape_gen(z),), z)[0]
 
     def resolve_categories(self, names: list[str] | None) -> list[str] | None:
         """The categories a request draws poses from: the named ones (checked), or the everyday
@@ -152,35 +179,53 @@ class HumanModel:
         return labels
 
     @torch.no_grad()
-    def pose_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0,
-                              categories: list[str] | None = None) -> torch.Tensor:
+    def pose_codes_from_seeds(self, seeds: list[int], truncation: float | list[float] = 1.0,
+                              categories: list[str] | None = None,
+                              per_seed: list[list[str] | None] | None = None) -> torch.Tensor:
         """(B, pose_latent) codes. `categories`: the pose categories to draw from (a
-        conditional bundle; the everyday ones when None); see `category_labels`."""
+        conditional bundle; the everyday ones when None), or `per_seed` such lists (a batch of
+        several requests); see `category_labels`."""
         # The pose noise follows the shape noise in each seed's stream.
         z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
-        names = self.resolve_categories(categories)
+        per_seed = per_seed if per_seed is not None else [categories] * len(seeds)
+        resolved = {}
+        for names in per_seed:
+            key = None if names is None else tuple(names)
+            if key not in resolved:
+                resolved[key] = self.resolve_categories(names)
         with self.timer("pose", "sample"):
-            if names is None:
-                return self.net.pose_gen(z)
-            labels = [self.categories.names.index(n) for n in self.category_labels(seeds, names)]
-            return self.net.pose_gen(z, torch.tensor(labels, device=self.device))
+            if not self.conditional:
+                return in_blocks(lambda z: (self.net.pose_gen(z),), z)[0]
+            labels = []
+            for seed, names in zip(seeds, per_seed, strict=True):
+                [label] = self.category_labels([seed], resolved[None if names is None
+                                                               else tuple(names)])
+                labels.append(self.categories.names.index(label))
+            labels = torch.tensor(labels, device=self.device)
+            return in_blocks(lambda z, labels: (self.net.pose_gen(z, labels),), z, labels)[0]
 
     # --- decoding --------------------------------------------------------------------------
 
     @torch.no_grad()
     def decode_shapes(self, codes: torch.Tensor) -> Shapes:
         codes = codes.to(self.device, torch.float32)
-        with self.timer("shape", "decode"):
+
+        def decode(codes):
             coefficients = self.net.shape_ae.decoder(codes)
             vertices = self.net.shape_ae.unproject(coefficients)
-            heads = torch.addmm(self.head_mean, coefficients, self.head_basis).unflatten(1, (-1, 3))
-        return Shapes(codes, vertices, heads, self.measure(vertices))
+            heads = torch.addmm(self.head_mean, coefficients, self.head_basis)
+            measures = self.measure(vertices)
+            return vertices, heads.unflatten(1, (-1, 3)), *(measures[k] for k in MEASURES)
+
+        with self.timer("shape", "decode"):
+            vertices, heads, *measures = in_blocks(decode, codes)
+        return Shapes(codes, vertices, heads, dict(zip(MEASURES, measures, strict=True)))
 
     @torch.no_grad()
     def decode_poses(self, codes: torch.Tensor) -> Poses:
         codes = codes.to(self.device, torch.float32)
         with self.timer("pose", "decode"):
-            quats = matrix_to_quat(self.net.pose_ae.decode(codes))
+            [quats] = in_blocks(lambda c: (matrix_to_quat(self.net.pose_ae.decode(c)),), codes)
         return Poses(codes, quats)
 
     @cached_property

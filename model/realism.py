@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from model import geometry
+
 # --- distribution metrics --------------------------------------------------------------------
 
 def knn_radii(points: torch.Tensor, k: int) -> torch.Tensor:
@@ -125,14 +127,12 @@ def distribution_metrics(real: torch.Tensor, fake: torch.Tensor, k: int,
 # --- shape plausibility ----------------------------------------------------------------------
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(B, V, 3) area-weighted unit vertex normals."""
-    corners = vertices[:, faces]  # (B, F, 3, 3)
-    face_normals = torch.cross(corners[:, :, 1] - corners[:, :, 0],
-                               corners[:, :, 2] - corners[:, :, 0], dim=-1)
-    normals = torch.zeros_like(vertices)
-    for corner in range(3):
-        normals.index_add_(1, faces[:, corner], face_normals)
-    return torch.nn.functional.normalize(normals, dim=-1)
+    """(B, V, 3) area-weighted unit vertex normals (`model.geometry.vertex_normals`; zero
+    where a vertex has no area)."""
+    normals = geometry.vertex_normals(vertices.detach().cpu().numpy(),
+                                      np.ascontiguousarray(faces.cpu().numpy().T),
+                                      degenerate=(0.0, 0.0, 0.0))
+    return torch.from_numpy(normals).to(vertices.device)
 
 
 def umbrella_operator(faces: torch.Tensor, vertex_count: int) -> torch.Tensor:

@@ -25,6 +25,8 @@ import numpy as np
 import orjson
 import scipy.sparse
 
+from model.geometry import corner_incidence
+from model.geometry import vertex_normals as _vertex_normals
 from model.rig import CANONICAL_JOINTS
 from model.skinning import dense_weights, humanoid_map, humanoid_skeleton
 
@@ -405,36 +407,11 @@ def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_q
 
 # ---- per-body geometry ----------------------------------------------------------------------
 
-def corner_incidence(corners: np.ndarray, vertex_count: int) -> scipy.sparse.csr_matrix:
-    """The (V, F) float64 matrix with a 1 where a vertex is a corner of a face."""
-    faces = np.tile(np.arange(corners.shape[1]), 3)
-    ones = np.ones(corners.size)
-    return scipy.sparse.csr_matrix((ones, (corners.reshape(-1), faces)),
-                                   shape=(vertex_count, corners.shape[1]))
-
-
 def vertex_normals(vertices: np.ndarray, template: GlbTemplate) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) float32 of the template topology (so seam
-    copies share their vertex's normal); +Y where a vertex has no area.
-
-    Per-coordinate (3, F) planes of face normals, summed onto the vertices by the sparse
-    incidence matrix in float64 (in face order, as np.bincount did: the same bits, faster).
-    Normalised in float64, so that the float32 normals are unit to ~1e-7.
-    """
-    planes = np.take(np.ascontiguousarray(vertices.T), template.corners, axis=1)  # (3, 3, F)
-    u, w = planes[:, 1] - planes[:, 0], planes[:, 2] - planes[:, 0]
-    faces = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
-    count = template.vertex_count
-    sums = [template.incidence @ n.astype(np.float64) for n in faces]
-    length = np.sqrt(sums[0] * sums[0] + sums[1] * sums[1] + sums[2] * sums[2])
-    area = length > 1e-30
-    inverse = np.divide(1.0, length, out=np.zeros_like(length), where=area)
-    normals = np.empty((count, 3), dtype=np.float32)
-    for c in range(3):
-        normals[:, c] = sums[c] * inverse
-    if not area.all():
-        normals[~area] = (0.0, 1.0, 0.0)
-    return normals
+    """Unit vertex normals, float32, of (V, 3) or (B, V, 3) glTF-axes bodies of the template
+    topology (seam copies share their vertex's normal); +Y where a vertex has no area. A batch
+    is one sparse product (`model.geometry.vertex_normals`), with the bits of one body alone."""
+    return _vertex_normals(vertices, template.corners, template.incidence)
 
 
 def quat_matrices(q: np.ndarray) -> np.ndarray:
@@ -452,29 +429,42 @@ def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarra
     """The skinned body (V, 3), glTF axes, root left in place, with the file's weights
     (`skin_matrix`, default the 8 largest). `rotations` are the (C, 3, 3) local rotations of the
     canonical joints (every other bone keeps its rest orientation relative to its parent).
+    Leading batch axes (B, V, 3), (B, J, 3), (B, C, 3, 3) pose a batch at once."""
+    single = np.ndim(vertices) == 2
+    if single:
+        vertices, heads, rotations = vertices[None], heads[None], rotations[None]
+    out = _posed_batch(template, np.asarray(vertices), np.asarray(heads, dtype=np.float64),
+                       np.asarray(rotations, dtype=np.float64), skin_matrix)
+    return out[0] if single else out
 
-    Forward kinematics over the canonical joints only, then each vertex's blended (3, 4)
-    transform through the sparse (V, J) weights: ~2.5 influences per vertex, in C.
-    """
-    world = np.empty((len(rotations) + 1, 3, 3))
-    world[-1] = np.eye(3)
-    world[template.canonical_roots] = rotations[template.canonical_roots]
+
+def _posed_batch(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
+                 rotations: np.ndarray, skin_matrix=None) -> np.ndarray:
+    """Forward kinematics over the canonical joints only, then each vertex's blended (3, 4)
+    transform through the sparse (V, J) weights (~2.5 influences per vertex, in C), for the
+    whole batch in one sparse product over (J, 12B) columns."""
+    batch = len(vertices)
+    world = np.empty((batch, rotations.shape[1] + 1, 3, 3))
+    world[:, -1] = np.eye(3)
+    world[:, template.canonical_roots] = rotations[:, template.canonical_roots]
     for joints, parents in template.canonical_levels:
-        world[joints] = world[parents] @ rotations[joints]
-    bone_world = world[template.turns_with]  # (J, 3, 3)
-    steps = np.einsum("jab,jb->ja", bone_world[np.maximum(template.parents, 0)],
-                      heads - heads[np.maximum(template.parents, 0)])
-    steps[template.root] = heads[template.root]
-    posed = template.path @ steps
-    affine = np.empty((template.bone_count, 3, 4))  # x -> R_j x + (posed_j - R_j head_j)
-    affine[:, :, :3] = bone_world
-    affine[:, :, 3] = posed - np.einsum("jab,jb->ja", bone_world, heads)
+        world[:, joints] = world[:, parents] @ rotations[:, joints]
+    bone_world = world[:, template.turns_with]  # (B, J, 3, 3)
+    parents = np.maximum(template.parents, 0)
+    steps = np.einsum("bjac,bjc->bja", bone_world[:, parents], heads - heads[:, parents])
+    steps[:, template.root] = heads[:, template.root]
+    posed = np.einsum("kj,bjc->bkc", template.path, steps)  # (B, J, 3)
+    affine = np.empty((template.bone_count, batch, 3, 4))  # x -> R_j x + (posed_j - R_j head_j)
+    affine[..., :3] = bone_world.transpose(1, 0, 2, 3)
+    affine[..., 3] = (posed - np.einsum("bjac,bjc->bja", bone_world, heads)).transpose(1, 0, 2)
     weights = template.skin_matrix if skin_matrix is None else skin_matrix
-    rows = np.ascontiguousarray((weights @ affine.reshape(-1, 12)).T)  # (12, V) planes
-    x, y, z = np.ascontiguousarray(vertices.T, dtype=np.float64)
-    out = np.empty((len(vertices), 3))
+    rows = weights @ affine.reshape(template.bone_count, -1)  # (V, B * 12)
+    rows = np.ascontiguousarray(rows.reshape(-1, batch, 12).transpose(1, 2, 0))  # (B, 12, V)
+    x, y, z = np.ascontiguousarray(vertices.transpose(2, 0, 1), dtype=np.float64)  # (B, V)
+    out = np.empty((batch, vertices.shape[1], 3))
     for a in range(3):  # planes, not einsum over (V, 3, 4): a third of the time
-        out[:, a] = rows[4 * a] * x + rows[4 * a + 1] * y + rows[4 * a + 2] * z + rows[4 * a + 3]
+        out[..., a] = (rows[:, 4 * a] * x + rows[:, 4 * a + 1] * y + rows[:, 4 * a + 2] * z
+                       + rows[:, 4 * a + 3])
     return out
 
 
@@ -531,14 +521,16 @@ def quantize_normals(normals: np.ndarray) -> np.ndarray:
     return quantized
 
 
-def quantize_weights(weights: np.ndarray) -> np.ndarray:
-    """(N, K) weights summing to one -> uint8 normalized rows summing to exactly 255 (largest
-    remainders round up), as the validator asks of quantized weights."""
-    scaled = weights.astype(np.float64) * 255.0
+def quantize_weights(weights: np.ndarray, dtype=np.uint8) -> np.ndarray:
+    """(N, K) weights summing to one -> normalized unsigned integers (`dtype` uint8 or uint16)
+    whose rows sum to exactly the type's maximum (largest remainders round up), as the
+    validator asks of normalized weights."""
+    top = np.iinfo(dtype).max
+    scaled = weights.astype(np.float64) * top
     low = np.floor(scaled)
-    deficit = (255 - low.sum(1)).astype(np.int64)
+    deficit = (top - low.sum(1)).astype(np.int64)
     rank = np.argsort(np.argsort(-(scaled - low), axis=1, kind="stable"), axis=1)
-    return (low + (rank < deficit[:, None])).astype(np.uint8)
+    return (low + (rank < deficit[:, None])).astype(dtype)
 
 
 # ---- the GLB container ----------------------------------------------------------------------
@@ -715,23 +707,24 @@ class _Primitives:
                 attributes[f"JOINTS_{k // 4}"] = builder.accessor(
                     np.ascontiguousarray(joints[:, k:k + 4]), _ARRAY_BUFFER)
                 attributes[f"WEIGHTS_{k // 4}"] = builder.accessor(
-                    np.ascontiguousarray(weights[:, k:k + 4]), _ARRAY_BUFFER,
-                    normalized=self.quantized)
+                    np.ascontiguousarray(weights[:, k:k + 4]), _ARRAY_BUFFER, normalized=True)
         self.shared = {"attributes": attributes,
                        "indices": builder.accessor(_index_array(order.indices, len(order.vertex)),
                                                    _ELEMENT_ARRAY_BUFFER)}
 
     def _skin_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """JOINTS and WEIGHTS per glTF vertex, built once per template and options."""
+        """JOINTS and WEIGHTS per glTF vertex, built once per template and options. Weights
+        are normalized unsigned integers (core glTF): 8 bits when quantized or Draco, else 16
+        (steps of 1.5e-5; float32 weights took 477 kB of a 1.1 MB human, uint16 238 kB)."""
         skin, vertex = self.skin, self.order.vertex
-        key = (id(skin), id(self.order), self.quantized or self.compress == "draco")
+        small = self.quantized or self.compress == "draco"
+        key = (id(skin), id(self.order), small)
         cache = self.template._shared
         if key not in cache:
             joint_dtype = np.uint8 if len(skin.bones) <= 2**8 else np.uint16
             joints, weights = skin.joints[vertex], skin.weights[vertex]
-            if key[2]:
-                weights = quantize_weights(weights)
-                joints = np.where(weights > 0, joints, 0)
+            weights = quantize_weights(weights, np.uint8 if small else np.uint16)
+            joints = np.where(weights > 0, joints, 0)
             cache[key] = joints.astype(joint_dtype), weights
         return cache[key]
 
@@ -816,25 +809,35 @@ class _Primitives:
 
 # ---- files ----------------------------------------------------------------------------------
 
-def _pose(template: GlbTemplate, skin: Skin, body: HumanGeometry):
-    """glTF-axes rest vertices, heads, per-exported-bone quaternions, and the posed body."""
-    rest = to_gltf_axes(_check(body.rest_vertices, (template.vertex_count, 3), "vertices"))
-    if body.bone_heads is None:
+def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
+    """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`."""
+    if any(getattr(body, name) is None for body in bodies):
         raise ValueError("a human needs its rest bone heads")
-    heads = to_gltf_axes(_check(body.bone_heads, (template.bone_count, 3),
-                                "bone_heads")).astype(np.float64)
-    quats = np.zeros((len(skin.bones), 4))
-    quats[:, 3] = 1.0
-    if body.pose_quats is not None:
-        pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
-        quats[skin.canonical] = quats_to_gltf(pose)
-    posed = posed_vertices(template, rest, heads, quat_matrices(quats[skin.canonical]),
-                           skin.skin_matrix)
+    what = "vertices" if name == "rest_vertices" else name
+    return np.stack([_check(getattr(body, name), shape, what) for body in bodies])
+
+
+def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
+    """For the whole batch: glTF-axes rest vertices (B, V, 3), heads (B, J, 3), per-exported-
+    bone quaternions (B, bones, 4), and the posed bodies (B, V, 3)."""
+    rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
+    heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
+    quats = np.zeros((len(bodies), len(skin.bones), 4))
+    quats[..., 3] = 1.0
+    for i, body in enumerate(bodies):
+        if body.pose_quats is not None:
+            pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
+            quats[i, skin.canonical] = quats_to_gltf(pose)
+    rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
+        len(bodies), -1, 3, 3)
+    posed = posed_vertices(template, rest, heads, rotations, skin.skin_matrix)
     return rest, heads, quats, posed
 
 
-def _footprint(points: np.ndarray) -> list[float]:
-    return [points[:, 0].min(), points[:, 0].max(), points[:, 2].min(), points[:, 2].max()]
+def _footprints(points: np.ndarray) -> np.ndarray:
+    """(B, 4) [x_min, x_max, z_min, z_max] of (B, V, 3) bodies."""
+    x, z = points[..., 0], points[..., 2]
+    return np.stack([x.min(1), x.max(1), z.min(1), z.max(1)], axis=1)
 
 
 def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
@@ -846,27 +849,29 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     node holding the root of its own skeleton and the body's place (so Blender makes one
     armature per body). With several bodies, node names get an `h{i}_` prefix. The per-template
     arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
+    Normals, posing, bounds and bone heads are computed for all bodies at once.
     """
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
     order = template.vertex_order(options.compress)
-    posed = [_pose(template, skin, body) for body in bodies]
-    bounds = np.array([_footprint(p[3]) for p in posed])
-    offsets = layout_offsets(bounds, options.layout)
+    rest, heads, quats, posed = _poses(template, skin, bodies)
+    offsets = layout_offsets(_footprints(posed), options.layout)
+    lowest = posed[..., 1].min(1)
+    normals = vertex_normals(rest, template)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
-    for i, (body, (rest, heads, quats, body_posed)) in enumerate(zip(bodies, posed)):
+    for i, body in enumerate(bodies):
         prefix = f"h{i}_" if len(bodies) > 1 else ""
-        placement = (offsets[i, 0], -float(body_posed[:, 1].min()), offsets[i, 1])
-        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
-        _add_human(builder, skin, body, prefix, placement, rest, heads, quats, primitive,
+        placement = (offsets[i, 0], -float(lowest[i]), offsets[i, 1])
+        primitive, dequantize = primitives.add(rest[i], normals[i])
+        _add_human(builder, skin, body, prefix, placement, heads[i], quats[i], primitive,
                    dequantize, nodes, meshes, skins, scene)
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
                         "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
 
 
-def _add_human(builder, skin: Skin, body, prefix, placement, rest, heads, quats, primitive,
+def _add_human(builder, skin: Skin, body, prefix, placement, heads, quats, primitive,
                dequantize, nodes, meshes, skins, scene):
     bones = skin.bones
     holder = len(nodes)
@@ -877,13 +882,15 @@ def _add_human(builder, skin: Skin, body, prefix, placement, rest, heads, quats,
     parents = np.maximum(skin.parents, 0)
     translations = heads[bones] - heads[bones[parents]]
     translations[skin.root] = heads[bones[skin.root]]
+    translations, rotations = translations.tolist(), quats.tolist()  # one conversion each
     posed = np.zeros(len(bones), dtype=bool)
     if body.pose_quats is not None:
         posed[skin.canonical] = True
+    posed = posed.tolist()
     for j, name in enumerate(skin.names):
-        node = {"name": prefix + name, "translation": translations[j].tolist()}
+        node = {"name": prefix + name, "translation": translations[j]}
         if posed[j]:
-            node["rotation"] = quats[j].tolist()
+            node["rotation"] = rotations[j]
         if skin.children[j]:
             node["children"] = [base + c for c in skin.children[j]]
         nodes.append(node)
@@ -911,14 +918,14 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     their footprints as humans are; the mesh keeps the rest vertices in glTF axes."""
     _check_count(bodies)
     order = template.vertex_order(options.compress)
-    rests = [to_gltf_axes(_check(body.rest_vertices, (template.vertex_count, 3), "vertices"))
-             for body in bodies]
-    offsets = layout_offsets(np.array([_footprint(rest) for rest in rests]), options.layout)
+    rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
+    offsets = layout_offsets(_footprints(rests), options.layout)
+    normals = vertex_normals(rests, template)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
-    for body, rest, (x_offset, z_offset) in zip(bodies, rests, offsets):
-        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
+    for body, rest, normal, (x_offset, z_offset) in zip(bodies, rests, normals, offsets):
+        primitive, dequantize = primitives.add(rest, normal)
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})
         node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
@@ -945,7 +952,7 @@ def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = N
         raise ValueError(f"frames: expected (S >= 2, V, 3), got shape {list(frames.shape)}")
     frames = to_gltf_axes(_check(frames, (len(frames), template.vertex_count, 3), "vertices"))
     frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
-    normals = np.stack([vertex_normals(frame, template) for frame in frames])
+    normals = vertex_normals(frames, template)
     vertex = template.order.vertex
     frames, normals = frames[:, vertex], normals[:, vertex]
     builder = _Builder()

@@ -248,8 +248,10 @@ def test_human_accessors_and_skin(template, bodies):
 
     weights = np.concatenate([accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"])
                               for k in range(2)], axis=1)
-    assert weights.dtype == np.float32 and weights.min() >= 0
-    assert np.abs(weights.sum(1, dtype=np.float64) - 1.0).max() < 1e-6
+    # normalized unsigned shorts (core glTF), each row summing to exactly 65535
+    assert weights.dtype == np.uint16 and all(
+        gltf["accessors"][attributes[f"WEIGHTS_{k}"]].get("normalized") for k in range(2))
+    assert (weights.sum(1, dtype=np.int64) == 65535).all()
     joints = np.concatenate([accessor_array(gltf, binary, attributes[f"JOINTS_{k}"])
                              for k in range(2)], axis=1)
     assert joints.dtype == np.uint8 and joints.max() < BONES
