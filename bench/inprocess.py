@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/inprocess.py [--bundle checkpoints/default] [--repeats 200]
 
-Calls the routes' work functions directly, one torch thread as the service runs, seeds varying;
+Calls service/generate.py (the routes' work, without HTTP or batching) directly, one torch thread as the service runs, seeds varying;
 prints the median wall time and the median CPU time of the thread (steadier than wall time on a
 shared machine, whose other tenants' work shows as steal and waiting, not as our CPU time).
 To compare two checkouts on a busy machine, run this file against each in turn
@@ -19,9 +19,9 @@ import torch
 
 sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
 
+from service.generate import SampleJob, run_sample
 from service.routes.reconstruct import reconstruct_shape
-from service.routes.sample import run_sample
-from service.schemas import SampleRequest
+
 from service.settings import Settings
 from service.state import ServiceState
 
@@ -54,7 +54,11 @@ def main() -> int:
     for what, fmt in SCENARIOS:
         row[f"{what} {fmt}"] = median_ms(
             lambda i, what=what, fmt=fmt: run_sample(
-                state, SampleRequest(what=what, seed=i, format=fmt), fmt), args.repeats)
+                state.humans, state.glb, SampleJob(what=what, fmt=fmt, seed=i)), args.repeats)
+    bulk = max(3, args.repeats // 20)
+    wall, cpu = median_ms(lambda i: run_sample(state.humans, state.glb, SampleJob(
+        what="human", fmt="glb", count=64, seed=64 * i)), bulk)
+    row["human glb count=64, per body"] = (wall / 64, cpu / 64)
     shape = state.humans.decode_shapes(state.humans.shape_codes_from_seeds([1]))
     vertices = shape.rest_vertices[0].numpy()
     row["reconstruct shape json"] = median_ms(

@@ -30,7 +30,6 @@ from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
-MEASURES = ("height_m", "waist_m", "mass_kg")
 ROWS = 8  # the fixed block shape of every batched product (see the module docstring)
 
 
@@ -214,12 +213,13 @@ class HumanModel:
             coefficients = self.net.shape_ae.decoder(codes)
             vertices = self.net.shape_ae.unproject(coefficients)
             heads = torch.addmm(self.head_mean, coefficients, self.head_basis)
-            measures = self.measure(vertices)
-            return vertices, heads.unflatten(1, (-1, 3)), *(measures[k] for k in MEASURES)
+            return vertices, heads.unflatten(1, (-1, 3))
 
         with self.timer("shape", "decode"):
-            vertices, heads, *measures = in_blocks(decode, codes)
-        return Shapes(codes, vertices, heads, dict(zip(MEASURES, measures, strict=True)))
+            vertices, heads = in_blocks(decode, codes)
+        # Measurements reduce each body on its own (row-invariant without blocks), and
+        # the volume is the dearest part of a decode: padding rows would multiply it.
+        return Shapes(codes, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def decode_poses(self, codes: torch.Tensor) -> Poses:

@@ -10,7 +10,14 @@ import os
 import time
 from contextlib import contextmanager
 
-from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest, multiprocess
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
 
 MULTIPROC_DIR = "PROMETHEUS_MULTIPROC_DIR"
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0,
@@ -27,6 +34,18 @@ FIT_SECONDS = Histogram("dspp_fit_seconds", "Time fitting the model to a mesh of
                         buckets=(0.1, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 5.0, 10.0, 30.0))
 BATCH_SIZE = Histogram("dspp_batch_size", "Humans, shapes or poses per request",
                        buckets=(1, 2, 4, 8, 16, 32, 64))
+BATCH_REQUESTS = Histogram("dspp_batch_requests", "Requests sharing one batched forward pass "
+                           "(cross-request batching)", buckets=(1, 2, 4, 8, 16, 32, 64))
+# Work in flight, in bodies (service/limits.py); "livesum": the total over live workers.
+BODIES_IN_FLIGHT = Gauge("dspp_bodies_in_flight", "Bodies being generated or encoded",
+                         multiprocess_mode="livesum")
+BODIES_WAITING = Gauge("dspp_bodies_waiting", "Bodies of requests waiting for room in flight",
+                       multiprocess_mode="livesum")
+BODIES_LIMIT = Gauge("dspp_bodies_in_flight_limit", "The bound of bodies in flight "
+                     "(DSPP_MAX_BODIES_IN_FLIGHT, summed over workers)",
+                     multiprocess_mode="livesum")
+OVERLOADED = Counter("dspp_overloaded_total", "Requests answered 503 after waiting "
+                     "DSPP_QUEUE_TIMEOUT_S for room in flight")
 # Every worker loads the same bundle and sets 1: "max" shows one series per (bundle, device)
 # across workers, labelled as in a single process (no pid label).
 MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"],

@@ -278,7 +278,7 @@ ERROR_DESCRIPTIONS = {
     422: "invalid request: unknown field, wrong type, out-of-range or non-finite number, "
          "bytes that are not JSON, or an input the networks cannot take",
     429: "over the rate limit (DSPP_RATE_LIMIT_PER_MINUTE); see Retry-After",
-    503: "the bundle is not loaded yet",
+    503: "the bundle is not loaded yet, or the work in flight is at its bound (Retry-After)",
 }
 
 

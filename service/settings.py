@@ -1,10 +1,22 @@
 """Service settings from DSPP_* environment variables."""
 
+import os
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_workers() -> int:
+    """One server process per usable core, at most 4: on this 2-core machine a second worker
+    doubled GLB throughput (172 -> 460 humans/s at c=16, issue 16), and each worker holds its
+    own model (about 500 MB)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4))
 
 
 def split_list(value: str) -> list[str]:
@@ -21,7 +33,21 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(20.0, gt=0)
     torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
     log_level: str = "info"
-    workers: int = Field(1, ge=1, description="server processes; metrics are aggregated over them")
+    workers: int = Field(default_factory=default_workers, ge=1,
+                         description="server processes (default: one per core, at most 4); "
+                         "metrics are aggregated over them")
+    max_bodies_in_flight: int = Field(256, ge=64, description="bodies (a count=64 request is "
+                                      "64) being generated or encoded at once per worker; "
+                                      "more wait")
+    queue_timeout_s: float = Field(10.0, gt=0, description="how long a request waits for room "
+                                   "in flight before a 503 with Retry-After")
+    batch_window_ms: float = Field(0.0, ge=0, le=100, description="extra wait to collect "
+                                   "concurrent sample requests of one kind into one batch (0: "
+                                   "those that arrive while the previous batch runs)")
+    batch_max_bodies: int = Field(64, ge=1, le=1024, description="bodies per batched forward "
+                                  "pass")
+    encode_threads: int = Field(2, ge=1, le=64, description="threads encoding GLB/JSON bytes "
+                                "per worker")
     fit_seconds: float = Field(2.0, gt=0, le=60, description="CPU-time bound of one "
                                "/v1/reconstruct fit (meshes not in the template topology)")
     body_timeout_s: float = Field(30.0, gt=0, description="a request body must arrive within "

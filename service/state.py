@@ -11,8 +11,11 @@ from fastapi import Depends, Request
 
 from model.bundle import Bundle, BundleError, load_bundle
 from model.humans import HumanModel
+from service.batching import Batcher
 from service.errors import ApiError
+from service.generate import warm_up
 from service.gltf import GlbTemplate
+from service.limits import BodyLimiter
 from service.metrics import MODEL_INFO, inference_timer
 from service.settings import Settings
 
@@ -26,6 +29,9 @@ class ServiceState:
     glb: GlbTemplate | None = None
     error: str | None = None
     topology: tuple[bytes, str] | None = None  # the /v1/topology body and ETag, built once
+    topology_gzip: bytes | None = None
+    batcher: Batcher | None = None
+    limiter: BodyLimiter | None = None
     ready: threading.Event = field(default_factory=threading.Event)
 
     @property
@@ -40,9 +46,11 @@ class ServiceState:
             bundle = load_bundle(self.settings.bundle, device)
             self.humans = HumanModel(bundle, device, timer=inference_timer(device))
             self.glb = GlbTemplate.from_bundle(bundle)
-            from service.routes.sample import warm_up
-
-            warm_up(self)
+            warm_up(self.humans, self.glb)
+            settings = self.settings
+            self.batcher = Batcher(self.humans, self.glb, settings.batch_max_bodies,
+                                   settings.batch_window_ms / 1000.0, settings.encode_threads)
+            self.limiter = BodyLimiter(settings.max_bodies_in_flight, settings.queue_timeout_s)
             MODEL_INFO.labels(bundle.bundle_id, device).set(1)
             self.ready.set()
             log.info("ready: bundle %s on %s", bundle.bundle_id, device)

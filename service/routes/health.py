@@ -1,5 +1,6 @@
 """Liveness, readiness, metrics, the loaded model and the template topology."""
 
+import gzip
 import hashlib
 
 import orjson
@@ -8,6 +9,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 
 from model.skinning import humanoid_map
 from service.metrics import exposition
+from service.routes.common import json_response
 from service.schemas import ModelInfo, Topology, error_responses
 from service.state import ReadyState, ServiceState
 
@@ -18,8 +20,10 @@ TEXT = {200: {"content": {"text/plain": {"schema": {"type": "string"}}},
               "description": "Prometheus text exposition format"}}
 
 
+# /healthz and /metrics are async: they answer on the event loop and never queue for a thread
+# behind generation work (sync routes share one thread pool with it).
 @router.get("/healthz", tags=["ops"])
-def healthz() -> dict:
+async def healthz() -> dict:
     """The process is alive."""
     return {"status": "ok"}
 
@@ -31,7 +35,7 @@ def readyz(state: ReadyState) -> dict:
 
 
 @router.get("/metrics", tags=["ops"], response_class=Response, responses=TEXT)
-def metrics() -> Response:
+async def metrics() -> Response:
     """Prometheus text format."""
     return Response(exposition(), media_type=CONTENT_TYPE_LATEST)
 
@@ -99,4 +103,6 @@ def topology(request: Request, state: ReadyState) -> Response:
     headers = {"ETag": etag, "Cache-Control": "public, max-age=3600"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    return Response(body, media_type="application/json", headers=headers)
+    if state.topology_gzip is None:
+        state.topology_gzip = gzip.compress(body, 6, mtime=0)  # once: a static document
+    return json_response(body, request, headers, compressed=state.topology_gzip)

@@ -31,7 +31,8 @@ from service.errors import ApiError, require_finite, validation_api_error
 from service.gltf import encode_humans, encode_shapes
 from service.meshes import MeshFile, mesh_format, read_mesh
 from service.metrics import FIT_SECONDS, encode_timer
-from service.routes.sample import check_outputs, glb_response, human_geometries, json_response
+from service.generate import check_outputs, human_geometries
+from service.routes.common import api_errors, glb_response, json_response
 from service.schemas import (
     POST_ERRORS,
     PoseInput,
@@ -271,8 +272,10 @@ async def reconstruct(
     order, Anny axes, metres) and JSON poses (rotations per joint) are encoded directly. A
     GLB from /v1/sample posted back reconstructs its bind-pose (rest) body."""
     what, values = await read_input(request, state)
-    if what == "mesh":
-        return await run_in_threadpool(reconstruct_mesh, state, values, up, unit, fit, format)
-    if what == "shape":
-        return await run_in_threadpool(reconstruct_shape, state, values, format)
-    return await run_in_threadpool(reconstruct_pose, state, values)
+    with api_errors():
+        if what == "mesh":
+            return await run_in_threadpool(reconstruct_mesh, state, values, up, unit, fit,
+                                           format)
+        if what == "shape":
+            return await run_in_threadpool(reconstruct_shape, state, values, format)
+        return await run_in_threadpool(reconstruct_pose, state, values)

@@ -1,0 +1,279 @@
+"""Request -> HumanModel -> bytes: the work behind POST /v1/sample and /v1/interpolate, without
+the web framework (the routes parse, choose a format and hand a job over; `bench/inprocess.py`
+calls this module directly).
+
+A sample job is drawn in two steps: `draw` runs the networks for a whole batch of jobs of one
+kind at once (cross-request batching, service/batching.py), `encode` turns one job's share into
+GLB or JSON bytes. The model is batch-invariant (model/humans.py), so a job's bytes are the same
+whatever other jobs shared its batch.
+"""
+
+import secrets
+from dataclasses import dataclass, field
+
+import numpy as np
+import orjson
+import torch
+
+from model.humans import HumanModel, Poses, Shapes, interpolate_codes
+from service.encode import GLB_TYPE, JSON_OPTIONS, JSON_TYPE, measurement_dicts, pose_dicts
+from service.encode import samples_document
+from service.gltf import (
+    GlbOptions,
+    GlbTemplate,
+    HumanGeometry,
+    encode_humans,
+    encode_morph_sequence,
+    encode_shapes,
+)
+from service.metrics import BATCH_SIZE, encode_timer
+
+
+class OutOfRange(ValueError):
+    """A network output that is not finite in float32 (inputs far outside the training data,
+    such as latents of 1e38): the input's fault, answered 422 `out_of_range`."""
+
+    def __init__(self, what: str):
+        super().__init__(f"The {what} overflows float32 inside the networks; send values on the "
+                         "scale of the data (latents of a few units, vertices in metres).")
+
+
+class InvalidLatent(ValueError):
+    """A latent code of the wrong size (422 `invalid_latent`)."""
+
+
+def require_finite(what: str, *arrays) -> None:
+    """OutOfRange unless every array (torch or numpy) is finite in float32."""
+    for array in arrays:
+        if array is None:
+            continue
+        if isinstance(array, torch.Tensor):  # amax propagates NaN: 8x faster than isfinite
+            finite = array.numel() == 0 or bool(torch.isfinite(array.detach().abs().amax()))
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                finite = bool(np.isfinite(np.asarray(array, dtype=np.float32)).all())
+        if not finite:
+            raise OutOfRange(what)
+
+
+@dataclass(frozen=True)
+class Output:
+    body: bytes
+    media_type: str
+    filename: str | None = None  # GLB downloads: Content-Disposition, without ".glb"
+
+
+@dataclass(frozen=True)
+class SampleJob:
+    """One POST /v1/sample, parsed: sample i uses seed + i."""
+
+    what: str = "human"
+    fmt: str = "glb"
+    count: int = 1
+    seed: int | None = None
+    truncation: float = 1.0
+    with_body: bool = False
+    categories: tuple[str, ...] | None = None
+    options: GlbOptions = field(default_factory=GlbOptions)
+
+    def __post_init__(self):
+        if self.seed is None:
+            object.__setattr__(self, "seed", secrets.randbelow(2**31))
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.count)]
+
+    @property
+    def kind(self) -> str:
+        """Jobs of one kind share a batched forward pass."""
+        return self.what
+
+    @property
+    def inline(self) -> bool:
+        """Cheap enough (about a millisecond) to run on the event loop: less than a thread hop."""
+        return self.what == "pose" and self.fmt == "json" and not self.with_body
+
+
+@dataclass
+class Drawn:
+    """A job's share of a batch: its shapes and/or poses."""
+
+    shapes: Shapes | None
+    poses: Poses | None
+
+
+def _rows(value, start: int, stop: int):
+    if value is None:
+        return None
+    if isinstance(value, Shapes):
+        return Shapes(value.codes[start:stop], value.rest_vertices[start:stop],
+                      value.bone_heads[start:stop],
+                      {k: v[start:stop] for k, v in value.measurements.items()})
+    return Poses(value.codes[start:stop], value.quats[start:stop])
+
+
+@torch.inference_mode()
+def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
+    """One batched forward pass for jobs of one kind (each job's seeds, truncation and pose
+    categories row by row); raises model.humans.CategoryError for a category the bundle lacks."""
+    what = {job.what for job in jobs}
+    if len(what) != 1:
+        raise ValueError(f"one kind per batch, got {sorted(what)}")
+    what = what.pop()
+    seeds = [seed for job in jobs for seed in job.seeds]
+    truncation = [job.truncation for job in jobs for _ in range(job.count)]
+    BATCH_SIZE.observe(len(seeds))
+    shapes = poses = None
+    if what in ("human", "shape"):
+        shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds, truncation))
+    if what in ("human", "pose"):
+        per_seed = [None if job.categories is None else list(job.categories)
+                    for job in jobs for _ in range(job.count)]
+        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, truncation,
+                                                                 per_seed=per_seed))
+    drawn, start = [], 0
+    for job in jobs:
+        drawn.append(Drawn(_rows(shapes, start, start + job.count),
+                           _rows(poses, start, start + job.count)))
+        start += job.count
+    return drawn
+
+
+def check_outputs(shapes: Shapes | None, poses: Poses | None) -> None:
+    """OutOfRange rather than a null in JSON or a refused GLB when an output is not finite."""
+    if shapes is not None:
+        require_finite("shape", shapes.codes, shapes.rest_vertices, shapes.bone_heads,
+                       *shapes.measurements.values())
+    if poses is not None:
+        require_finite("pose", poses.codes, poses.quats)
+
+
+def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGeometry]:
+    measurements = measurement_dicts(shapes.measurements)
+    count = len(seeds)
+    rest = shapes.rest_vertices.expand(count, -1, -1).cpu().numpy()
+    heads = shapes.bone_heads.expand(count, -1, -1).cpu().numpy()
+    quats = None if poses is None else poses.quats.cpu().numpy()
+    return [HumanGeometry(rest[i], heads[i], None if quats is None else quats[i],
+                          {"seed": seed, "measurements": measurements[min(i, len(measurements) - 1)]})
+            for i, seed in enumerate(seeds)]
+
+
+@torch.inference_mode()  # cheaper per tensor operation than no_grad
+def encode(humans: HumanModel, glb: GlbTemplate, job: SampleJob, drawn: Drawn) -> Output:
+    """One job's bytes from its share of a batch."""
+    shapes, poses, seeds = drawn.shapes, drawn.poses, job.seeds
+    with_body = job.what == "pose" and (job.with_body or job.fmt == "glb")
+    if with_body:
+        shapes = humans.mean_shape
+    check_outputs(shapes, poses)
+    name = f"{job.what}-{job.seed}" + (f"-x{job.count}" if job.count > 1 else "")
+    if job.fmt == "glb":
+        with encode_timer("glb"):
+            if job.what == "shape":
+                data = encode_shapes(glb, human_geometries(shapes, None, seeds), job.options)
+            else:
+                data = encode_humans(glb, human_geometries(shapes, poses, seeds), job.options)
+        return Output(data, GLB_TYPE, name)
+
+    with encode_timer("json"):
+        latents = {}
+        if job.what in ("human", "shape"):
+            latents["shape"] = shapes.codes
+        if poses is not None:
+            latents["pose"] = poses.codes
+        vertices = None
+        if job.what == "shape":
+            vertices = shapes.rest_vertices
+        elif job.what == "human" or with_body:
+            vertices = humans.pose_vertices(shapes, poses)
+            require_finite("posed body", vertices)
+        document = samples_document(
+            humans.bundle.bundle_id, seeds, latents, vertices=vertices,
+            poses=None if poses is None else pose_dicts(poses.quats, humans.joints),
+            measurements=None if shapes is None or with_body else
+            measurement_dicts(shapes.measurements))
+    return Output(document, JSON_TYPE)
+
+
+def run_sample(humans: HumanModel, glb: GlbTemplate, job: SampleJob) -> Output:
+    """One job alone: `draw` then `encode` (what a batch of one does)."""
+    return encode(humans, glb, job, draw(humans, [job])[0])
+
+
+def warm_up(humans: HumanModel, glb: GlbTemplate) -> None:
+    """One job of each kind, so the first real one does not pay for lazy initialisation."""
+    for what in ("human", "shape", "pose"):
+        for fmt in ("glb", "json"):
+            run_sample(humans, glb, SampleJob(what=what, fmt=fmt, seed=0))
+
+
+# ---- interpolation ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class InterpolateJob:
+    """One POST /v1/interpolate, parsed; `start`/`end` are ("seed", n) or ("latent", [...])."""
+
+    what: str
+    start: tuple
+    end: tuple
+    steps: int
+    method: str = "linear"
+    fmt: str = "json"
+    truncation: float = 1.0
+    categories: tuple[str, ...] | None = None
+
+
+def endpoint_code(humans: HumanModel, end: tuple, domain: str, truncation: float,
+                  categories: list[str] | None = None) -> torch.Tensor:
+    size = humans.config.shape_latent if domain == "shape" else humans.config.pose_latent
+    kind, value = end
+    if kind == "latent":
+        if len(value) != size:
+            raise InvalidLatent(f"A {domain} latent has {size} numbers, got {len(value)}.")
+        return torch.tensor(value, dtype=torch.float32, device=humans.device)
+    if domain == "shape":
+        return humans.shape_codes_from_seeds([value], truncation)[0]
+    return humans.pose_codes_from_seeds([value], truncation, categories)[0]
+
+
+@torch.inference_mode()
+def run_interpolate(humans: HumanModel, glb: GlbTemplate, job: InterpolateJob) -> Output:
+    categories = None if job.categories is None else list(job.categories)
+    domains = {"shape": ["shape"], "pose": ["pose"], "human": ["shape", "pose"]}[job.what]
+    codes = {d: interpolate_codes(endpoint_code(humans, job.start, d, job.truncation, categories),
+                                  endpoint_code(humans, job.end, d, job.truncation, categories),
+                                  job.steps, job.method) for d in domains}
+    BATCH_SIZE.observe(job.steps)
+    require_finite("interpolated latent", *codes.values())  # slerp of huge codes overflows
+    shapes = humans.decode_shapes(codes["shape"]) if "shape" in codes else humans.mean_shape
+    poses = humans.decode_poses(codes["pose"]) if "pose" in codes else None
+    check_outputs(shapes, poses)
+    if poses is None:
+        frames = shapes.rest_vertices
+    else:
+        frames = humans.pose_vertices(shapes, poses)
+        require_finite("posed body", frames)
+    if job.fmt == "glb":
+        with encode_timer("glb"):
+            data = encode_morph_sequence(glb, frames.cpu().numpy(), {
+                "what": job.what, "steps": job.steps, "method": job.method})
+        return Output(data, GLB_TYPE, f"interpolate-{job.what}")
+    with encode_timer("json"):
+        frame_docs = []
+        pose_docs = None if poses is None else pose_dicts(poses.quats, humans.joints)
+        measures = measurement_dicts(shapes.measurements) if "shape" in codes else None
+        vertices = frames.cpu().numpy()
+        for i in range(job.steps):
+            frame = {"t": i / (job.steps - 1),
+                     "latent": {d: c[i].cpu().numpy() for d, c in codes.items()},
+                     "vertices": vertices[i]}
+            if pose_docs is not None:
+                frame["pose"] = pose_docs[i]
+            if measures is not None:
+                frame["measurements"] = measures[i]
+            frame_docs.append(frame)
+        return Output(orjson.dumps({"model": humans.bundle.bundle_id, "what": job.what,
+                                    "method": job.method, "frames": frame_docs},
+                                   option=JSON_OPTIONS), JSON_TYPE)

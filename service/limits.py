@@ -1,0 +1,83 @@
+"""Bounded work in flight, counted in bodies (a count=64 request weighs 64 single ones).
+
+Past the bound a request waits, first come first served, up to a timeout, then gets 503 with
+`Retry-After`. Waiting happens on the event loop (no thread is held), so /healthz and /metrics,
+which never pass through here, answer at once however long the queue.
+"""
+
+import asyncio
+import collections
+import math
+from contextlib import asynccontextmanager
+
+from service.metrics import BODIES_IN_FLIGHT, BODIES_LIMIT, BODIES_WAITING, OVERLOADED
+
+
+class Overloaded(Exception):
+    """No room for the request's bodies within the timeout (503 with Retry-After)."""
+
+    def __init__(self, retry_after_s: int):
+        super().__init__(f"The service is at its bound of bodies in flight; retry in "
+                         f"{retry_after_s} s.")
+        self.retry_after_s = retry_after_s
+
+
+class BodyLimiter:
+    """At most `max_bodies` bodies in flight; a request for more waits up to `timeout_s`.
+
+    One per worker process and event loop. A request larger than the bound alone is let
+    through when nothing else is in flight (the bound is never below one request's 64).
+    """
+
+    def __init__(self, max_bodies: int, timeout_s: float):
+        self.max_bodies, self.timeout_s = max_bodies, timeout_s
+        self.in_flight = 0
+        self.waiters: collections.deque[tuple[int, asyncio.Future]] = collections.deque()
+        BODIES_LIMIT.set(max_bodies)
+
+    def _fits(self, bodies: int) -> bool:
+        return self.in_flight + bodies <= self.max_bodies or self.in_flight == 0
+
+    def _wake(self) -> None:
+        while self.waiters and self._fits(self.waiters[0][0]):
+            bodies, future = self.waiters.popleft()
+            if not future.done():
+                self.in_flight += bodies
+                BODIES_WAITING.dec(bodies)
+                future.set_result(None)
+
+    async def acquire(self, bodies: int) -> None:
+        if not self.waiters and self._fits(bodies):
+            self.in_flight += bodies
+        else:
+            future = asyncio.get_running_loop().create_future()
+            self.waiters.append((bodies, future))
+            BODIES_WAITING.inc(bodies)
+            try:
+                await asyncio.wait_for(asyncio.shield(future), self.timeout_s)
+            except BaseException as error:  # the timeout, or the client went away
+                if future.done() and not future.cancelled():  # granted as the wait ended
+                    self.in_flight -= bodies
+                else:
+                    future.cancel()
+                    self.waiters = collections.deque(w for w in self.waiters if w[1] is not future)
+                    BODIES_WAITING.dec(bodies)
+                self._wake()
+                if isinstance(error, TimeoutError):
+                    OVERLOADED.inc()
+                    raise Overloaded(max(1, math.ceil(self.timeout_s / 2))) from None
+                raise
+        BODIES_IN_FLIGHT.inc(bodies)
+
+    def release(self, bodies: int) -> None:
+        self.in_flight -= bodies
+        BODIES_IN_FLIGHT.dec(bodies)
+        self._wake()
+
+    @asynccontextmanager
+    async def hold(self, bodies: int):
+        await self.acquire(bodies)
+        try:
+            yield
+        finally:
+            self.release(bodies)

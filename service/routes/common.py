@@ -1,0 +1,65 @@
+"""What the routes share: turning `service.generate` outputs and errors into HTTP."""
+
+import gzip
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from fastapi import Request, Response
+
+from model.humans import CategoryError
+from service.errors import ApiError
+from service.generate import InvalidLatent, Output, OutOfRange
+from service.limits import Overloaded
+
+GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
+# Level 1: a 0.6 MB human as JSON compresses to about a third in a few ms; level 6 gains a few
+# per cent more for three times the CPU.
+GZIP_LEVEL = 1
+
+
+def accepts_gzip(request: Request) -> bool:
+    """Whether Accept-Encoding admits gzip (`gzip;q=0` refuses it)."""
+    for part in request.headers.get("accept-encoding", "").lower().split(","):
+        name, _, params = part.strip().partition(";")
+        if name.strip() in ("gzip", "*"):
+            return params.replace(" ", "") not in ("q=0", "q=0.0", "q=0.00", "q=0.000")
+    return False
+
+
+def json_response(body: bytes, request: Request | None = None, headers: dict | None = None,
+                  compressed: bytes | None = None) -> Response:
+    """JSON bytes, gzipped when the client accepts it (`compressed`: gzipped already)."""
+    headers = dict(headers or {})
+    if request is not None and len(body) >= GZIP_MIN_BYTES:
+        headers["Vary"] = "Accept-Encoding"
+        if accepts_gzip(request):
+            body = compressed or gzip.compress(body, GZIP_LEVEL, mtime=0)
+            headers["Content-Encoding"] = "gzip"
+    return Response(body, media_type="application/json", headers=headers)
+
+
+def glb_response(body: bytes, name: str) -> Response:
+    return Response(body, media_type="model/gltf-binary",
+                    headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
+
+
+def output_response(output: Output, request: Request) -> Response:
+    if output.media_type == "application/json":
+        return json_response(output.body, request)
+    return glb_response(output.body, output.filename)
+
+
+@contextmanager
+def api_errors() -> Iterator[None]:
+    """The domain errors of generation as their HTTP answers."""
+    try:
+        yield
+    except CategoryError as error:
+        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
+    except OutOfRange as error:
+        raise ApiError(422, "out_of_range", str(error)) from None
+    except InvalidLatent as error:
+        raise ApiError(422, "invalid_latent", str(error)) from None
+    except Overloaded as error:
+        raise ApiError(503, "overloaded", str(error),
+                       headers={"Retry-After": str(error.retry_after_s)}) from None
