@@ -1,0 +1,205 @@
+"""Cross-request batching, batch invariance, the bound of bodies in flight, gzip (issue 16).
+
+The model runs in-process on the committed bundle (no HTTP) except where the HTTP answer itself
+is the point (503 + Retry-After, /healthz under a full bound, gzip).
+"""
+
+import asyncio
+from pathlib import Path
+
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from model.bundle import load_bundle
+from model.humans import ROWS, HumanModel
+from service import generate
+from service.app import create_app
+from service.batching import Batcher
+from service.generate import SampleJob, draw, encode, run_sample
+from service.gltf import GlbTemplate
+from service.limits import BodyLimiter, Overloaded
+from service.settings import Settings
+
+BUNDLE = Path(__file__).resolve().parent.parent / "checkpoints" / "default"
+TRUNCATIONS = (1.0, 0.7, 1.3)
+CATEGORIES = (None, ("walk",), ("walk", "run"), ("stand",))
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.set_num_threads(1)
+    bundle = load_bundle(BUNDLE, "cpu")
+    return HumanModel(bundle, "cpu"), GlbTemplate.from_bundle(bundle)
+
+
+def pool_job(i: int) -> SampleJob:
+    """64 different requests: seeds, truncations and pose categories all vary."""
+    return SampleJob(what="human", fmt="json", seed=1000 + 7 * i,
+                     truncation=TRUNCATIONS[i % len(TRUNCATIONS)],
+                     categories=CATEGORIES[i % len(CATEGORIES)])
+
+
+def arrays(share) -> list[torch.Tensor]:
+    shapes, poses = share.shapes, share.poses
+    return [shapes.codes, shapes.rest_vertices, shapes.bone_heads,
+            *shapes.measurements.values(), poses.codes, poses.quats]
+
+
+def test_every_sample_is_the_same_alone_and_in_mixed_batches_of_every_size(model):
+    """Issue 16 (f): a seed gives the same bits whatever else shares its forward pass. Each of
+    64 mixed requests is drawn alone, then inside batches of every size 1-64 (at positions
+    that shift with the size); every output array must be bit-identical."""
+    humans, _ = model
+    jobs = [pool_job(i) for i in range(64)]
+    alone = [arrays(draw(humans, [job])[0]) for job in jobs]
+    for size in range(1, 65):
+        members = [(size * 5 + 11 * k) % 64 for k in range(size)]
+        members = list(dict.fromkeys(members)) + [m for m in range(64) if m not in members]
+        members = members[:size]
+        shares = draw(humans, [jobs[m] for m in members])
+        for m, share in zip(members, shares, strict=True):
+            for expected, got in zip(alone[m], arrays(share), strict=True):
+                assert torch.equal(expected, got), f"request {m} differs in a batch of {size}"
+
+
+def test_a_sample_of_a_bulk_request_is_the_sample_alone(model):
+    """count=20 (three blocks of ROWS) gives sample i the bits of seed + i alone."""
+    humans, _ = model
+    assert 20 > 2 * ROWS
+    bulk = arrays(draw(humans, [SampleJob(what="human", seed=50, count=20)])[0])
+    for i in (0, 9, 19):
+        single = arrays(draw(humans, [SampleJob(what="human", seed=50 + i)])[0])
+        for expected, got in zip(single, bulk, strict=True):
+            assert torch.equal(expected[0], got[i])
+
+
+def test_the_batcher_joins_concurrent_requests_and_keeps_their_bytes(model, monkeypatch):
+    """Twenty concurrent requests (GLB and JSON humans, one count=5) are drawn in fewer passes
+    than requests, and each answer has the bytes of the request served alone."""
+    humans, glb = model
+    jobs = [SampleJob(what="human", fmt="glb" if i % 2 else "json", seed=300 + i,
+                      truncation=TRUNCATIONS[i % 3], count=5 if i == 7 else 1)
+            for i in range(20)]
+    passes = []
+
+    def counting_draw(humans, batch):
+        passes.append(len(batch))
+        return draw(humans, batch)
+
+    monkeypatch.setattr("service.batching.draw", counting_draw)
+    batcher = Batcher(humans, glb, max_bodies=64)
+
+    async def all_at_once():
+        return await asyncio.gather(*(batcher.run(job) for job in jobs))
+
+    try:
+        outputs = asyncio.run(all_at_once())
+    finally:
+        batcher.close()
+    assert sum(passes) == len(jobs) and len(passes) < len(jobs) and max(passes) > 1
+    for job, output in zip(jobs, outputs, strict=True):
+        assert output.body == run_sample(humans, glb, job).body
+
+
+def test_a_failing_batch_fails_its_requests_and_the_batcher_goes_on(model, monkeypatch):
+    humans, glb = model
+    batcher = Batcher(humans, glb)
+
+    def broken(humans, batch):
+        raise generate.OutOfRange("shape")
+
+    async def scenario():
+        monkeypatch.setattr("service.batching.draw", broken)
+        with pytest.raises(generate.OutOfRange):
+            await batcher.run(SampleJob(what="shape", seed=1))
+        monkeypatch.setattr("service.batching.draw", draw)
+        return await batcher.run(SampleJob(what="shape", fmt="json", seed=1))
+
+    try:
+        output = asyncio.run(scenario())
+    finally:
+        batcher.close()
+    assert output.body == encode(humans, glb, SampleJob(what="shape", fmt="json", seed=1),
+                                 draw(humans, [SampleJob(what="shape", seed=1)])[0]).body
+
+
+def test_the_limiter_counts_bodies_waits_in_order_and_times_out():
+    async def scenario():
+        limiter = BodyLimiter(max_bodies=64, timeout_s=0.2)
+        await limiter.acquire(60)
+        await limiter.acquire(4)  # 64 bodies: at the bound
+        order = []
+
+        async def waiter(name, bodies):
+            await limiter.acquire(bodies)
+            order.append(name)
+
+        first = asyncio.create_task(waiter("first", 30))
+        second = asyncio.create_task(waiter("second", 1))  # fits later, but queues behind
+        await asyncio.sleep(0.01)
+        assert order == [] and limiter.in_flight == 64
+        limiter.release(60)
+        await asyncio.gather(first, second)
+        assert order == ["first", "second"] and limiter.in_flight == 35
+        with pytest.raises(Overloaded) as overloaded:
+            await limiter.acquire(64)  # 35 + 64 > 64: waits 0.2 s, then gives up
+        assert overloaded.value.retry_after_s >= 1 and limiter.in_flight == 35
+        assert not limiter.waiters
+        limiter.release(35)
+        await limiter.acquire(64)  # room again
+        assert limiter.in_flight == 64
+
+    asyncio.run(scenario())
+
+
+@pytest.fixture(scope="module")
+def busy_client():
+    """The app with a bound of 64 bodies and a 0.3 s queue timeout."""
+    app = create_app(Settings(bundle=BUNDLE, device="cpu", max_bodies_in_flight=64,
+                              queue_timeout_s=0.3, workers=1))
+    with TestClient(app) as client:
+        state = app.state.service
+        assert state.ready.wait(300), state.error
+        yield client, state
+
+
+def test_past_the_bound_a_request_gets_503_with_retry_after_and_healthz_answers(busy_client):
+    client, state = busy_client
+
+    async def fill():  # occupy the whole bound on the app's event loop
+        await state.limiter.acquire(64)
+
+    client.portal.call(fill)
+    try:
+        response = client.post("/v1/sample", json={"what": "pose", "seed": 1})
+        assert response.status_code == 503
+        assert response.json()["error"]["code"] == "overloaded"
+        assert int(response.headers["Retry-After"]) >= 1
+        assert client.get("/healthz").json() == {"status": "ok"}
+        metrics = client.get("/metrics").text
+        assert "dspp_overloaded_total" in metrics and "dspp_bodies_in_flight" in metrics
+    finally:
+        client.portal.call(_release, state, 64)
+    assert client.post("/v1/sample", json={"what": "pose", "seed": 1}).status_code == 200
+
+
+async def _release(state, bodies):
+    state.limiter.release(bodies)
+
+
+def test_json_is_gzipped_when_the_client_accepts_it(busy_client):
+    client, _ = busy_client
+    body = {"what": "shape", "seed": 3, "format": "json"}
+    plain = client.post("/v1/sample", json=body, headers={"Accept-Encoding": "identity"})
+    zipped = client.post("/v1/sample", json=body, headers={"Accept-Encoding": "gzip"})
+    assert "content-encoding" not in plain.headers
+    assert zipped.headers["content-encoding"] == "gzip"
+    assert zipped.headers["vary"] == "Accept-Encoding"
+    assert int(zipped.headers["content-length"]) < len(plain.content) / 2
+    assert zipped.content == plain.content  # httpx decompresses
+    glb = client.post("/v1/sample", json={"seed": 3}, headers={"Accept-Encoding": "gzip"})
+    assert "content-encoding" not in glb.headers  # GLB is binary: not worth the CPU
+    topology = client.get("/v1/topology", headers={"Accept-Encoding": "gzip"})
+    assert topology.headers["content-encoding"] == "gzip"
+    assert topology.json()["vertex_count"] == 13718
