@@ -31,8 +31,11 @@ def volume_m3(vertices: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
     """
     batch, count = vertices.shape[:-2], vertices.shape[-2]
     flat = vertices.transpose(-1, -2).reshape(-1, 3 * count)
-    if len(flat) > 1:
-        planes = (torch.arange(len(flat), device=flat.device)[:, None] * (3 * count) + planes)
+    if len(flat) > 1:  # body by body: a (B, 9F) int64 index made a batch of 64 cost 3.0 ms a
+        # body, a gather of (3V, B) rows 1.4 ms, one body at a time 0.8 ms (and every body
+        # has the bits it has alone)
+        return torch.stack([volume_m3(body, planes) for body in
+                            vertices.reshape(-1, count, 3)]).view(batch)
     p = flat.reshape(-1).index_select(0, planes.reshape(-1)).view(*batch, 3, 3, -1)
     (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = (c.unbind(-2) for c in p.unbind(-3))
     det = x0 * (y1 * z2 - z1 * y2) + y0 * (z1 * x2 - x1 * z2) + z0 * (x1 * y2 - y1 * x2)

@@ -458,14 +458,14 @@ def _posed_batch(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
     affine[..., :3] = bone_world.transpose(1, 0, 2, 3)
     affine[..., 3] = (posed - np.einsum("bjac,bjc->bja", bone_world, heads)).transpose(1, 0, 2)
     weights = template.skin_matrix if skin_matrix is None else skin_matrix
-    rows = weights @ affine.reshape(template.bone_count, -1)  # (V, B * 12)
-    rows = np.ascontiguousarray(rows.reshape(-1, batch, 12).transpose(1, 2, 0))  # (B, 12, V)
-    x, y, z = np.ascontiguousarray(vertices.transpose(2, 0, 1), dtype=np.float64)  # (B, V)
-    out = np.empty((batch, vertices.shape[1], 3))
-    for a in range(3):  # planes, not einsum over (V, 3, 4): a third of the time
-        out[..., a] = (rows[:, 4 * a] * x + rows[:, 4 * a + 1] * y + rows[:, 4 * a + 2] * z
-                       + rows[:, 4 * a + 3])
-    return out
+    rows = (weights @ affine.reshape(template.bone_count, -1)).reshape(-1, batch, 12)  # (V, B, 12)
+    points = vertices.transpose(1, 0, 2).astype(np.float64)  # (V, B, 3)
+    out = np.empty((vertices.shape[1], batch, 3))
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    for a in range(3):  # (V, B) planes in the product's own layout: no (B, 12, V) transpose
+        out[..., a] = (rows[..., 4 * a] * x + rows[..., 4 * a + 1] * y + rows[..., 4 * a + 2] * z
+                       + rows[..., 4 * a + 3])
+    return out.transpose(1, 0, 2)  # (B, V, 3), a view
 
 
 def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
