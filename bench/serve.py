@@ -91,8 +91,8 @@ def worker_pids(pid: int) -> list[int]:
     """The processes that serve: uvicorn's workers, or the server itself with one worker."""
     children = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True,
                               check=False).stdout.split()
-    workers = [int(p) for p in children if "uvicorn" in _cmdline(int(p))
-               or "multiprocessing" in _cmdline(int(p))]
+    workers = [int(p) for p in children if "resource_tracker" not in _cmdline(int(p))
+               and ("uvicorn" in _cmdline(int(p)) or "multiprocessing" in _cmdline(int(p)))]
     return workers or [pid]
 
 
@@ -101,6 +101,19 @@ def _cmdline(pid: int) -> str:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
     except OSError:
         return ""
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU seconds the processes have used (all their threads): steadier than
+    wall time on a shared machine, whose other tenants' work shows as waiting, not as ours."""
+    total = 0.0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def resident_mb(pid: int) -> tuple[float, float]:
@@ -216,7 +229,12 @@ def run_service(root: Path, workers: int, args, tmp: Path, bodies: dict, sizes: 
                 bodies[key] = tmp / f"body-{key}.json"
                 bodies[key].write_text(json.dumps(body))
             sizes.setdefault(key, len(post(base + path, bodies[key].read_bytes())))
-            rows[key] = wrk(base + path, bodies[key], concurrency, args.duration)
+            pids = sorted({server.pid, *worker_pids(server.pid)})
+            cpu = cpu_seconds(pids)
+            duration = args.duration * (2 if key == "d" else 1)  # a few 64-body answers
+            rows[key] = wrk(base + path, bodies[key], concurrency, duration)
+            served = max(rows[key]["requests"], 1)
+            rows[key]["cpu_ms"] = (cpu_seconds(pids) - cpu) / served * 1000
         if workers <= args.burst_workers:
             burst_file = tmp / "burst.json"
             burst_file.write_text(json.dumps(BURST))
@@ -247,9 +265,9 @@ def print_table(label: str, workers: int, rows: dict, ceiling: dict, sizes: dict
     print(f"\n{label}, {workers} uvicorn worker(s): server memory {memory[0]:.0f} MB resident "
           f"({memory[2]:.0f} MB proportional), {memory[1]:.0f} MB peak")
     print(f"| {'scenario':<30} | conc | {'bytes':>9} | p50 ms | p95 ms | p99 ms | {'req/s':>7} "
-          f"| bodies/s | ceiling req/s | ratio |")
+          f"| bodies/s | server CPU ms/req | ceiling req/s | ratio |")
     print(f"| {'-' * 30} | ---: | {'-' * 8}: | -----: | -----: | -----: | {'-' * 6}: "
-          f"| -------: | ------------: | ----: |")
+          f"| -------: | ----------------: | ------------: | ----: |")
     for key, name, _, body, concurrency in SCENARIOS:
         real, top = rows[key], ceiling[key]
         bad = real["non_2xx"] + real["socket_errors"]
@@ -257,7 +275,8 @@ def print_table(label: str, workers: int, rows: dict, ceiling: dict, sizes: dict
         bodies = real["rps"] * ((body or {}).get("count", 1))
         print(f"| {name:<30} | {concurrency:>4} | {sizes[key]:>9} | {real['p50_ms']:>6.2f} | "
               f"{real['p95_ms']:>6.2f} | {real['p99_ms']:>6.2f} | {real['rps']:>7.1f} | "
-              f"{bodies:>8.0f} | {top['rps']:>13.1f} | {real['rps'] / top['rps']:>5.2f} |{note}")
+              f"{bodies:>8.0f} | {real['cpu_ms']:>17.2f} | {top['rps']:>13.1f} | "
+              f"{real['rps'] / top['rps']:>5.2f} |{note}")
     if "burst" in rows:
         b = rows["burst"]
         print(f"burst, 16 concurrent count=64 GLB: {b['rps'] * 64:.0f} bodies/s "
