@@ -12,8 +12,8 @@ from service.generate import InvalidLatent, Output, OutOfRange
 from service.limits import Overloaded
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
-# Level 1: a 0.6 MB human as JSON compresses to about a third in a few ms; level 6 gains a few
-# per cent more for three times the CPU.
+# Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
+# level 6: 192 kB for 49 ms.
 GZIP_LEVEL = 1
 
 
