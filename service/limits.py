@@ -7,10 +7,26 @@ which never pass through here, answer at once however long the queue.
 
 import asyncio
 import collections
+import ctypes
+import ctypes.util
 import math
 from contextlib import asynccontextmanager
 
 from service.metrics import BODIES_IN_FLIGHT, BODIES_LIMIT, BODIES_WAITING, OVERLOADED
+
+
+TRIM_AFTER_BODIES = 64
+
+
+def _malloc_trim():
+    """glibc's malloc_trim, or None elsewhere."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+MALLOC_TRIM = _malloc_trim()
 
 
 class Overloaded(Exception):
@@ -32,6 +48,7 @@ class BodyLimiter:
     def __init__(self, max_bodies: int, timeout_s: float):
         self.max_bodies, self.timeout_s = max_bodies, timeout_s
         self.in_flight = 0
+        self.since_trim = 0
         self.waiters: collections.deque[tuple[int, asyncio.Future]] = collections.deque()
         BODIES_LIMIT.set(max_bodies)
 
@@ -72,6 +89,13 @@ class BodyLimiter:
     def release(self, bodies: int) -> None:
         self.in_flight -= bodies
         BODIES_IN_FLIGHT.dec(bodies)
+        self.since_trim += bodies
+        if self.in_flight == 0 and not self.waiters and self.since_trim >= TRIM_AFTER_BODIES:
+            # Idle after bulk work: hand the freed heap back to the system. glibc keeps it
+            # (its mmap threshold grows after large frees, and each thread has an arena).
+            self.since_trim = 0
+            if MALLOC_TRIM is not None:
+                MALLOC_TRIM(0)
         self._wake()
 
     @asynccontextmanager
