@@ -21,7 +21,6 @@ sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the in
 
 from service.generate import SampleJob, run_sample
 from service.routes.reconstruct import reconstruct_shape
-
 from service.settings import Settings
 from service.state import ServiceState
 

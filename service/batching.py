@@ -77,7 +77,7 @@ class Batcher:
                     else:
                         shares = await loop.run_in_executor(self.model_thread, draw,
                                                             self.humans, jobs)
-                except Exception as error:  # every job of the batch gets the error
+                except Exception as error:  # noqa: BLE001 -- every job of the batch gets it
                     for _, future in batch:
                         if not future.done():
                             future.set_exception(error)

@@ -16,8 +16,14 @@ import orjson
 import torch
 
 from model.humans import HumanModel, Poses, Shapes, interpolate_codes
-from service.encode import GLB_TYPE, JSON_OPTIONS, JSON_TYPE, measurement_dicts, pose_dicts
-from service.encode import samples_document
+from service.encode import (
+    GLB_TYPE,
+    JSON_OPTIONS,
+    JSON_TYPE,
+    measurement_dicts,
+    pose_dicts,
+    samples_document,
+)
 from service.gltf import (
     GlbOptions,
     GlbTemplate,

@@ -14,7 +14,6 @@ from contextlib import asynccontextmanager
 
 from service.metrics import BODIES_IN_FLIGHT, BODIES_LIMIT, BODIES_WAITING, OVERLOADED
 
-
 TRIM_AFTER_BODIES = 64
 
 

@@ -8,7 +8,7 @@ from fastapi import Request, Response
 
 from model.humans import CategoryError
 from service.errors import ApiError
-from service.generate import InvalidLatent, Output, OutOfRange
+from service.generate import InvalidLatent, OutOfRange, Output
 from service.limits import Overloaded
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves

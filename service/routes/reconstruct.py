@@ -28,10 +28,10 @@ from model.fit import (
 from model.humans import HumanModel, Poses
 from service.encode import GLB_TYPE, JSON_OPTIONS, measurement_dicts, pose_dicts
 from service.errors import ApiError, require_finite, validation_api_error
+from service.generate import check_outputs, human_geometries
 from service.gltf import encode_humans, encode_shapes
 from service.meshes import MeshFile, mesh_format, read_mesh
 from service.metrics import FIT_SECONDS, encode_timer
-from service.generate import check_outputs, human_geometries
 from service.routes.common import api_errors, glb_response, json_response
 from service.schemas import (
     POST_ERRORS,
