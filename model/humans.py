@@ -7,14 +7,10 @@ Batch invariance: every network and basis product runs on blocks of exactly `ROW
 last block padded with zeros), so a row's bits never depend on what else is in the batch. The
 CPU's BLAS (MKL) picks its kernel by the row count: a row came out different at batch 1 than
 at 2-10, and different again from 11 rows up, but a fixed block shape gives the same bits at
-every position (tests/test_batching.py checks every batch size 1-64). 8 rows cost about what
-1 does: the (128, 41,154) basis product reads 21 MB whatever the rows (1.0-1.6 ms at 1 or 8
-rows, 18 ms at 64 in one block on this 2-core machine; 8 blocks of 8: about 12 ms).
-
-A bundle trained with pose categories (`ModelConfig.pose_categories` > 0) draws a pose for a
-category; asked for several, each sample's category is drawn from its own seed's stream, after
-its shape and pose noise, in proportion to the categories' training frames. Unasked, poses come
-from the bundle's upright everyday categories (`everyday` in its manifest).
+every position (tests/test_batching.py checks every batch size 1-64). 2 rows: decoding one
+body cost 3.1 ms of CPU at 1 row, 3.5-3.8 at 2, 4.8-5.3 at 4, 6.8-8.3 at 8 (padding rows are computed for
+nothing); at batch 64, 2.5 ms a body at 1 row, 1.9-2.0
+at 2, 1.6-2.4 at 4, 1.6-1.9 at 8 (this loaded 2-core machine, one thread).
 """
 
 import contextlib
@@ -30,7 +26,7 @@ from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
-ROWS = 8  # the fixed block shape of every batched product (see the module docstring)
+ROWS = 2  # the fixed block shape of every batched product (see the module docstring)
 
 
 def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor

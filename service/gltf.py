@@ -819,7 +819,10 @@ def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
 
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
     """For the whole batch: glTF-axes rest vertices (B, V, 3), heads (B, J, 3), per-exported-
-    bone quaternions (B, bones, 4), and the posed bodies (B, V, 3)."""
+    bone quaternions (B, bones, 4), and the posed bodies' footprints (B, 4) and lowest y (B,).
+
+    The bodies are posed one at a time: the arrays of one body stay in the cache, and that
+    measured 1.4-1.5 ms a body against 2.6-2.8 ms for one (V, 64, 12) product (count=64)."""
     rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
@@ -830,8 +833,11 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
             quats[i, skin.canonical] = quats_to_gltf(pose)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
-    posed = posed_vertices(template, rest, heads, rotations, skin.skin_matrix)
-    return rest, heads, quats, posed
+    footprints, lowest = np.empty((len(bodies), 4)), np.empty(len(bodies))
+    for i in range(len(bodies)):
+        posed = posed_vertices(template, rest[i], heads[i], rotations[i], skin.skin_matrix)
+        footprints[i], lowest[i] = _footprints(posed[None])[0], posed[:, 1].min()
+    return rest, heads, quats, footprints, lowest
 
 
 def _footprints(points: np.ndarray) -> np.ndarray:
@@ -849,22 +855,22 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     node holding the root of its own skeleton and the body's place (so Blender makes one
     armature per body). With several bodies, node names get an `h{i}_` prefix. The per-template
     arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
-    Normals, posing, bounds and bone heads are computed for all bodies at once.
+    Rest vertices, bone heads and rotations are converted for all bodies at once; posing and
+    normals run body by body (faster than batched: see `_poses`).
     """
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
     order = template.vertex_order(options.compress)
-    rest, heads, quats, posed = _poses(template, skin, bodies)
-    offsets = layout_offsets(_footprints(posed), options.layout)
-    lowest = posed[..., 1].min(1)
-    normals = vertex_normals(rest, template)
+    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies)
+    offsets = layout_offsets(footprints, options.layout)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
     for i, body in enumerate(bodies):
         prefix = f"h{i}_" if len(bodies) > 1 else ""
         placement = (offsets[i, 0], -float(lowest[i]), offsets[i, 1])
-        primitive, dequantize = primitives.add(rest[i], normals[i])
+        # normals body by body, as posing: 1.6-1.7 ms a body, batched 2.7 (count=64)
+        primitive, dequantize = primitives.add(rest[i], vertex_normals(rest[i], template))
         _add_human(builder, skin, body, prefix, placement, heads[i], quats[i], primitive,
                    dequantize, nodes, meshes, skins, scene)
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
@@ -920,12 +926,11 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     order = template.vertex_order(options.compress)
     rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
     offsets = layout_offsets(_footprints(rests), options.layout)
-    normals = vertex_normals(rests, template)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
-    for body, rest, normal, (x_offset, z_offset) in zip(bodies, rests, normals, offsets):
-        primitive, dequantize = primitives.add(rest, normal)
+    for body, rest, (x_offset, z_offset) in zip(bodies, rests, offsets):
+        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})
         node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
@@ -952,7 +957,7 @@ def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = N
         raise ValueError(f"frames: expected (S >= 2, V, 3), got shape {list(frames.shape)}")
     frames = to_gltf_axes(_check(frames, (len(frames), template.vertex_count, 3), "vertices"))
     frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
-    normals = vertex_normals(frames, template)
+    normals = np.stack([vertex_normals(frame, template) for frame in frames])
     vertex = template.order.vertex
     frames, normals = frames[:, vertex], normals[:, vertex]
     builder = _Builder()

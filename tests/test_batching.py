@@ -64,7 +64,7 @@ def test_every_sample_is_the_same_alone_and_in_mixed_batches_of_every_size(model
 
 
 def test_a_sample_of_a_bulk_request_is_the_sample_alone(model):
-    """count=20 (three blocks of ROWS) gives sample i the bits of seed + i alone."""
+    """count=20 (several blocks of ROWS) gives sample i the bits of seed + i alone."""
     humans, _ = model
     assert 20 > 2 * ROWS
     bulk = arrays(draw(humans, [SampleJob(what="human", seed=50, count=20)])[0])
