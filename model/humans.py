@@ -1,13 +1,16 @@
 """Humans from a bundle: sample, decode, encode, interpolate and pose. No HTTP here.
 
 Noise is drawn on the CPU from a generator seeded per sample (sample i of a request with seed s
-uses seed s + i), so a seed gives the same human alone or in a batch (to float rounding: batched
-matrix products may differ in the last bit), on any device.
+uses seed s + i), so a seed gives the same human alone or in a batch, on any device.
 
-A bundle trained with pose categories (`ModelConfig.pose_categories` > 0) draws a pose for a
-category; asked for several, each sample's category is drawn from its own seed's stream, after
-its shape and pose noise, in proportion to the categories' training frames. Unasked, poses come
-from the bundle's upright everyday categories (`everyday` in its manifest).
+Batch invariance: every network and basis product runs on blocks of exactly `ROWS` rows (the
+last block padded with zeros), so a row's bits never depend on what else is in the batch. The
+CPU's BLAS (MKL) picks its kernel by the row count: a row came out different at batch 1 than
+at 2-10, and different again from 11 rows up, but a fixed block shape gives the same bits at
+every position (tests/test_batching.py checks every batch size 1-64). 2 rows: decoding one
+body cost 3.1 ms of CPU at 1 row, 3.5-3.8 at 2, 4.8-5.3 at 4, 6.8-8.3 at 8 (padding rows are computed for
+nothing); at batch 64, 2.5 ms a body at 1 row, 1.9-2.0
+at 2, 1.6-2.4 at 4, 1.6-1.9 at 8 (this loaded 2-core machine, one thread).
 """
 
 import contextlib
@@ -24,6 +27,20 @@ from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
+ROWS = 2  # the fixed block shape of every batched product (see the module docstring)
+
+
+def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor
+              ) -> tuple[torch.Tensor, ...]:
+    """`function` over blocks of exactly ROWS rows of `inputs` (the last block padded with
+    zeros), its outputs' rows concatenated and cut back to the batch: batch-invariant bits."""
+    count = len(inputs[0])
+    padded = -(-count // ROWS) * ROWS
+    if padded != count:
+        inputs = tuple(torch.cat([x, x.new_zeros((padded - count, *x.shape[1:]))]) for x in inputs)
+    blocks = [function(*(x[start:start + ROWS] for x in inputs))
+              for start in range(0, padded, ROWS)]
+    return tuple(torch.cat(parts)[:count] for parts in zip(*blocks, strict=True))
 
 
 def no_timer(network: str, op: str) -> contextlib.AbstractContextManager:
@@ -106,21 +123,26 @@ class HumanModel:
 
     # --- noise and codes -------------------------------------------------------------------
 
-    def noise(self, seeds: list[int], size: int, truncation: float, offset: int = 0):
-        """(B, size) z ~ N(0, I) * truncation, one CPU generator per seed."""
+    def noise(self, seeds: list[int], size: int, truncation: float | list[float],
+              offset: int = 0) -> torch.Tensor:
+        """(B, size) z ~ N(0, I) * truncation (one number, or one per seed), one CPU generator
+        per seed."""
         rows = []
+        generator = torch.Generator()
         for seed in seeds:
-            generator = torch.Generator().manual_seed(seed)
+            generator.manual_seed(seed)
             if offset:
                 torch.randn(offset, generator=generator)
             rows.append(torch.randn(size, generator=generator))
-        return (torch.stack(rows) * truncation).to(self.device)
+        scale = torch.as_tensor(truncation, dtype=torch.float32)
+        return (torch.stack(rows) * (scale[:, None] if scale.dim() else scale)).to(self.device)
 
     @torch.no_grad()
-    def shape_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0) -> torch.Tensor:
+    def shape_codes_from_seeds(self, seeds: list[int],
+                               truncation: float | list[float] = 1.0) -> torch.Tensor:
         z = self.noise(seeds, self.config.shape_noise, truncation)
         with self.timer("shape", "sample"):
-            return self.net.shape_gen(z)
+            return in_blocks(lambda z: (self.net.shape_gen(z),), z)[0]
 
     def resolve_categories(self, names: list[str] | None) -> list[str] | None:
         """The categories a request draws poses from: the named ones (checked), or the everyday
@@ -157,31 +179,52 @@ class HumanModel:
         return labels
 
     @torch.no_grad()
-    def pose_codes_from_seeds(self, seeds: list[int], truncation: float = 1.0,
-                              categories: list[str] | None = None) -> torch.Tensor:
+    def pose_codes_from_seeds(self, seeds: list[int], truncation: float | list[float] = 1.0,
+                              categories: list[str] | None = None,
+                              per_seed: list[list[str] | None] | None = None) -> torch.Tensor:
         """(B, pose_latent) codes. `categories`: the pose categories to draw from (a
-        conditional bundle; the everyday ones when None); see `category_labels`."""
+        conditional bundle; the everyday ones when None), or `per_seed` such lists (a batch of
+        several requests); see `category_labels`. A pose that fails the bundle's plausibility
+        check is drawn again from its seed's stream (`redraw_noise`), up to `pose_redraws`
+        times."""
         # The pose noise follows the shape noise in each seed's stream.
         z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
-        names = self.resolve_categories(categories)
+        per_seed = per_seed if per_seed is not None else [categories] * len(seeds)
+        resolved = {}
+        for names in per_seed:
+            key = None if names is None else tuple(names)
+            if key not in resolved:
+                resolved[key] = self.resolve_categories(names)
         labels = None
-        if names is not None:
-            labels = torch.tensor([self.categories.names.index(n)
-                                   for n in self.category_labels(seeds, names)], device=self.device)
+        if self.conditional:
+            labels = []
+            for seed, names in zip(seeds, per_seed, strict=True):
+                [label] = self.category_labels([seed], resolved[None if names is None
+                                                               else tuple(names)])
+                labels.append(self.categories.names.index(label))
+            labels = torch.tensor(labels, device=self.device)
+        scales = [truncation] * len(seeds) if isinstance(truncation, int | float) else truncation
 
         def draw(rows: torch.Tensor, attempt: int) -> torch.Tensor:
+            picked = rows.tolist()
             noise = z[rows] if attempt == 0 else self.redraw_noise(
-                [seeds[r] for r in rows.tolist()], attempt, truncation)
-            return self.net.pose_gen(noise, None if labels is None else labels[rows])
+                [seeds[r] for r in picked], attempt, [scales[r] for r in picked])
+            if labels is None:
+                return in_blocks(lambda z: (self.net.pose_gen(z),), noise)[0]
+            return in_blocks(lambda z, labels: (self.net.pose_gen(z, labels),), noise,
+                             labels[rows])[0]
+
+        def implausible(codes: torch.Tensor) -> torch.Tensor:
+            [rotations] = in_blocks(lambda c: (self.net.pose_ae.decode(c),), codes)
+            return self.plausibility.implausible(rotations.cpu())  # row by row: no blocks
 
         with self.timer("pose", "sample"):
             if self.plausibility is None or self.pose_redraws == 0:
                 return draw(torch.arange(len(seeds)), 0)
-            return plausibility.redraw_implausible(
-                draw, lambda codes: self.plausibility.implausible(self.net.pose_ae.decode(codes)),
-                len(seeds), self.pose_redraws)
+            return plausibility.redraw_implausible(draw, implausible, len(seeds),
+                                                   self.pose_redraws)
 
-    def redraw_noise(self, seeds: list[int], attempt: int, truncation: float) -> torch.Tensor:
+    def redraw_noise(self, seeds: list[int], attempt: int, truncation: list[float]) -> torch.Tensor:
         """(B, pose_noise) noise of a pose's `attempt`-th redraw: its seed's stream goes on past
         the shape noise, the first pose noise and the category draw."""
         rows = []
@@ -192,24 +235,32 @@ class HumanModel:
             for _ in range(attempt):
                 row = torch.randn(self.config.pose_noise, generator=generator)
             rows.append(row)
-        return (torch.stack(rows) * truncation).to(self.device)
+        scale = torch.tensor(truncation, dtype=torch.float32)[:, None]
+        return (torch.stack(rows) * scale).to(self.device)
 
     # --- decoding --------------------------------------------------------------------------
 
     @torch.no_grad()
     def decode_shapes(self, codes: torch.Tensor) -> Shapes:
         codes = codes.to(self.device, torch.float32)
-        with self.timer("shape", "decode"):
+
+        def decode(codes):
             coefficients = self.net.shape_ae.decoder(codes)
             vertices = self.net.shape_ae.unproject(coefficients)
-            heads = torch.addmm(self.head_mean, coefficients, self.head_basis).unflatten(1, (-1, 3))
+            heads = torch.addmm(self.head_mean, coefficients, self.head_basis)
+            return vertices, heads.unflatten(1, (-1, 3))
+
+        with self.timer("shape", "decode"):
+            vertices, heads = in_blocks(decode, codes)
+        # Measurements reduce each body on its own (row-invariant without blocks), and
+        # the volume is the dearest part of a decode: padding rows would multiply it.
         return Shapes(codes, vertices, heads, self.measure(vertices))
 
     @torch.no_grad()
     def decode_poses(self, codes: torch.Tensor) -> Poses:
         codes = codes.to(self.device, torch.float32)
         with self.timer("pose", "decode"):
-            quats = matrix_to_quat(self.net.pose_ae.decode(codes))
+            [quats] = in_blocks(lambda c: (matrix_to_quat(self.net.pose_ae.decode(c)),), codes)
         return Poses(codes, quats)
 
     @cached_property

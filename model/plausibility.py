@@ -54,14 +54,14 @@ class PlausibilityCheck:
         self.end_owner = owner[used]
         column = {b: u for u, b in enumerate(used)}
 
-        def averaging(ends) -> torch.Tensor:
-            matrix = torch.zeros(len(ends), len(used))
-            for i, bones in enumerate(ends):
-                matrix[i, [column[b] for b in bones]] = 1.0 / len(bones)
-            return matrix
+        def pairs_of(ends) -> torch.Tensor:
+            """(K, 2) the one or two bones averaged at each end (one bone: twice)."""
+            if any(len(bones) > 2 for bones in ends):
+                raise ValueError("a capsule end averages at most two bones")
+            return torch.tensor([[column[bones[0]], column[bones[-1]]] for bones in ends])
 
-        self.starts = averaging([start for start, _ in capsules.ends])  # (K, U)
-        self.stops = averaging([stop for _, stop in capsules.ends])
+        self.starts = pairs_of([start for start, _ in capsules.ends])
+        self.stops = pairs_of([stop for _, stop in capsules.ends])
         self.pairs = capsules.pairs
         i, j = capsules.pairs.unbind(1)
         self.contact = (1.0 - realism.DEPTH) * (capsules.radii[i] + capsules.radii[j])
@@ -74,6 +74,8 @@ class PlausibilityCheck:
         """(B, U, 3) posed positions of the bone heads at the capsules' ends (root in place)."""
         # One joint at a time, parents first: 20 small products cost less than indexed
         # writes into a (B, C, 3, 3) tensor level by level (1.6 ms against 0.3 ms at B = 1).
+        # Products as elementwise sums, not matmul, so that each row's bits do not depend on
+        # the batch (BLAS picks its kernel by size): a sample passes alone as in any batch.
         local = rotations.float().unbind(1)
         world: list[torch.Tensor] = []
         heads: list[torch.Tensor] = []
@@ -82,18 +84,20 @@ class PlausibilityCheck:
                 world.append(local[c])
                 heads.append(self.joint_heads[c].expand(len(rotations), 3))
             else:
-                world.append(world[p] @ local[c])
-                heads.append(heads[p] + world[p] @ self.offsets[c])
+                world.append((world[p][..., :, :, None] * local[c][..., None, :, :]).sum(-2))
+                heads.append(heads[p] + (world[p] * self.offsets[c]).sum(-1))
         # A point x moving with joint c goes to world_c (x - head_c) + posed head_c.
         owner = self.end_owner
-        offsets = (self.end_heads - self.joint_heads[owner])[..., None]
-        return (torch.stack(world, 1)[:, owner] @ offsets)[..., 0] + torch.stack(heads, 1)[:, owner]
+        offsets = self.end_heads - self.joint_heads[owner]  # (U, 3)
+        moved = (torch.stack(world, 1)[:, owner] * offsets[:, None, :]).sum(-1)
+        return moved + torch.stack(heads, 1)[:, owner]
 
     def penetrating(self, rotations: torch.Tensor) -> torch.Tensor:
         """(B,) True where two capsules that do not meet at a joint overlap by more than
         `realism.DEPTH` of their radii."""
         ends = self.end_positions(rotations)
-        starts, stops = self.starts @ ends, self.stops @ ends  # (B, K, 3)
+        starts = 0.5 * (ends[:, self.starts[:, 0]] + ends[:, self.starts[:, 1]])  # (B, K, 3)
+        stops = 0.5 * (ends[:, self.stops[:, 0]] + ends[:, self.stops[:, 1]])
         i, j = self.pairs.unbind(1)
         distances = realism.segment_distances(starts[:, i], stops[:, i], starts[:, j], stops[:, j])
         return (distances < self.contact).any(1)
