@@ -595,8 +595,10 @@ def test_schemathesis_with_all_checks_finds_nothing(tmp_path):
             [sys.executable, "-m", "schemathesis.cli", "--config-file",
              str(ROOT / "tests" / "schemathesis.toml"), "run", str(OPENAPI), "--url", server.url,
              "--checks", "all", "--max-examples", "2000", "--workers", "2", "--seed", "14",
-             # 59 Draco-compressed humans took over the default 10 s at a load of 6 on 2 cores
-             "--request-timeout", "120",
+             # Conformance, not speed: 59 Draco-compressed humans took over the default 10 s
+             # (a read timeout), 34 of them 10.4 s (the response-time check), at a load of 6
+             # on the shared 2 cores
+             "--request-timeout", "120", "--max-response-time", "120",
              "--generation-database", "none", "--no-color"],
             capture_output=True, text=True, timeout=3000, check=False, cwd=tmp_path)
         output = result.stdout + result.stderr
