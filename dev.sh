@@ -53,7 +53,9 @@ test_tools() {
         fi
         echo "installing Debian packages for the slow tests: ${missing[*]}" >&2
         DEBIAN_FRONTEND=noninteractive apt-get update -qq
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        # with the recommended packages: podman's recipe (deploy/build-image.sh) was only
+        # shown to work with them
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
             $(printf '%s\n' "${missing[@]}" | sort -u) >/dev/null
     fi
     # npm packages into .cache/ (the tests' own install functions, with their pinned versions)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import uvicorn
 
+from service.logs import uvicorn_log_config
 from service.settings import Settings
 
 # Not imported from service.metrics: this process must not load the metrics itself, since
@@ -41,8 +42,11 @@ def multiprocess_dir() -> Iterator[Path]:
 
 
 def serve(settings: Settings) -> None:
+    # JSON lines from uvicorn's own loggers too, in the supervisor of several workers as well;
+    # the access line is the middleware's (service/logs.py).
     uvicorn.run("service.app:app", host=settings.host, port=settings.port,
-                log_level=settings.log_level, workers=settings.workers)
+                log_level=settings.log_level, workers=settings.workers,
+                log_config=uvicorn_log_config(settings.log_level), access_log=False)
 
 
 def port_problem(host: str, port: int) -> str | None:

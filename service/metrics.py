@@ -1,4 +1,4 @@
-"""Prometheus metrics, names fixed in DESIGN.md.
+"""Prometheus metrics, names fixed in docs/design.md.
 
 With several worker processes each one writes its samples to files in PROMETHEUS_MULTIPROC_DIR
 (prometheus-client's multiprocess mode, chosen when the variable is set before the client is
