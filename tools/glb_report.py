@@ -29,12 +29,14 @@ from service.gltf import (
     COMPRESSIONS,
     GlbOptions,
     GlbTemplate,
-    _footprint,
-    _pose,
+    _footprints,
+    _poses,
     encode_humans,
     layout_offsets,
+    posed_vertices,
+    quat_matrices,
 )
-from service.routes.sample import human_geometries
+from service.generate import human_geometries
 
 
 def bodies(humans: HumanModel, seed: int, count: int):
@@ -48,15 +50,24 @@ def crowd_distance(template: GlbTemplate, crowd, layout: str | None) -> tuple[fl
     """The closest vertices (m) of two different bodies, and how many pairs are under 5 cm;
     layout None is the old placement, 0.8 m apart along X whatever the poses."""
     skin = template.skin(8, "full")
-    posed = [_pose(template, skin, body)[3] for body in crowd]
+    rest, heads, quats, _, _ = _poses(template, skin, crowd)
+    rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
+        len(crowd), -1, 3, 3)
+    posed = [posed_vertices(template, rest[i], heads[i], rotations[i], skin.skin_matrix)
+             for i in range(len(crowd))]
+    posed = [p - [0.0, p[:, 1].min(), 0.0] for p in posed]  # each standing on y = 0
+
+    def footprint(points: np.ndarray) -> np.ndarray:
+        return _footprints(points[None])[0]
+
     if layout is None:
         offsets = np.stack([(np.arange(len(crowd)) - (len(crowd) - 1) / 2) * 0.8,
                             np.zeros(len(crowd))], 1)
     else:
-        offsets = layout_offsets(np.array([_footprint(p) for p in posed]), layout)
+        offsets = layout_offsets(np.array([footprint(p) for p in posed]), layout)
     placed = [p + [dx, 0.0, dz] for p, (dx, dz) in zip(posed, offsets)]
     trees = [cKDTree(p) for p in placed]
-    boxes = np.array([_footprint(p) for p in placed])
+    boxes = np.array([footprint(p) for p in placed])
     closest, close_pairs = np.inf, 0
     for i in range(len(placed)):
         for j in range(i):
