@@ -148,7 +148,9 @@ def chromium_page(width: int = 900, height: int = 600, flags: tuple[str, ...] = 
     from websockets.sync.client import connect
 
     binary = chromium()
-    with tempfile.TemporaryDirectory() as tmp:
+    # Chromium's helper processes may still write the profile's cache after the browser is
+    # gone (a fresh-clone CI run: "Directory not empty: 'Cache_Data'" in the clean-up)
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
         process = subprocess.Popen(
             [binary, *QUIET_FLAGS, *flags, f"--window-size={width},{height}",
              "--remote-debugging-port=0", f"--user-data-dir={tmp}/profile", "about:blank"],
