@@ -5,13 +5,13 @@ log). A request with several validation problems gets them all in `errors`, besi
 one's `code` and `message`.
 """
 
-import numpy as np
-import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import generate
 
 CLIENT_CLOSED = 499  # nginx's code for "client closed the request": logged, never sent
 
@@ -81,21 +81,12 @@ def describe_validation_error(error: RequestValidationError | ValidationError) -
 
 
 def require_finite(what: str, *arrays) -> None:
-    """422 when a network output (torch or numpy) is not finite in float32: inputs far outside
-    what the networks were trained on (latents of 1e38) overflow inside them; that is the
-    input's fault, and a JSON encoder would write it as null, a GLB encoder refuse it."""
-    for array in arrays:
-        if array is None:
-            continue
-        if isinstance(array, torch.Tensor):  # amax propagates NaN: 8x faster than isfinite
-            finite = array.numel() == 0 or bool(torch.isfinite(array.detach().abs().amax()))
-        else:
-            with np.errstate(over="ignore", invalid="ignore"):
-                finite = bool(np.isfinite(np.asarray(array, dtype=np.float32)).all())
-        if not finite:
-            raise ApiError(422, "out_of_range", f"The {what} overflows float32 inside the "
-                           "networks; send values on the scale of the data (latents of a few "
-                           "units, vertices in metres).")
+    """422 `out_of_range` when a network output (torch or numpy) is not finite in float32
+    (`service.generate.require_finite`, answered for the routes that call it directly)."""
+    try:
+        generate.require_finite(what, *arrays)
+    except generate.OutOfRange as error:
+        raise ApiError(422, "out_of_range", str(error)) from None
 
 
 STATUS_CODES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
