@@ -7,7 +7,9 @@ Baselines not given as a directory are trained first, on the bundle's training s
 latent sizes and budget (steps, batch size), into --work. Every method is then scored on the
 test split, which none of them saw: reconstruction errors, and, from --samples samples per
 domain, precision / recall / density / coverage and MMD in a fixed feature space plus
-plausibility checks (see model/realism.py). The report directory gets report.md, metrics.json,
+plausibility checks (see model/realism.py). The shape-distribution metrics are means over
+--draws independent sample sets (the real row: disjoint sets of training bodies), with their
+standard deviations: one set's real-vs-real ceiling moves by several hundredths with the pick. The report directory gets report.md, metrics.json,
 contact sheets, histograms and the shape feature space (shape_features.safetensors).
 """
 
@@ -59,6 +61,10 @@ class Settings:
     k: int = 5
     seed: int = 0
     sheet_columns: int = 8
+    # Independent sets of `samples` shapes per method (the real row: disjoint training bodies)
+    # over which the shape-distribution metrics are averaged: one set of 2,000 left the real
+    # ceiling's whitened-16 recall anywhere in 0.863-0.906 with the training bodies picked.
+    draws: int = 3
 
 
 # --- the test set and the fixed feature spaces -----------------------------------------------
@@ -111,9 +117,15 @@ class Reference:
         self.test_measure_features = self.measure_features(self.test_measures)
         self.spread_input = test_input
         # Memorisation: distances to training bodies outside `pick`, as many as test bodies.
-        rest = np.setdiff1d(train_index, pick)[:len(self.test_vertices)]
+        rest = np.setdiff1d(train_index, pick)
+        memory = rest[:len(self.test_vertices)]
         self.memory_features = self.shape_features(torch.from_numpy(
-            np.array(shapes.vertices[np.sort(rest)]))) if len(rest) else None
+            np.array(shapes.vertices[np.sort(memory)]))) if len(memory) else None
+        # Further real draws for the ceiling row: disjoint from the pick and the memory bodies.
+        spare = rng.permutation(rest[len(memory):])
+        self.spare_draws = [np.sort(spare[i:i + len(pick)])
+                            for i in range(0, len(spare) - len(pick) + 1, len(pick))]
+        self.shape_vertices = shapes.vertices
         self.test_pose_features = self.pose_features(self.posed_heads(self.test_rotations))
         # At most TRAIN_POSE_FEATURES of them: the k-NN radii of all 29k training poses took a
         # (29k, 29k) distance matrix and 22 GB, and the machine killed the evaluation.
@@ -183,10 +195,9 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
                  settings: Settings) -> dict[str, dict]:
     """Distribution metrics in the three shape spaces, and the statistics of the measurements:
     KS against the test bodies, tail fractions, memorisation, plausibility."""
+    spaces = shape_spaces(vertices, measures, ref, settings)
     features = ref.shape_features(vertices)
-    result = distribution(features, ref.test_shape_features, settings)
-    result.update({f"ks_{k.split('_')[0]}": realism.ks_statistic(measures[k], ref.test_measures[k])
-                   for k in MEASURES})
+    result = spaces["shapes"]
     result.update(realism.tail_fractions(measures, ref.test_measures))
     if ref.memory_features is not None:
         # Median distance to the nearest training body over that to the nearest test body:
@@ -203,12 +214,37 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
         mass_mean_kg=measures["mass_kg"].mean().item(),
         mass_std_kg=measures["mass_kg"].std().item(),
         waist_mean_m=measures["waist_m"].mean().item())
-    return {"shapes": result,
+    return {**spaces, "shapes": result,
+            "shape_spread": [round(x, 4) for x in ref.spread(vertices).tolist()]}
+
+
+def shape_spaces(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref: Reference,
+                 settings: Settings) -> dict[str, dict]:
+    """The distribution metrics in the three shape spaces, and KS of the measurements (with
+    the PCA-64 space's): everything `average_draws` averages over independent draws."""
+    shapes = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
+    shapes.update({f"ks_{k.split('_')[0]}": realism.ks_statistic(measures[k],
+                                                                  ref.test_measures[k])
+                   for k in MEASURES})
+    return {"shapes": shapes,
             "shapes_whitened16": distribution(ref.whitened_features(vertices), ref.test_whitened,
                                               settings),
             "shapes_measures": distribution(ref.measure_features(measures),
-                                            ref.test_measure_features, settings),
-            "shape_spread": [round(x, 4) for x in ref.spread(vertices).tolist()]}
+                                            ref.test_measure_features, settings)}
+
+
+def average_draws(result: dict, draws: list[dict[str, dict]]) -> None:
+    """Replace `result`'s shape-space metrics (its first draw) by their means over it and the
+    further `draws` (`shape_spaces` of each), with the standard deviation as `KEY_sd`."""
+    if not draws:
+        return
+    for space, first in draws[0].items():
+        for key in first:
+            values = torch.tensor([result[space][key]] + [d[space][key] for d in draws],
+                                  dtype=torch.float64)
+            result[space][key] = values.mean().item()
+            result[space][f"{key}_sd"] = values.std().item()
+            result[space]["draws"] = len(values)
 
 
 def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings,
@@ -236,9 +272,26 @@ def distribution(fake: torch.Tensor, real: torch.Tensor, settings: Settings) -> 
 
 def sample(prior: Prior, settings: Settings) -> tuple[torch.Tensor, torch.Tensor]:
     generator = torch.Generator().manual_seed(settings.seed)
-    shapes = torch.cat([prior.sample_shapes(min(500, settings.samples - i), generator)
-                        for i in range(0, settings.samples, 500)])
+    shapes = sample_shapes(prior, settings.samples, generator)
     return shapes, prior.sample_poses(settings.samples, generator)
+
+
+def sample_shapes(prior: Prior, count: int, generator: torch.Generator) -> torch.Tensor:
+    return torch.cat([prior.sample_shapes(min(500, count - i), generator)
+                      for i in range(0, count, 500)])
+
+
+def further_draws(prior: Prior | None, ref: Reference, settings: Settings) -> list[dict]:
+    """`shape_spaces` of `settings.draws - 1` more sets: samples from seeds after the
+    evaluation's, or, for the real row (`prior` None), disjoint sets of training bodies."""
+    if prior is None:
+        sets = (torch.from_numpy(np.array(ref.shape_vertices[index]))
+                for index in ref.spare_draws[:settings.draws - 1])
+    else:
+        sets = (sample_shapes(prior, settings.samples,
+                              torch.Generator().manual_seed(settings.seed + 1000 * i))
+                for i in range(1, settings.draws))
+    return [shape_spaces(vertices, ref.measure(vertices), ref, settings) for vertices in sets]
 
 
 class TrainingSet:
@@ -364,11 +417,19 @@ POSE_COLUMNS = [("pose_mean_deg", "rec. (deg)", 2), ("precision", "precision", 3
                 ("beyond_limits", "beyond limits", 3), ("penetration", "penetration", 3)]
 
 
+def cell(values: dict, key: str, digits: int) -> str:
+    """A value, with its standard deviation over draws when it has one."""
+    if key not in values:
+        return ""
+    text = f"{values[key]:.{digits}f}"
+    return text + (f" ± {values[key + '_sd']:.{digits}f}" if key + "_sd" in values else "")
+
+
 def table(rows: dict[str, dict], columns) -> str:
     lines = ["| method | " + " | ".join(label for _, label, _ in columns) + " |",
              "| --- |" + " ---: |" * len(columns)]
     for name, values in rows.items():
-        cells = [f"{values[key]:.{digits}f}" if key in values else "" for key, _, digits in columns]
+        cells = [cell(values, key, digits) for key, _, digits in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -482,7 +543,7 @@ motions it was taught):
 
 def evaluate(args) -> dict:
     started = time.time()
-    settings = Settings(samples=args.samples, k=args.k, seed=args.seed,
+    settings = Settings(samples=args.samples, k=args.k, seed=args.seed, draws=args.draws,
                         sheet_columns=4 if args.quick else 8)
     bundle = load_bundle(args.bundle)
     model_config, train_config = configs_of(bundle)
@@ -513,6 +574,7 @@ def evaluate(args) -> dict:
         poses, in_domain = score_poses(rotations, ref, settings, against_training=prior is not None)
         results[name] = {"reconstruction": rec, "poses": poses,
                          **score_shapes(vertices, body_measures, ref, settings)}
+        average_draws(results[name], further_draws(prior, ref, settings))
         if in_domain is not None:
             results[name]["poses_vs_train"] = in_domain
     args.out.mkdir(parents=True, exist_ok=True)
@@ -825,6 +887,9 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", type=int, default=2000)
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--draws", type=int, default=Settings.draws,
+                        help="independent shape sample sets per method whose metrics are "
+                             "averaged (mean ± standard deviation in the report)")
     parser.add_argument("--steps", type=int, help="training steps of the baselines "
                                                   "(default: the bundle's)")
     parser.add_argument("--quick", action="store_true",
@@ -846,6 +911,8 @@ def main(argv=None) -> int:
     args.work = args.work or Path("runs") / f"eval-{args.out.name}"
     if args.samples < 2:
         parser.error("--samples must be at least 2")
+    if args.draws < 1:
+        parser.error("--draws must be at least 1")
     try:
         results = evaluate(args)
     except (ValueError, FileNotFoundError) as error:

@@ -7,6 +7,7 @@ import torch
 from safetensors.torch import load_file
 
 from model.baselines import LinearGaussian, kl_divergence
+from model.evaluate import average_draws
 from model.evaluate import main as evaluate_cli
 
 METHODS = {"codes gaussian", "training data", "dspp", "pca", "geometry", "vae"}
@@ -41,6 +42,9 @@ def test_quick_evaluation_trains_the_baselines_and_writes_the_report(tiny_bundle
     report = (out / "report.md").read_text()
     assert "unit variance" in report and "KS height" in report
     assert results["training data"]["shapes"]["noise_ratio"] == pytest.approx(1.0, abs=0.2)
+    whitened = results["dspp"]["shapes_whitened16"]  # averaged over --draws sample sets
+    assert whitened["draws"] == 3 and whitened["recall_sd"] >= 0.0
+    assert "± " in report
 
     report = (out / "report.md").read_text()
     for name in METHODS:
@@ -93,3 +97,17 @@ def test_linear_gaussian_recovers_a_known_subspace_and_its_spread():
     assert torch.allclose(prior.unproject(prior.project(x)), x, atol=1e-4)  # inside the span
     samples = prior.sample(5000, generator)
     assert samples.mean(0).tolist() == pytest.approx([5.0] * 10, abs=0.15)
+
+
+def test_shape_metrics_are_averaged_over_draws_with_their_spread():
+    result = {"shapes_whitened16": {"recall": 0.80, "precision": 0.9},
+              "shapes": {"ks_height": 0.05, "asymmetry_mm": 9.0}}
+    draws = [{"shapes_whitened16": {"recall": 0.90, "precision": 0.9},
+              "shapes": {"ks_height": 0.07}}]
+    average_draws(result, draws)
+    assert result["shapes_whitened16"]["recall"] == pytest.approx(0.85)
+    assert result["shapes_whitened16"]["recall_sd"] == pytest.approx(0.0707, abs=1e-4)
+    assert result["shapes_whitened16"]["precision_sd"] == 0.0
+    assert result["shapes"]["ks_height"] == pytest.approx(0.06)
+    assert result["shapes"]["asymmetry_mm"] == 9.0 and "asymmetry_mm_sd" not in result["shapes"]
+    assert result["shapes"]["draws"] == 2
