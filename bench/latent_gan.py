@@ -1,7 +1,7 @@
 """Benchmark: what cures mode dropping in the latent GAN, one change at a time.
 
     .venv/bin/python bench/latent_gan.py [--bundle checkpoints/default] [--steps 12000]
-        [--domain shape|pose]
+        [--domain shape|pose] [--variants 6,7]
 
 The bundle's auto-encoder is frozen and encodes the training split; each variant trains a fresh
 generator and discriminator on those codes alone (the GAN half of the training cycle, with the
@@ -12,8 +12,12 @@ training codes themselves (the real-vs-real ceiling).
 
 Columns: spread (generated over real standard deviation) and shift (mean offset in real standard
 deviations) along the training codes' principal directions, worst cases (the ceiling row: the
-test codes'); precision, recall, density and coverage (k = 5) against the test codes, in their
-whitened space; seconds of training.
+test codes'); for shapes, the decoded bodies in the evaluation's spaces (model/evaluate.py):
+precision, recall, density and coverage (k = 5) against the test bodies in their whitened first
+16 principal directions, and the KS statistics of height, waist and mass, each the mean over
+three sample sets (the real row: the evaluation's three disjoint sets of training bodies); for
+poses, precision to coverage against the test codes in their whitened space; seconds of
+training. `--variants 6,7` trains only those rows.
 """
 
 import argparse
@@ -21,36 +25,42 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model import realism
+from model import evaluate, realism
 from model.bundle import load_bundle
 from model.networks import DSPP
 from model.rotations import quat_to_matrix
 from model.train import (
+    CALIBRATION_SEED,
     GeneratorAverage,
     TrainConfig,
     TrainingData,
+    calibrate_noise_scale,
     discriminator_loss,
     learning_rate_factor,
 )
 
 # Each row adds its change to the row above: (name, model switches, train settings).
+# Rows with `calibrated` sample the row above's generator at the noise scale training
+# calibrates on the training codes (model/train.py calibrate_noise_scale), without retraining.
+OFF = {"generator_skip": False, "minibatch_std": False}
 VARIANTS = [
-    ("paper: MLPs, constant lr", {"generator_skip": False, "minibatch_std": False},
-     {"ema_decay": 0.0, "r1_gamma": 0.0, "lr_final": 1.0}),
-    ("+ generator EMA", {"generator_skip": False, "minibatch_std": False},
-     {"ema_decay": 0.999, "r1_gamma": 0.0, "lr_final": 1.0}),
-    ("+ R1 penalty", {"generator_skip": False, "minibatch_std": False},
+    ("paper: MLPs, constant lr", OFF, {"ema_decay": 0.0, "r1_gamma": 0.0, "lr_final": 1.0}),
+    ("+ generator EMA", OFF, {"ema_decay": 0.999, "r1_gamma": 0.0, "lr_final": 1.0}),
+    ("+ R1 penalty", OFF, {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 1.0}),
+    ("+ minibatch std", {**OFF, "minibatch_std": True},
      {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 1.0}),
-    ("+ minibatch std", {"generator_skip": False, "minibatch_std": True},
+    ("+ generator skip", {**OFF, "generator_skip": True, "minibatch_std": True},
      {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 1.0}),
-    ("+ generator skip", {"generator_skip": True, "minibatch_std": True},
-     {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 1.0}),
-    ("+ cosine lr (shipped)", {"generator_skip": True, "minibatch_std": True},
+    ("+ cosine lr", {**OFF, "generator_skip": True, "minibatch_std": True},
      {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 0.05}),
+    ("+ calibrated noise scale (shipped)", {**OFF, "generator_skip": True, "minibatch_std": True},
+     {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 0.05, "calibrated": True}),
 ]
+DRAWS = 3  # sample sets per variant (noise seeds 2, 3, 4), whose metrics are averaged
 
 
 @torch.no_grad()
@@ -99,15 +109,32 @@ def train_gan(codes: torch.Tensor, model_config, config: TrainConfig, domain: st
     return average.shape if domain == "shape" else average.pose
 
 
-def score(fake: torch.Tensor, train: torch.Tensor, real: torch.Tensor, k: int) -> dict:
+def code_scores(fake: torch.Tensor, train: torch.Tensor, real: torch.Tensor, k: int) -> dict:
     """Spread and shift against the training codes (enough of them to fit 32 directions
-    without bias), the distribution metrics against the test codes."""
+    without bias), the distribution metrics against the test codes in their whitened space."""
     match = realism.spread_summary(realism.spread_along_directions(train, fake, 32))
     mean, std = real.mean(0), real.std(0)
     metrics = realism.distribution_metrics((real - mean) / std, (fake - mean) / std, k,
                                            realism.median_distance((real - mean) / std))
     return {**match, **{key: metrics[key] for key in ("precision", "recall", "density",
                                                        "coverage")}}
+
+
+def body_scores(bodies: list[torch.Tensor], ref: evaluate.Reference,
+                settings: evaluate.Settings) -> dict:
+    """The evaluation's whitened-16 metrics and measurement KS of decoded bodies, averaged over
+    the sets (model.evaluate.average_draws)."""
+    spaces = [evaluate.shape_spaces(v, ref.measure(v), ref, settings) for v in bodies]
+    result = spaces[0]
+    evaluate.average_draws(result, spaces[1:])
+    w, s = result["shapes_whitened16"], result["shapes"]
+    return {**{f"{key}16": w[key] for key in ("precision", "recall", "density", "coverage")},
+            **{key: s[key] for key in ("ks_height", "ks_waist", "ks_mass")}}
+
+
+@torch.no_grad()
+def decoded(bundle, codes: torch.Tensor) -> torch.Tensor:
+    return torch.cat([bundle.model.shape_ae.decode(part) for part in codes.split(500)])
 
 
 def main(argv=None) -> None:
@@ -120,6 +147,8 @@ def main(argv=None) -> None:
     parser.add_argument("--samples", type=int, default=2000)
     parser.add_argument("--domain", choices=["shape", "pose"], default="shape")
     parser.add_argument("--k", type=int, default=5)
+    parser.add_argument("--variants", help="comma-separated row numbers (1 = the paper's); "
+                                           "default all")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -131,34 +160,66 @@ def main(argv=None) -> None:
     data = TrainingData(config, model_config.shape_basis)
     train_codes = codes_of(bundle, data, "train", args.domain)
     test_codes = codes_of(bundle, data, "test", args.domain)
+    shapes = args.domain == "shape"
+    settings = evaluate.Settings(samples=args.samples, k=args.k, draws=DRAWS)
+    ref = evaluate.Reference(data, settings) if shapes else None
     print(f"{args.domain} codes: {len(train_codes)} training, {len(test_codes)} test; "
-          f"{args.steps} steps of batch {config.batch_size}, {args.samples} samples, k = {args.k}")
+          f"{args.steps} steps of batch {config.batch_size}, {DRAWS} x {args.samples} samples, "
+          f"k = {args.k}", flush=True)
+
+    def scores(sets: list[torch.Tensor], bodies: list[torch.Tensor] | None = None) -> dict:
+        values = code_scores(sets[0], train_codes, test_codes, args.k)
+        if shapes:
+            values.update(body_scores(bodies or [decoded(bundle, c) for c in sets], ref,
+                                      settings))
+        return values
 
     rows = {}
     pick = torch.randperm(len(train_codes), generator=torch.Generator().manual_seed(1))
-    ceiling = score(train_codes[pick[:args.samples]], train_codes, test_codes, args.k)
+    real_bodies = None
+    if shapes:  # the evaluation's real row: its pick of training bodies and disjoint sets
+        real_bodies = [ref.train_vertices] + [torch.from_numpy(np.array(ref.shape_vertices[i]))
+                                              for i in ref.spare_draws[:DRAWS - 1]]
+    ceiling = scores([train_codes[pick[:args.samples]]], real_bodies)
     ceiling.update(realism.spread_summary(realism.spread_along_directions(train_codes,
                                                                           test_codes, 32)))
-    rows["real: training codes vs test (ceiling)"] = (ceiling, 0.0)
+    rows["real: training data vs test (ceiling)"] = (ceiling, 0.0)
     mean = train_codes.mean(0)
     gaussian = torch.distributions.MultivariateNormal(mean, torch.cov((train_codes - mean).T))
     torch.manual_seed(0)
-    rows["Gaussian of the codes"] = (score(gaussian.sample((args.samples,)), train_codes,
-                                           test_codes, args.k), 0.0)
-    for name, switches, settings in VARIANTS:
+    rows["Gaussian of the codes"] = (scores([gaussian.sample((args.samples,))
+                                             for _ in range(DRAWS)]), 0.0)
+    wanted = range(len(VARIANTS)) if not args.variants else [
+        int(i) - 1 for i in args.variants.split(",")]
+    trained = {}  # a row's generator, by its switches and settings (calibrated rows reuse it)
+    for i in wanted:
+        name, switches, settings_ = VARIANTS[i]
+        settings_ = dict(settings_)
+        calibrated = settings_.pop("calibrated", False)
         started = time.time()
         variant_model = replace(model_config, **switches)
-        gen = train_gan(train_codes, variant_model, replace(config, **settings), args.domain,
-                        args.steps)
-        noise = variant_model.shape_noise if args.domain == "shape" else variant_model.pose_noise
+        key = repr((switches, settings_))
+        if key not in trained:
+            trained[key] = train_gan(train_codes, variant_model, replace(config, **settings_),
+                                     args.domain, args.steps)
+        gen = trained[key]
+        noise = variant_model.shape_noise if shapes else variant_model.pose_noise
+        scale = 1.0
+        if calibrated:
+            scale = calibrate_noise_scale(gen, train_codes, torch.randn(
+                len(train_codes), noise, generator=torch.Generator().manual_seed(CALIBRATION_SEED)))
+            name = f"{name}, x{scale:.4f}"
         with torch.no_grad():
-            fake = gen(torch.randn(args.samples, noise,
-                                   generator=torch.Generator().manual_seed(2)))
-        rows[name] = (score(fake, train_codes, test_codes, args.k), time.time() - started)
-        print(f"  {name}: done in {rows[name][1]:.0f} s", flush=True)
+            fakes = [gen(scale * torch.randn(args.samples, noise,
+                                             generator=torch.Generator().manual_seed(2 + d)))
+                     for d in range(DRAWS)]
+        seconds = time.time() - started
+        rows[name] = (scores(fakes), seconds)
+        print(f"  {name}: trained in {seconds:.0f} s", flush=True)
 
-    columns = ["spread_min", "spread_max", "shift_max", "precision", "recall", "density",
-               "coverage"]
+    columns = ["spread_min", "spread_max", "shift_max"] + (
+        ["precision16", "recall16", "density16", "coverage16", "ks_height", "ks_waist",
+         "ks_mass"] if shapes else ["precision", "recall", "density", "coverage"])
     print("\n| variant | " + " | ".join(columns) + " | s |")
     print("| --- |" + " ---: |" * (len(columns) + 1))
     for name, (values, seconds) in rows.items():

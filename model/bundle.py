@@ -315,6 +315,11 @@ def _check_assets(path: Path, assets: dict[str, torch.Tensor], manifest: dict) -
     need("regressor_weights", tuple(assets["regressor_indices"].shape), torch.float32)
     if "pose_limits" in assets:  # optional: bundles from before the plausibility check lack it
         need("pose_limits", (2, len(manifest["joints"]), 3), torch.float32)
+    if "shape_noise_scale" in assets:  # optional: older bundles sample with the raw noise
+        need("shape_noise_scale", (1,), torch.float32)
+        scale = float(assets["shape_noise_scale"][0])
+        if not 0.5 <= scale <= 2.0:
+            raise BundleError(path, f"shape_noise_scale {scale:g} is outside 0.5-2")
 
 
 def _check_file(file: Path, sha256: str | None) -> None:
@@ -420,6 +425,8 @@ def load_bundle(path: Path, device: str | torch.device = "cpu") -> Bundle:
     except RuntimeError as error:
         raise BundleError(path / WEIGHTS, "weights do not fit the networks",
                           str(error).splitlines()[0]) from None
+    if "shape_noise_scale" in assets:  # an asset, so that the bundle id covers it
+        model.shape_gen.noise_scale = float(assets["shape_noise_scale"][0])
     assets = {name: t.to(device) for name, t in assets.items()}
     integrity = {"passed": True, "format_version": version, "method": method,
                  "files": {name: spec["sha256"] for name, spec in sorted(files.items())}}

@@ -173,17 +173,22 @@ class Generator(nn.Module):
     """phi: noise z ~ N(0, I) (and a category label, when conditioned) -> a code of the
     auto-encoder's latent space. With `skip`, a linear map of the input is added to the MLP's
     output, so that any Gaussian over the codes (one per category) is one layer away and the
-    MLP shapes what is not Gaussian."""
+    MLP shapes what is not Gaussian. The noise is multiplied by `noise_scale` first: 1 while
+    training; a bundle's shape generator gets the factor training calibrated (its asset
+    `shape_noise_scale`, model/train.py `calibrate_noise_scale`)."""
 
     def __init__(self, noise: int, code: int, hidden: int, skip: bool = False,
-                 classes: int = 0, embedding: int = 8):
+                 classes: int = 0, embedding: int = 8, noise_scale: float = 1.0):
         super().__init__()
+        self.noise_scale = noise_scale
         self.label = LabelInput(classes, embedding)
         size = noise + self.label.size
         self.net = mlp([size, hidden, hidden, code])
         self.skip = nn.Linear(size, code) if skip else None
 
     def forward(self, z: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+        if self.noise_scale != 1.0:
+            z = z * self.noise_scale
         x = self.label(z, labels)
         out = self.net(x)
         return out if self.skip is None else out + self.skip(x)

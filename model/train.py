@@ -373,6 +373,7 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
 
 
 MATCH_DIRECTIONS = 32  # principal directions of the real codes that the generator must match
+CALIBRATION_SEED = 1  # the noise of `calibrate_noise_scale` (LatentMonitor's is seed 0)
 
 
 class LatentMonitor:
@@ -412,6 +413,45 @@ class LatentMonitor:
             report[domain] = {**{k: round(v, 4) for k, v in realism.spread_summary(match).items()},
                               **{k: [round(x, 4) for x in v.tolist()] for k, v in match.items()}}
         return report
+
+
+@torch.no_grad()
+def calibrate_noise_scale(generator: torch.nn.Module, real_codes: torch.Tensor, noise: torch.Tensor,
+                          bounds: tuple[float, float] = (0.8, 1.25), iterations: int = 30) -> float:
+    """The factor on the shape generator's noise at which the generated codes' covariance has
+    the real codes' volume (log-determinant), by bisection; clamped to `bounds`.
+
+    The GAN narrows its samples a little (the default bundle's raw codes had 0.95-1.03 of the
+    real spread), and in the whitened 16-dimensional body space, where volume goes as the 16th
+    power of the scale, a 1.5% narrowing raised density to 1.10 and cost recall; the factor
+    undoes it, fitted on training codes alone. `generator` must run with noise_scale 1."""
+    def log_volume(codes: torch.Tensor) -> torch.Tensor:
+        return torch.logdet(torch.cov(codes.double().T))
+
+    target = log_volume(real_codes)
+    low, high = bounds
+    if log_volume(generator(low * noise)) >= target:
+        return low
+    if log_volume(generator(high * noise)) <= target:
+        return high
+    for _ in range(iterations):
+        middle = 0.5 * (low + high)
+        if log_volume(generator(middle * noise)) < target:
+            low = middle
+        else:
+            high = middle
+    return round(0.5 * (low + high), 5)
+
+
+@contextlib.contextmanager
+def noise_scaled(model: DSPP, scale: float):
+    """The model with its shape generator's noise scale set to `scale`, for a while: the live
+    and averaged generators keep training at 1."""
+    model.shape_gen.noise_scale = scale
+    try:
+        yield model
+    finally:
+        model.shape_gen.noise_scale = 1.0
 
 
 # --- logging, saving, resuming ---------------------------------------------------------------
@@ -467,11 +507,20 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
                        "average": average.state_dict() if average else None,
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
                        "wall_seconds": wall_seconds, "last": last}, run_dir / "state.pt")
-    with average.swapped_in(model) if average else contextlib.nullcontext(model) as sampler:
+    with contextlib.ExitStack() as stack:
+        raw = stack.enter_context(average.swapped_in(model)) if average else model
+        noise = torch.randn(len(data.shape_coeffs), model_config.shape_noise,
+                            generator=torch.Generator().manual_seed(CALIBRATION_SEED))
+        with torch.no_grad():
+            real_codes = raw.shape_ae.encoder(data.shape_coeffs.to(device))
+        scale = calibrate_noise_scale(raw.shape_gen, real_codes, noise.to(device))
+        monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                                labels=data.pose_labels)
+        raw_match = monitor.report(raw)["shape"]
+        sampler = stack.enter_context(noise_scaled(raw, scale))
         metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
                    for split in ("test", "val")}
-        match = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
-                              labels=data.pose_labels).report(sampler)
+        match = monitor.report(sampler)
         plots = plot_losses(run_dir / "train_log.csv", run_dir)
         info = {
             "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
@@ -480,13 +529,15 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
                                     "train": asdict(train_config)}},
             "data": data.fingerprint,
             "pose_categories": data.pose_category_info(),
-            "metrics": {"reconstruction": metrics, "latent_match": match},
+            "metrics": {"reconstruction": metrics, "latent_match": match,
+                        "shape_noise_scale": scale, "shape_latent_match_raw": raw_match},
             "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
         }
         template = data.shapes.template
         regressor = np.load(Path(train_config.shapes) / "regressor.npy")
         assets = make_assets(template, regressor, data.skin_fit_poses())
         assets["pose_limits"] = learned_limits(data.pose_rotations.cpu())
+        assets["shape_noise_scale"] = torch.tensor([scale], dtype=torch.float32)
         return save_bundle(out, sampler, assets, list(template["bone_names"]), info)
 
 

@@ -101,6 +101,7 @@ def test_loaded_bundle_gives_identical_samples(trained):
     # the bundle samples with the moving average of the generators, not the live ones
     original.shape_gen.load_state_dict(state["average"]["shape"])
     original.pose_gen.load_state_dict(state["average"]["pose"])
+    original.shape_gen.noise_scale = bundle.assets["shape_noise_scale"].item()  # calibrated
     original.eval()
     z_shape = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
     z_pose = torch.randn(4, 6, generator=torch.Generator().manual_seed(1))
@@ -324,3 +325,33 @@ def test_data_parallel_with_two_gloo_processes(tiny_data, tmp_path):
         capture_output=True, text=True, timeout=300, env=env, check=False)
     assert result.returncode == 0, result.stderr[-3000:]
     assert load_bundle(out).manifest["training"]["steps"] == 10
+
+
+def test_the_noise_scale_gives_the_generated_codes_the_real_codes_volume():
+    from model.train import calibrate_noise_scale
+
+    noise = torch.randn(8000, 4, generator=torch.Generator().manual_seed(0))
+    real = 1.1 * torch.randn(8000, 4, generator=torch.Generator().manual_seed(1))
+    narrow = torch.nn.Identity()  # codes as narrow as N(0, I) against real ones of spread 1.1
+    assert calibrate_noise_scale(narrow, real, noise) == pytest.approx(1.1, abs=0.02)
+    assert calibrate_noise_scale(narrow, 3.0 * real, noise) == 1.25  # clamped to the bounds
+    assert calibrate_noise_scale(narrow, 0.1 * real, noise) == 0.8
+
+
+def test_the_bundle_samples_with_the_calibrated_noise_scale(trained):
+    manifest = json.loads((trained[2] / "manifest.json").read_text())
+    scale = manifest["metrics"]["shape_noise_scale"]
+    assert 0.8 <= scale <= 1.25
+    bundle = load_bundle(trained[2])
+    assert bundle.assets["shape_noise_scale"].item() == pytest.approx(scale)  # in the bundle id
+    assert bundle.model.shape_gen.noise_scale == pytest.approx(scale)
+    assert bundle.model.pose_gen.noise_scale == 1.0
+    state = torch.load(trained[3] / "state.pt", weights_only=False)
+    from model.networks import DSPP
+
+    raw = DSPP(bundle.model.config)
+    raw.load_state_dict(state["model"])
+    raw.shape_gen.load_state_dict(state["average"]["shape"])
+    z = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():  # the bundle's generator is the averaged one at the scaled noise
+        assert torch.equal(bundle.model.shape_gen(z), raw.shape_gen(z * scale))
