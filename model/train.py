@@ -421,10 +421,11 @@ def calibrate_noise_scale(generator: torch.nn.Module, real_codes: torch.Tensor, 
     """The factor on the shape generator's noise at which the generated codes' covariance has
     the real codes' volume (log-determinant), by bisection; clamped to `bounds`.
 
-    The GAN narrows its samples a little (the default bundle's raw codes had 0.95-1.03 of the
-    real spread), and in the whitened 16-dimensional body space, where volume goes as the 16th
-    power of the scale, a 1.5% narrowing raised density to 1.10 and cost recall; the factor
-    undoes it, fitted on training codes alone. `generator` must run with noise_scale 1."""
+    The GAN narrows its samples a little (the default bundle's raw codes had 0.95-1.04 of the
+    real spread; the factor came out 1.0123), and in the whitened 16-dimensional body space,
+    where volume goes as the 16th power of the scale, that narrowing raised density to 1.10 and
+    cost recall; the factor undoes it, fitted on training codes alone. `generator` must run with
+    noise_scale 1."""
     def log_volume(codes: torch.Tensor) -> torch.Tensor:
         return torch.logdet(torch.cov(codes.double().T))
 
