@@ -25,7 +25,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -34,11 +33,11 @@ from model.bundle import load_bundle
 from model.networks import DSPP
 from model.rotations import quat_to_matrix
 from model.train import (
-    CALIBRATION_SEED,
     GeneratorAverage,
     TrainConfig,
     TrainingData,
     calibrate_noise_scale,
+    calibration_noise,
     discriminator_loss,
     learning_rate_factor,
 )
@@ -178,8 +177,7 @@ def main(argv=None) -> None:
     pick = torch.randperm(len(train_codes), generator=torch.Generator().manual_seed(1))
     real_bodies = None
     if shapes:  # the evaluation's real row: its pick of training bodies and disjoint sets
-        real_bodies = [ref.train_vertices] + [torch.from_numpy(np.array(ref.shape_vertices[i]))
-                                              for i in ref.spare_draws[:DRAWS - 1]]
+        real_bodies = [ref.train_vertices, *evaluate.training_draws(ref, DRAWS - 1)]
     ceiling = scores([train_codes[pick[:args.samples]]], real_bodies)
     ceiling.update(realism.spread_summary(realism.spread_along_directions(train_codes,
                                                                           test_codes, 32)))
@@ -206,8 +204,8 @@ def main(argv=None) -> None:
         noise = variant_model.shape_noise if shapes else variant_model.pose_noise
         scale = 1.0
         if calibrated:
-            scale = calibrate_noise_scale(gen, train_codes, torch.randn(
-                len(train_codes), noise, generator=torch.Generator().manual_seed(CALIBRATION_SEED)))
+            scale = calibrate_noise_scale(gen, train_codes,
+                                          calibration_noise(len(train_codes), noise))
             name = f"{name}, x{scale:.4f}"
         with torch.no_grad():
             fakes = [gen(scale * torch.randn(args.samples, noise,

@@ -86,10 +86,13 @@ class GanPrior(LatentPrior):
         return self.net.shape_gen(torch.randn(count, self.net.config.shape_noise,
                                               generator=generator))
 
-    def pose_codes(self, count, generator):
+    def pose_codes(self, count, generator, labels: torch.Tensor | None = None):
+        """`labels`: the categories of a conditioned generator (default: drawn in proportion
+        to the training poses)."""
         width = self.net.config.pose_noise
         z = torch.randn(count, width, generator=generator)
-        labels = self.net.pose_labels(count, generator) if self.net.config.pose_categories else None
+        if labels is None and self.net.config.pose_categories:
+            labels = self.net.pose_labels(count, generator)
 
         def draw(rows: torch.Tensor, attempt: int) -> torch.Tensor:
             noise = z[rows] if attempt == 0 else torch.randn(len(rows), width, generator=generator)

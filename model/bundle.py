@@ -11,7 +11,6 @@ the file and the problem.
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -25,7 +24,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as dump_safetensors
 
-from model.io import TEMP_MARK, atomic_directory, fsync_directory
+from model.io import TEMP_MARK, atomic_directory, atomic_write
 from model.networks import DSPP, ModelConfig
 from model.rig import CANONICAL_JOINTS, Rig
 from model.skinning import refit_influences
@@ -451,14 +450,9 @@ def upgrade_to_format_2(path: Path) -> dict:
                     previous_bundle_id=manifest["bundle_id"])
     manifest.pop("manifest_sha256", None)
     manifest["manifest_sha256"] = manifest_digest(manifest)
-    tmp = path / f".{MANIFEST}{TEMP_MARK}"
-    with open(tmp, "wb") as handle:
-        handle.write((json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
-        handle.flush()
-        os.fsync(handle.fileno())
-    tmp.chmod(0o644)
-    os.replace(tmp, path / MANIFEST)
-    fsync_directory(path)
+    text = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    atomic_write(path / MANIFEST, lambda handle: handle.write(text),
+                 temporary=path / f".{MANIFEST}{TEMP_MARK}")
     load_bundle(path)  # and it reads back as format 2
     return manifest
 

@@ -38,7 +38,7 @@ from model.bundle import load_bundle
 from model.io import write_json
 from model.measure import BodyMeasure
 from model.networks import ModelConfig
-from model.plausibility import bundle_check, redraw_implausible
+from model.plausibility import bundle_check
 from model.rig import CANONICAL_JOINTS, Rig, place_on_ground
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_axis_angle, quat_to_matrix
 from model.train import TrainConfig, TrainingData, train
@@ -195,8 +195,8 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
                  settings: Settings) -> dict[str, dict]:
     """Distribution metrics in the three shape spaces, and the statistics of the measurements:
     KS against the test bodies, tail fractions, memorisation, plausibility."""
-    spaces = shape_spaces(vertices, measures, ref, settings)
     features = ref.shape_features(vertices)
+    spaces = shape_spaces(vertices, measures, ref, settings, features)
     result = spaces["shapes"]
     result.update(realism.tail_fractions(measures, ref.test_measures))
     if ref.memory_features is not None:
@@ -219,10 +219,12 @@ def score_shapes(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref:
 
 
 def shape_spaces(vertices: torch.Tensor, measures: dict[str, torch.Tensor], ref: Reference,
-                 settings: Settings) -> dict[str, dict]:
+                 settings: Settings, features: torch.Tensor | None = None) -> dict[str, dict]:
     """The distribution metrics in the three shape spaces, and KS of the measurements (with
-    the PCA-64 space's): everything `average_draws` averages over independent draws."""
-    shapes = distribution(ref.shape_features(vertices), ref.test_shape_features, settings)
+    the PCA-64 space's): everything `average_draws` averages over independent draws.
+    `features`: the bodies' `ref.shape_features`, when the caller has them already."""
+    features = ref.shape_features(vertices) if features is None else features
+    shapes = distribution(features, ref.test_shape_features, settings)
     shapes.update({f"ks_{k.split('_')[0]}": realism.ks_statistic(measures[k],
                                                                   ref.test_measures[k])
                    for k in MEASURES})
@@ -244,7 +246,7 @@ def average_draws(result: dict, draws: list[dict[str, dict]]) -> None:
                                   dtype=torch.float64)
             result[space][key] = values.mean().item()
             result[space][f"{key}_sd"] = values.std().item()
-            result[space]["draws"] = len(values)
+        result[space]["draws"] = 1 + len(draws)
 
 
 def score_poses(rotations: torch.Tensor, ref: Reference, settings: Settings,
@@ -281,12 +283,18 @@ def sample_shapes(prior: Prior, count: int, generator: torch.Generator) -> torch
                       for i in range(0, count, 500)])
 
 
+def training_draws(ref: Reference, count: int) -> list[torch.Tensor]:
+    """Up to `count` sets of training bodies beside the evaluation's pick, disjoint from it,
+    from each other and from the memorisation bodies: the real row's further draws."""
+    return [torch.from_numpy(np.array(ref.shape_vertices[index]))
+            for index in ref.spare_draws[:count]]
+
+
 def further_draws(prior: Prior | None, ref: Reference, settings: Settings) -> list[dict]:
     """`shape_spaces` of `settings.draws - 1` more sets: samples from seeds after the
     evaluation's, or, for the real row (`prior` None), disjoint sets of training bodies."""
     if prior is None:
-        sets = (torch.from_numpy(np.array(ref.shape_vertices[index]))
-                for index in ref.spare_draws[:settings.draws - 1])
+        sets = training_draws(ref, settings.draws - 1)
     else:
         sets = (sample_shapes(prior, settings.samples,
                               torch.Generator().manual_seed(settings.seed + 1000 * i))
@@ -683,24 +691,16 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     generator = torch.Generator().manual_seed(seed)
 
     check = bundle_check(bundle)
+    served, unchecked_prior = GanPrior("dspp", net, check), GanPrior("dspp", net)
 
     @torch.no_grad()
     def draw(count: int, label: int | None, labels=None, checked: bool = True) -> torch.Tensor:
         """Samples as the service draws them (failing the bundle's plausibility check, drawn
         again), or unchecked: the generator's own first draws."""
-        width = net.config.pose_noise
-        z = torch.randn(count, width, generator=generator)
         if conditional and labels is None:
             labels = torch.full((count,), label, dtype=torch.long)
-
-        def attempt(rows: torch.Tensor, i: int) -> torch.Tensor:
-            noise = z[rows] if i == 0 else torch.randn(len(rows), width, generator=generator)
-            return net.pose_gen(noise, None if labels is None else labels[rows])
-
-        if check is None or not checked:
-            return net.pose_ae.decode(attempt(torch.arange(count), 0))
-        return net.pose_ae.decode(redraw_implausible(
-            attempt, lambda codes: check.implausible(net.pose_ae.decode(codes)), count))
+        prior = served if checked else unchecked_prior
+        return net.pose_ae.decode(prior.pose_codes(count, generator, labels))
 
     train_index, test_index = poses.split("train"), poses.split("test")
     rotations = quat_to_matrix(torch.from_numpy(poses.quats))

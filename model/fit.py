@@ -258,21 +258,9 @@ class Fitter:
         """Only the canonical joints rotate, so every other bone moves with its nearest
         canonical ancestor-or-self: skinning needs C transforms, not J (20 against 104)."""
         rig = humans.rig
-        names = rig.bone_names
-        parents = rig.parents.tolist()
-        canonical = {int(b): c for c, b in enumerate(rig.canonical_bones.tolist())}
-        owner = [0] * len(names)
-        self.canonical_parent = [-1] * len(canonical)
-        for j, p in enumerate(parents):  # parents first
-            if j in canonical:
-                self.canonical_parent[canonical[j]] = -1 if p < 0 else owner[p]
-                owner[j] = canonical[j]
-            else:
-                owner[j] = owner[p] if p >= 0 else 0
-        if sorted(self.canonical_parent)[1] == -1:
-            raise ValueError("the canonical joints must have one root")
-        onehot = torch.zeros(len(names), len(canonical))
-        onehot[torch.arange(len(names)), torch.tensor(owner)] = 1.0
+        self.canonical_parent, owner = rig.canonical_tree()
+        onehot = torch.zeros(len(rig.bone_names), len(self.canonical_parent))
+        onehot[torch.arange(len(rig.bone_names)), owner] = 1.0
         self.weights = rig.skin_weights.detach().cpu() @ onehot  # (V, C)
         bones = rig.canonical_bones.cpu()
         self.head_mean = humans.head_mean.detach().cpu().unflatten(0, (-1, 3))[bones]  # (C, 3)

@@ -170,11 +170,8 @@ class HumanModel:
         cumulative = torch.cumsum(self.categories.weights(names), 0)
         cumulative = cumulative / cumulative[-1]
         labels = []
-        skip = self.config.shape_noise + self.config.pose_noise
         for seed in seeds:
-            generator = torch.Generator().manual_seed(seed)
-            torch.randn(skip, generator=generator)
-            u = torch.rand(1, generator=generator, dtype=torch.float64)
+            u = torch.rand(1, generator=self._after_noise(seed), dtype=torch.float64)
             labels.append(names[int(torch.searchsorted(cumulative, u).clamp(max=len(names) - 1))])
         return labels
 
@@ -224,14 +221,20 @@ class HumanModel:
             return plausibility.redraw_implausible(draw, implausible, len(seeds),
                                                    self.pose_redraws)
 
+    def _after_noise(self, seed: int) -> torch.Generator:
+        """The seed's stream past its shape and pose noise, where its category draw and then
+        its pose redraws come from."""
+        generator = torch.Generator().manual_seed(seed)
+        torch.randn(self.config.shape_noise + self.config.pose_noise, generator=generator)
+        return generator
+
     def redraw_noise(self, seeds: list[int], attempt: int, truncation: list[float]) -> torch.Tensor:
         """(B, pose_noise) noise of a pose's `attempt`-th redraw: its seed's stream goes on past
         the shape noise, the first pose noise and the category draw."""
         rows = []
         for seed in seeds:
-            generator = torch.Generator().manual_seed(seed)
-            torch.randn(self.config.shape_noise + self.config.pose_noise, generator=generator)
-            torch.rand(1, generator=generator, dtype=torch.float64)
+            generator = self._after_noise(seed)
+            torch.rand(1, generator=generator, dtype=torch.float64)  # the category draw
             for _ in range(attempt):
                 row = torch.randn(self.config.pose_noise, generator=generator)
             rows.append(row)

@@ -27,10 +27,10 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -119,6 +119,23 @@ def atomic_directory(out: Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def atomic_write(path: Path, write: Callable[[BinaryIO], object],
+                 temporary: Path | None = None) -> None:
+    """One file replaced whole: `write(handle)` fills a temporary beside it (`temporary`,
+    default `PATH.tmp`), which is fsynced and renamed onto `path`, and the directory fsynced. A
+    reader or a killed writer finds the old file or the new one, at worst with a temporary
+    left over."""
+    path = Path(path)
+    tmp = temporary or path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as handle:
+        write(handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    tmp.chmod(0o644)
+    os.replace(tmp, path)
+    fsync_directory(path.parent)
 
 
 def write_json(path: Path, value: Any) -> None:

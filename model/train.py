@@ -32,6 +32,7 @@ from model.bundle import make_assets, save_bundle
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
 from model.device import pick_device
+from model.io import atomic_write
 from model.networks import DSPP, ModelConfig
 from model.plausibility import learned_limits
 from model.rotations import geodesic_deg, quat_to_matrix
@@ -373,7 +374,7 @@ def held_out_errors(model: DSPP, data: TrainingData, split: str, max_shapes: int
 
 
 MATCH_DIRECTIONS = 32  # principal directions of the real codes that the generator must match
-CALIBRATION_SEED = 1  # the noise of `calibrate_noise_scale` (LatentMonitor's is seed 0)
+CALIBRATION_SEED = 1  # the noise of `calibration_noise` (LatentMonitor's is seed 0)
 
 
 class LatentMonitor:
@@ -413,6 +414,11 @@ class LatentMonitor:
             report[domain] = {**{k: round(v, 4) for k, v in realism.spread_summary(match).items()},
                               **{k: [round(x, 4) for x in v.tolist()] for k, v in match.items()}}
         return report
+
+
+def calibration_noise(count: int, width: int) -> torch.Tensor:
+    """The fixed (count, width) noise that `calibrate_noise_scale` runs on at save time."""
+    return torch.randn(count, width, generator=torch.Generator().manual_seed(CALIBRATION_SEED))
 
 
 @torch.no_grad()
@@ -488,12 +494,7 @@ def plot_losses(log_path: Path, out_dir: Path) -> list[Path]:
 
 
 def atomic_torch_save(value, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as handle:
-        torch.save(value, handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda handle: torch.save(value, handle))
 
 
 def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
@@ -510,8 +511,7 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
                        "wall_seconds": wall_seconds, "last": last}, run_dir / "state.pt")
     with contextlib.ExitStack() as stack:
         raw = stack.enter_context(average.swapped_in(model)) if average else model
-        noise = torch.randn(len(data.shape_coeffs), model_config.shape_noise,
-                            generator=torch.Generator().manual_seed(CALIBRATION_SEED))
+        noise = calibration_noise(len(data.shape_coeffs), model_config.shape_noise)
         with torch.no_grad():
             real_codes = raw.shape_ae.encoder(data.shape_coeffs.to(device))
         scale = calibrate_noise_scale(raw.shape_gen, real_codes, noise.to(device))

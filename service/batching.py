@@ -38,11 +38,7 @@ class Batcher:
         loop = asyncio.get_running_loop()
         drawn = loop.create_future()
         self.pending[job.kind].append((job, drawn))
-        if job.kind not in self.collecting:
-            self.collecting.add(job.kind)
-            task = loop.create_task(self._collect(job.kind))
-            self._tasks.add(task)
-            task.add_done_callback(self._tasks.discard)
+        self._start_collecting(job.kind)
         share: Drawn = await drawn
         if job.inline:
             return encode(self.humans, self.glb, job, share)
@@ -88,10 +84,16 @@ class Batcher:
         finally:
             self.collecting.discard(kind)
             if self.pending[kind]:  # arrived as this collector stopped: start another
-                self.collecting.add(kind)
-                task = loop.create_task(self._collect(kind))
-                self._tasks.add(task)
-                task.add_done_callback(self._tasks.discard)
+                self._start_collecting(kind)
+
+    def _start_collecting(self, kind: str) -> None:
+        """A collector task for `kind`, unless one runs (a reference is kept until it ends)."""
+        if kind in self.collecting:
+            return
+        self.collecting.add(kind)
+        task = asyncio.get_running_loop().create_task(self._collect(kind))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     def close(self) -> None:
         self.model_thread.shutdown(wait=False, cancel_futures=True)

@@ -7,6 +7,7 @@ from contextlib import contextmanager
 from fastapi import Request, Response
 
 from model.humans import CategoryError
+from service.encode import GLB_TYPE, JSON_TYPE
 from service.errors import ApiError
 from service.generate import InvalidLatent, OutOfRange, Output
 from service.limits import Overloaded
@@ -35,16 +36,16 @@ def json_response(body: bytes, request: Request | None = None, headers: dict | N
         if accepts_gzip(request):
             body = compressed or gzip.compress(body, GZIP_LEVEL, mtime=0)
             headers["Content-Encoding"] = "gzip"
-    return Response(body, media_type="application/json", headers=headers)
+    return Response(body, media_type=JSON_TYPE, headers=headers)
 
 
 def glb_response(body: bytes, name: str) -> Response:
-    return Response(body, media_type="model/gltf-binary",
+    return Response(body, media_type=GLB_TYPE,
                     headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
 
 
 def output_response(output: Output, request: Request) -> Response:
-    if output.media_type == "application/json":
+    if output.media_type == JSON_TYPE:
         return json_response(output.body, request)
     return glb_response(output.body, output.filename)
 

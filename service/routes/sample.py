@@ -4,7 +4,7 @@ the work itself is service/generate.py."""
 
 from fastapi import APIRouter, Depends, Request, Response
 
-from model.humans import CategoryError, HumanModel
+from model.humans import HumanModel
 from service.encode import GLB_TYPE, JSON_TYPE, choose_format
 from service.errors import ApiError
 from service.generate import SampleJob
@@ -35,10 +35,8 @@ def check_categories(humans: HumanModel, body) -> None:
     names = category_list(body.pose_category)
     if names and body.what == "shape":
         raise ApiError(422, "invalid_request", "pose_category applies to what=human or pose.")
-    try:
+    with api_errors():
         humans.resolve_categories(names)
-    except CategoryError as error:
-        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
 
 
 def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
