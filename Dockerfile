@@ -37,12 +37,15 @@ RUN groupadd --system --gid 10001 dspp \
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 COPY checkpoints/default ./checkpoints/default
+# NUMBA_CACHE_DIR: model/kernels.py compiles on first use and caches where the service user can
+# write (site-packages belongs to root).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     DSPP_BUNDLE=/app/checkpoints/default \
     DSPP_HOST=0.0.0.0 \
     DSPP_PORT=8000 \
-    DSPP_WORKERS=1
+    DSPP_WORKERS=1 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 USER 10001:10001
 EXPOSE 8000
 # The probe reads DSPP_PORT, so that a container started with another port (say, on the host's

@@ -99,7 +99,7 @@ class Reference:
         self.capsules = realism.build_capsules(self.bone_names, self.mean_heads, self.mean_vertices)
         self.laplacian = realism.umbrella_operator(self.faces, len(self.mean_vertices))
         self.mirror = torch.from_numpy(realism.mirror_index(shapes.template["template_vertices"]))
-        self.measure = BodyMeasure(self.faces, self.waist_loop, len(self.mean_vertices))
+        self.measure = BodyMeasure(self.faces, self.waist_loop)
         self.test_measures = self.measure(self.test_vertices)
         self.ranges = {name: tuple(torch.quantile(v, torch.tensor(RANGE_QUANTILES)).tolist())
                        for name, v in self.test_measures.items()}

@@ -96,7 +96,7 @@ class HumanModel:
         self.rig = bundle.rig().to(self.device)
         self.faces = bundle.assets["faces"].long().to(self.device)
         self.waist_loop = bundle.assets["waist_loop"].long().to(self.device)
-        self.measure = BodyMeasure(self.faces, self.waist_loop, self.config.vertex_count)
+        self.measure = BodyMeasure(self.faces, self.waist_loop)
         self.timer = timer
         self.joints = list(CANONICAL_JOINTS)
         self.head_mean, self.head_basis = self._compose_head_regressor()

@@ -129,8 +129,7 @@ def distribution_metrics(real: torch.Tensor, fake: torch.Tensor, k: int,
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(B, V, 3) area-weighted unit vertex normals (`model.geometry.vertex_normals`; zero
     where a vertex has no area)."""
-    normals = geometry.vertex_normals(vertices.detach().cpu().numpy(),
-                                      np.ascontiguousarray(faces.cpu().numpy().T),
+    normals = geometry.vertex_normals(vertices.detach().cpu().numpy(), faces.cpu().numpy(),
                                       degenerate=(0.0, 0.0, 0.0))
     return torch.from_numpy(normals).to(vertices.device)
 

@@ -25,7 +25,7 @@ import numpy as np
 import orjson
 import scipy.sparse
 
-from model.geometry import corner_incidence
+from model import kernels
 from model.geometry import vertex_normals as _vertex_normals
 from model.rig import CANONICAL_JOINTS
 from model.skinning import dense_weights, humanoid_map, humanoid_skeleton
@@ -220,8 +220,7 @@ class GlbTemplate:
         self.canonical_bones = np.array([self.bone_names.index(n) for n in CANONICAL_JOINTS])
         self.root = int(np.flatnonzero(self.parents < 0)[0])
         self.children = [np.flatnonzero(self.parents == j).tolist() for j in range(self.bone_count)]
-        self.corners = np.ascontiguousarray(faces.T)  # (3, F) for normals
-        self.incidence = corner_incidence(self.corners, self.vertex_count)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int32)  # (F, 3) for normals
         self.dense_weights = dense_weights(skin_indices, skin_weights, self.bone_count)
         self.dense_weights /= self.dense_weights.sum(1, keepdims=True)
         self.skin4 = None if skin4 is None else dense_weights(
@@ -409,9 +408,9 @@ def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_q
 
 def vertex_normals(vertices: np.ndarray, template: GlbTemplate) -> np.ndarray:
     """Unit vertex normals, float32, of (V, 3) or (B, V, 3) glTF-axes bodies of the template
-    topology (seam copies share their vertex's normal); +Y where a vertex has no area. A batch
-    is one sparse product (`model.geometry.vertex_normals`), with the bits of one body alone."""
-    return _vertex_normals(vertices, template.corners, template.incidence)
+    topology (seam copies share their vertex's normal); +Y where a vertex has no area; a body
+    of a batch has the bits it has alone (`model.geometry.vertex_normals`)."""
+    return _vertex_normals(vertices, template.faces)
 
 
 def quat_matrices(q: np.ndarray) -> np.ndarray:
@@ -426,24 +425,36 @@ def quat_matrices(q: np.ndarray) -> np.ndarray:
 
 def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
                    rotations: np.ndarray, skin_matrix=None) -> np.ndarray:
-    """The skinned body (V, 3), glTF axes, root left in place, with the file's weights
+    """The skinned body (V, 3) float64, glTF axes, root left in place, with the file's weights
     (`skin_matrix`, default the 8 largest). `rotations` are the (C, 3, 3) local rotations of the
     canonical joints (every other bone keeps its rest orientation relative to its parent).
     Leading batch axes (B, V, 3), (B, J, 3), (B, C, 3, 3) pose a batch at once."""
     single = np.ndim(vertices) == 2
     if single:
         vertices, heads, rotations = vertices[None], heads[None], rotations[None]
-    out = _posed_batch(template, np.asarray(vertices), np.asarray(heads, dtype=np.float64),
-                       np.asarray(rotations, dtype=np.float64), skin_matrix)
+    affine = bone_transforms(template, np.asarray(heads, dtype=np.float64),
+                             np.asarray(rotations, dtype=np.float64))
+    out = np.empty(np.shape(vertices))
+    skin_vertices(template.skin_matrix if skin_matrix is None else skin_matrix, vertices, affine,
+                  out)
     return out[0] if single else out
 
 
-def _posed_batch(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
-                 rotations: np.ndarray, skin_matrix=None) -> np.ndarray:
-    """Forward kinematics over the canonical joints only, then each vertex's blended (3, 4)
-    transform through the sparse (V, J) weights (~2.5 influences per vertex, in C), for the
-    whole batch in one sparse product over (J, 12B) columns."""
-    batch = len(vertices)
+def skin_vertices(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, affine: np.ndarray,
+         out: np.ndarray) -> np.ndarray:
+    """(B, V, 3) rest vertices blended by the sparse (V, J) weights of the (B, J, 12) bone
+    transforms into `out` (B, V, 3) float64 (`model.kernels.skin_points`, ~2.5 influences a
+    vertex)."""
+    return kernels.skin_points(np.ascontiguousarray(vertices, dtype=np.float32), weights.indptr,
+                               weights.indices, weights.data, affine, out)
+
+
+def bone_transforms(template: GlbTemplate, heads: np.ndarray, rotations: np.ndarray
+                    ) -> np.ndarray:
+    """Forward kinematics over the canonical joints only, for a batch: (B, J, 3) rest heads and
+    (B, C, 3, 3) local rotations -> every bone's (3, 4) transform x -> R_j x + (posed_j - R_j
+    head_j), row-major (B, J, 12)."""
+    batch = len(heads)
     world = np.empty((batch, rotations.shape[1] + 1, 3, 3))
     world[:, -1] = np.eye(3)
     world[:, template.canonical_roots] = rotations[:, template.canonical_roots]
@@ -454,18 +465,10 @@ def _posed_batch(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
     steps = np.einsum("bjac,bjc->bja", bone_world[:, parents], heads - heads[:, parents])
     steps[:, template.root] = heads[:, template.root]
     posed = np.einsum("kj,bjc->bkc", template.path, steps)  # (B, J, 3)
-    affine = np.empty((template.bone_count, batch, 3, 4))  # x -> R_j x + (posed_j - R_j head_j)
-    affine[..., :3] = bone_world.transpose(1, 0, 2, 3)
-    affine[..., 3] = (posed - np.einsum("bjac,bjc->bja", bone_world, heads)).transpose(1, 0, 2)
-    weights = template.skin_matrix if skin_matrix is None else skin_matrix
-    rows = (weights @ affine.reshape(template.bone_count, -1)).reshape(-1, batch, 12)  # (V, B, 12)
-    points = vertices.transpose(1, 0, 2).astype(np.float64)  # (V, B, 3)
-    out = np.empty((vertices.shape[1], batch, 3))
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    for a in range(3):  # (V, B) planes in the product's own layout: no (B, 12, V) transpose
-        out[..., a] = (rows[..., 4 * a] * x + rows[..., 4 * a + 1] * y + rows[..., 4 * a + 2] * z
-                       + rows[..., 4 * a + 3])
-    return out.transpose(1, 0, 2)  # (B, V, 3), a view
+    affine = np.empty((batch, template.bone_count, 3, 4))
+    affine[..., :3] = bone_world
+    affine[..., 3] = posed - np.einsum("bjac,bjc->bja", bone_world, heads)
+    return affine.reshape(batch, template.bone_count, 12)
 
 
 def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
@@ -821,8 +824,7 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
     """For the whole batch: glTF-axes rest vertices (B, V, 3), heads (B, J, 3), per-exported-
     bone quaternions (B, bones, 4), and the posed bodies' footprints (B, 4) and lowest y (B,).
 
-    The bodies are posed one at a time: the arrays of one body stay in the cache, and that
-    measured 1.4-1.5 ms a body against 2.6-2.8 ms for one (V, 64, 12) product (count=64)."""
+    The bones' transforms are computed for the batch at once, the skinning body by body."""
     rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
@@ -833,10 +835,12 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
             quats[i, skin.canonical] = quats_to_gltf(pose)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
+    affine = bone_transforms(template, heads, rotations)
+    posed = np.empty((1, template.vertex_count, 3))  # body by body: it stays in the cache
     footprints, lowest = np.empty((len(bodies), 4)), np.empty(len(bodies))
     for i in range(len(bodies)):
-        posed = posed_vertices(template, rest[i], heads[i], rotations[i], skin.skin_matrix)
-        footprints[i], lowest[i] = _footprints(posed[None])[0], posed[:, 1].min()
+        skin_vertices(skin.skin_matrix, rest[i:i + 1], affine[i:i + 1], posed)
+        footprints[i], lowest[i] = _footprints(posed)[0], posed[0, :, 1].min()
     return rest, heads, quats, footprints, lowest
 
 

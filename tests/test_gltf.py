@@ -28,7 +28,6 @@ from service.gltf import (
     GlbOptions,
     GlbTemplate,
     HumanGeometry,
-    corner_incidence,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
@@ -244,7 +243,7 @@ def test_human_accessors_and_skin(template, bodies):
     assert np.array_equal(indices.reshape(-1, 3), template.indices.reshape(-1, 3))
     # Through the template index, the corners are the template's faces.
     index = template_index(gltf, binary, mesh_node)
-    assert np.array_equal(index[indices].reshape(-1, 3), template.corners.T)
+    assert np.array_equal(index[indices].reshape(-1, 3), template.faces)
 
     weights = np.concatenate([accessor_array(gltf, binary, attributes[f"WEIGHTS_{k}"])
                               for k in range(2)], axis=1)
@@ -395,9 +394,7 @@ def test_vertex_normals_are_unit_and_degenerate_vertices_point_up():
     """Two triangles of a horizontal square seen from above, and a vertex in no face."""
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     square = np.array([[0, 0, 0], [1, 0, 0], [1, 0, -1], [0, 0, -1], [5, 5, 5]], np.float32)
-    corners = np.ascontiguousarray(faces.T)
-    topology = SimpleNamespace(corners=corners, vertex_count=5,
-                               incidence=corner_incidence(corners, 5))
+    topology = SimpleNamespace(faces=faces)
     normals = vertex_normals(square, topology)
     assert normals.dtype == np.float32
     assert np.allclose(normals[:4], [0, 1, 0]) and normals[4].tolist() == [0, 1, 0]
@@ -417,7 +414,7 @@ def test_body_normals_are_the_bincount_normals(template, tiny_shapes):
     for vertices in tiny_shapes.vertices[:8]:
         vertices = to_gltf_axes(np.array(vertices))
         assert np.array_equal(vertex_normals(vertices, template),
-                              bincount_normals(vertices, template.corners))
+                              bincount_normals(vertices, template.faces.T))
 
 
 def test_body_normals_are_unit(template, bodies):
@@ -600,7 +597,7 @@ def test_every_variant_keeps_the_template_order(template, bodies):
         assert np.abs(positions - rest[index]).max() < atol, compress
         assert set(np.unique(index)) == set(range(VERTICES)), compress
         assert np.array_equal(np.sort(np.sort(index[faces], 1), 0),
-                              np.sort(np.sort(template.corners.T, 1), 0)), compress
+                              np.sort(np.sort(template.faces, 1), 0)), compress
 
 
 def test_compressed_humans_skin_like_the_plain_one(template, bodies):

@@ -37,8 +37,8 @@ def test_bone_heads_from_coefficients_are_the_regressed_heads(humans):
 
 
 def reference_volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """The signed tetrahedra summed as the first version did: nine fancy-indexed gathers."""
-    x, y, z = vertices.unbind(-1)
+    """The signed tetrahedra summed in float64 with fancy-indexed gathers."""
+    x, y, z = vertices.double().unbind(-1)
     (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = ([c[..., faces[:, i]] for i in range(3)]
                                                 for c in (x, y, z))
     det = x0 * (y1 * z2 - z1 * y2) + y0 * (z1 * x2 - x1 * z2) + z0 * (x1 * y2 - y1 * x2)
@@ -46,12 +46,15 @@ def reference_volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Te
 
 
 @pytest.mark.parametrize("count", [1, 5])
-def test_volume_is_bit_identical_to_the_plain_gathers(humans, count):
+def test_volume_matches_the_gathers_and_a_body_keeps_its_bits_in_a_batch(humans, count):
     vertices = humans.decode_shapes(humans.shape_codes_from_seeds(list(range(count)))).rest_vertices
     reference = reference_volume_m3(vertices, humans.faces)
-    assert torch.equal(volume_m3(vertices, humans.measure.planes), reference)
-    assert torch.equal(volume_m3(vertices[0], humans.measure.planes), reference[0])  # unbatched
-    assert torch.equal(humans.measure(vertices)["mass_kg"], reference * BODY_DENSITY_KG_M3)
+    volume = volume_m3(vertices, humans.faces)
+    assert volume.dtype == torch.float32 and volume.shape == (count,)
+    torch.testing.assert_close(volume.double(), reference, rtol=1e-7, atol=0)
+    for i in range(count):
+        assert torch.equal(volume_m3(vertices[i], humans.faces), volume[i])  # unbatched
+    torch.testing.assert_close(humans.measure(vertices)["mass_kg"], volume * BODY_DENSITY_KG_M3)
 
 
 def test_euler_angles_are_bit_identical_to_roma():

@@ -74,6 +74,7 @@ spec:
             - name: tmp
               mountPath: /tmp
       volumes:
-        # Writable /tmp under the read-only root: the metrics files when DSPP_WORKERS > 1.
+        # Writable /tmp under the read-only root: the metrics files when DSPP_WORKERS > 1, and the
+        # compiled kernels' cache (NUMBA_CACHE_DIR).
         - name: tmp
           emptyDir: {}
