@@ -29,7 +29,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 PODMAN = [str(ROOT / "deploy" / "podman.sh")]
 TAG = "localhost/dspp-humans:test"
-MAX_IMAGE_BYTES = 1.6e9  # measured 1.42 GB: torch's CPU wheel is most of it
+MAX_IMAGE_BYTES = 1.8e9  # measured 1.66 GB: torch's CPU wheel is most of it, numba's LLVM 0.18
 
 
 def podman(*args: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:
