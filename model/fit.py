@@ -381,7 +381,7 @@ class Fitter:
             normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
             target = KnownTarget(torch.from_numpy(points).float(),
                                  torch.from_numpy(np.asarray(normals)).float(), self.subsets[0],
-                                 self.subsets[1])
+                                 self.subsets[1], self.subsets[self.COVER_LEVEL])
         else:
             points, normals = sample_surface(vertices, faces, samples, seed)
             target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
@@ -402,9 +402,7 @@ class Fitter:
             end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale,
                                    end + 1e-3)
-            with torch.no_grad():
-                placed = self._points(state["x"], state["posed"], self.subsets[level])
-            cost = float(target.start_cost(placed[None])[0])
+            cost = self._cover_cost(state, target)
             if not state["posed"]:
                 cost *= 0.9  # the rest pose, unless a pose fits clearly better
             if best is None or cost < best[0]:
@@ -467,6 +465,16 @@ class Fitter:
         m = self.pose_mean.numel() + 3 * len(self.limb_free) if posed else 0
         return (x[..., :n], (x[..., n:n + m] if posed else None), x[..., n + m],
                 x[..., n + m + 1:n + m + 4])
+
+    # The starts are told apart at 2,500 vertices by how far the mesh's samples lie from the
+    # model (bench/fit.py --pose-seeds 30000: body 30000 had one right start of five, which the
+    # both-ways chamfer at 120 vertices ranked fourth in one mesh of three, this first in all).
+    COVER_LEVEL = 3
+
+    def _cover_cost(self, state: dict, target: "Target") -> float:
+        with torch.no_grad():
+            placed = self._points(state["x"], state["posed"], self.subsets[self.COVER_LEVEL])
+        return float(target.cover_cost(placed[None])[0])
 
     def pose_rotations(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, M + 3C) pose parameters -> (B, C, 3, 3) joint rotations."""
@@ -808,6 +816,12 @@ class Target:
         """(B, P, 3) -> (B,) chamfer distances to a finer sample of the mesh."""
         return _chamfer(placed, self.medium)
 
+    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) -> (B,) mean distance from the finer sample to the nearest model point:
+        the direction a hole in the mesh does not pull (a cut elbow drew the other direction's
+        arm into the gap)."""
+        return torch.cdist(self.medium.expand(len(placed), -1, -1), placed).amin(2).mean(1)
+
     def correspondences(self, model: torch.Tensor, trim: float, normals: torch.Tensor,
                         index=None, back_count: int | None = None, agree: float = 0.3):
         """Nearest mesh sample of each model point and nearest model point of each of about
@@ -833,16 +847,20 @@ class KnownTarget(Target):
     with no search and nothing dropped (the back direction adds nothing)."""
 
     def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor,
-                 medium_index: torch.Tensor):
+                 medium_index: torch.Tensor, cover_index: torch.Tensor):
         self.points, self.normals = points, normals
         self.coarse = points[coarse_index]
         self.medium = points[medium_index]
+        self.cover = points[cover_index]
 
     def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.coarse).norm(dim=-1).mean(1)
 
     def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.medium).norm(dim=-1).mean(1)
+
+    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        return (placed - self.cover).norm(dim=-1).mean(1)
 
     def correspondences(self, model, trim, normals, index=None, back_count=None,
                         agree: float = 0.3):
