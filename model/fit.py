@@ -393,7 +393,7 @@ class Fitter:
         begin = cpu_clock()
         shares = np.cumsum((self.START_SHARE,) + self.SHARES)
         stage_ends = [begin + share * (deadline - begin) for share in shares]
-        best, rounds = None, 0
+        rounds = 0
         starts = self._starts(target, pose, self.KEEP)
         level, count, trim, prior = self.START
         for i, state in enumerate(starts):
@@ -402,13 +402,11 @@ class Fitter:
             end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale,
                                    end + 1e-3)
-            cost = self._cover_cost(state, target)
-            if not state["posed"]:
-                cost *= 0.9  # the rest pose, unless a pose fits clearly better
-            if best is None or cost < best[0]:
-                best = (cost, state)
-        state = best[1]
-        self._limb_search(state, target)
+        finalists = sorted(starts, key=lambda s: self._selection_cost(s, target))
+        finalists = finalists[: self.FINALISTS]
+        for state in finalists:
+            self._limb_search(state, target)
+        state = min(finalists, key=lambda s: self._selection_cost(s, target))
         for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale, end)
         timed_out = rounds < len(starts) * self.START[1] + sum(s[1] for s in self.SCHEDULE)
@@ -470,11 +468,18 @@ class Fitter:
     # model (bench/fit.py --pose-seeds 30000: body 30000 had one right start of five, which the
     # both-ways chamfer at 120 vertices ranked fourth in one mesh of three, this first in all).
     COVER_LEVEL = 3
+    # The best starts that take the limb search before one is chosen: after it, the cover
+    # cost tells the right start from the wrong (bench/fit.py --pose-seeds 40000: body 40001
+    # in shuffled and noisy+cut took a start that ends 15-18 degrees off, ranked first before
+    # the search and behind a right one after it).
+    FINALISTS = 2
 
-    def _cover_cost(self, state: dict, target: "Target") -> float:
+    def _selection_cost(self, state: dict, target: "Target") -> float:
         with torch.no_grad():
             placed = self._points(state["x"], state["posed"], self.subsets[self.COVER_LEVEL])
-        return float(target.cover_cost(placed[None])[0])
+        cost = float(target.cover_cost(placed[None])[0])
+        # the rest pose, unless a pose fits clearly better
+        return cost if state["posed"] else 0.9 * cost
 
     def pose_rotations(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, M + 3C) pose parameters -> (B, C, 3, 3) joint rotations."""
@@ -695,21 +700,25 @@ class Fitter:
     @torch.no_grad()
     def _limb_search(self, state: dict, target: "Target") -> None:
         """Each limb in turn takes the rotations of the candidate pose that fits best there (all
-        candidates in one batch, the rest of the body as fitted); the mixed pose is encoded to
-        a code and kept when its decoding fits better than the pose before."""
+        candidates in one batch, the rest of the body as fitted), when the swap also brings the
+        model nearer the mesh's samples at the finer level; the joints' turns take the
+        swapped limbs there."""
         if not state["posed"]:
             return
         x = state["x"]
         code, pose, heading, translation = self._unpack(x, True)
-        index = self.subsets[1]
-        points, heads = self.rest(self.shape_decoder(code[None]), index)
+        coefficients = self.shape_decoder(code[None])
         turn = heading_matrices(heading)
 
-        def cost(rotations: torch.Tensor) -> torch.Tensor:
+        def placed(rotations: torch.Tensor, level: int) -> torch.Tensor:
+            index = self.subsets[level]
+            points, heads = self.rest(coefficients, index)
             posed = self.skin(points.expand(len(rotations), -1, -1),
                               heads.expand(len(rotations), -1, -1), rotations, index)
-            return torch.cat([target.limb_cost(chunk) for chunk in
-                              (posed @ turn.T + translation).split(16)])
+            return posed @ turn.T + translation
+
+        def cost(rotations: torch.Tensor) -> torch.Tensor:
+            return torch.cat([target.limb_cost(placed(chunk, 1)) for chunk in rotations.split(16)])
 
         before = self.pose_rotations(pose[None])
         current, best = before, float(cost(before)[0])
@@ -719,7 +728,13 @@ class Fitter:
             trial[:, joints] = candidates[:, joints]
             costs = cost(trial)
             k = int(torch.argmin(costs))
-            if float(costs[k]) < best:
+            if float(costs[k]) >= best:
+                continue
+            # the coarse chamfer alone took a twisted upper arm for the right one where the
+            # mesh had lost its elbow (body 30000, noisy+cut: 4.9 -> 15.2 degrees)
+            covers = target.cover_cost(placed(torch.cat([current, trial[k:k + 1]]),
+                                              self.COVER_LEVEL))
+            if float(covers[1]) < float(covers[0]):
                 current, best = trial[k:k + 1], float(costs[k])
         if current is before:
             return
