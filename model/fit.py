@@ -406,10 +406,14 @@ class Fitter:
         finalists = finalists[: self.FINALISTS]
         for state in finalists:
             self._limb_search(state, target)
+        rounds += self._finalists_stage(finalists, target, self.SCHEDULE[0], prior_scale,
+                                        stage_ends[1])
         state = min(finalists, key=lambda s: self._selection_cost(s, target))
-        for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
+        for (level, count, trim, prior), end in zip(self.SCHEDULE[1:], stage_ends[2:],
+                                                    strict=True):
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale, end)
-        timed_out = rounds < len(starts) * self.START[1] + sum(s[1] for s in self.SCHEDULE)
+        timed_out = rounds < (len(starts) * self.START[1] + len(finalists) * self.SCHEDULE[0][1]
+                              + sum(s[1] for s in self.SCHEDULE[1:]))
         code, pose_code, heading, translation = self._unpack(state["x"], state["posed"])
         code = code[None].clone()
         with torch.no_grad():
@@ -443,8 +447,12 @@ class Fitter:
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
     # The prior loosens as the fit settles. On the 9 posed cases at a 6 s bound, 3, 3 and 4
     # rounds with the prior at 1.0 to the end gave 8.5 mm and 4.2 degrees; these 5.8 and 2.4.
+    # The last stage's prior: 0.5 left body 30001 at 9.7-11.2 mm with its pose right (the shape
+    # slides along the surface towards the mean body), 0.3 at 7.9-9.3 mm with body 20003 at
+    # 7.1-7.8 (from 6.4-6.7); 0.2 took body 20003 to 8.4-11.6 mm (bench/fit.py --cases posed
+    # --pose-seeds 30000, and 20000, --bodies 4 --variant "fin:SCHEDULE=...").
     START = (0, 2, 0.25, 4.0)
-    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.5))
+    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.3))
     START_SHARE = 0.3  # of the time bound for the starts
     SHARES = (0.15, 0.2, 0.35)  # per stage
     SHAPE_PRIOR = 1e-3  # metres of residual that one standard deviation of a shape code costs
@@ -468,11 +476,24 @@ class Fitter:
     # model (bench/fit.py --pose-seeds 30000: body 30000 had one right start of five, which the
     # both-ways chamfer at 120 vertices ranked fourth in one mesh of three, this first in all).
     COVER_LEVEL = 3
-    # The best starts that take the limb search before one is chosen: after it, the cover
-    # cost tells the right start from the wrong (bench/fit.py --pose-seeds 40000: body 40001
-    # in shuffled and noisy+cut took a start that ends 15-18 degrees off, ranked first before
-    # the search and behind a right one after it).
+    # The best starts that take the limb search and the first stage before one is chosen:
+    # then the cover cost tells the right start from the wrong (bench/fit.py --pose-seeds 40000
+    # --seconds 6: body 40001 in shuffled and noisy+cut took a start that ends 15-18 degrees
+    # off, ranked first before the search; body 40002 in noisy+cut one that ends 10 degrees
+    # off, ranked first after the search, 15.1 against 12.8 mm after the stage).
     FINALISTS = 2
+
+    def _finalists_stage(self, finalists, target, stage, prior_scale, deadline) -> int:
+        """The first stage for every finalist, a round each in turn, so that all have had as
+        many when the bound stops them (the first round, late or not)."""
+        level, count, trim, prior = stage
+        done = 0
+        for i in range(count):
+            if i and cpu_clock() > deadline:
+                break
+            for state in finalists:
+                done += self._rounds(state, target, level, 1, trim, prior * prior_scale, math.inf)
+        return done
 
     def _selection_cost(self, state: dict, target: "Target") -> float:
         with torch.no_grad():
@@ -717,25 +738,21 @@ class Fitter:
                               heads.expand(len(rotations), -1, -1), rotations, index)
             return posed @ turn.T + translation
 
-        def cost(rotations: torch.Tensor) -> torch.Tensor:
-            return torch.cat([target.limb_cost(placed(chunk, 1)) for chunk in rotations.split(16)])
-
         before = self.pose_rotations(pose[None])
-        current, best = before, float(cost(before)[0])
+        current = before
         candidates = self.candidate_rotations
         for joints in self.limbs:
-            trial = current.expand(len(candidates), -1, -1, -1).clone()
-            trial[:, joints] = candidates[:, joints]
-            costs = cost(trial)
+            trial = current.expand(len(candidates) + 1, -1, -1, -1).clone()  # 0: as it is
+            trial[1:, joints] = candidates[:, joints]
+            costs = target.limb_cost(placed(trial, 1), self._moved_by(joints, 1))
             k = int(torch.argmin(costs))
-            if float(costs[k]) >= best:
+            if k == 0:
                 continue
             # the coarse chamfer alone took a twisted upper arm for the right one where the
             # mesh had lost its elbow (body 30000, noisy+cut: 4.9 -> 15.2 degrees)
-            covers = target.cover_cost(placed(torch.cat([current, trial[k:k + 1]]),
-                                              self.COVER_LEVEL))
+            covers = target.cover_cost(placed(trial[[0, k]], self.COVER_LEVEL))
             if float(covers[1]) < float(covers[0]):
-                current, best = trial[k:k + 1], float(costs[k])
+                current = trial[k:k + 1]
         if current is before:
             return
         # the pose code stays; the joints' turns take the swapped limbs there
@@ -744,6 +761,12 @@ class Fitter:
         turns = roma.rotmat_to_rotvec(decoded.transpose(-1, -2) @ current)[0]  # (C, 3)
         n = self.shape_mean.numel()
         state["x"] = torch.cat([x[:n + m], turns.flatten(), x[n + len(pose):]])
+
+    def _moved_by(self, joints: list[int], level: int) -> torch.Tensor:
+        """(P,) the points of a level that the joints (and those below them) move."""
+        index = self.subsets[level]
+        below = self.descendants[joints].amax(0) > 0  # (C,)
+        return (self.weights[index][:, below] > 0).any(1)
 
     def _pose_code_of(self, rotations: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """(1, M) the pose code whose decoding is nearest (1, C, 3, 3) rotations, from
@@ -827,9 +850,15 @@ class Target:
         """(B, P, 3) placed coarse model points -> (B,) chamfer distances to the mesh."""
         return _chamfer(placed, self.coarse)
 
-    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        """(B, P, 3) -> (B,) chamfer distances to a finer sample of the mesh."""
-        return _chamfer(placed, self.medium)
+    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) bodies that differ only in the (P,) `moved` points -> (B,) chamfer
+        distances to a finer sample of the mesh, the points that stay measured once (all
+        points in every body: 23 ms a limb for 65 candidates; against the coarse sample, 11 ms,
+        body 40001 noisy+cut ended 14.8 degrees off at bench/fit.py --seconds 6)."""
+        stay = torch.cdist(placed[0, ~moved], self.medium)  # (P - M, Q)
+        near = torch.cdist(placed[:, moved], self.medium.expand(len(placed), -1, -1))
+        there = (stay.amin(1).sum() + near.amin(2).sum(1)) / placed.shape[1]
+        return there + torch.minimum(near.amin(1), stay.amin(0)).mean(1)
 
     def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) -> (B,) mean distance from the finer sample to the nearest model point:
@@ -871,7 +900,7 @@ class KnownTarget(Target):
     def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.coarse).norm(dim=-1).mean(1)
 
-    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
+    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         return (placed - self.medium).norm(dim=-1).mean(1)
 
     def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
