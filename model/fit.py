@@ -409,6 +409,9 @@ class Fitter:
         rounds += self._finalists_stage(finalists, target, self.SCHEDULE[0], prior_scale,
                                         stage_ends[1])
         state = min(finalists, key=lambda s: self._selection_cost(s, target))
+        # and again on the one chosen, its shape and place now nearer (body 20003 noisy+cut,
+        # left hand cut away, right forearm twisted: 9.6 mm and 6.8 degrees -> 7.1 and 1.7)
+        self._limb_search(state, target)
         for (level, count, trim, prior), end in zip(self.SCHEDULE[1:], stage_ends[2:],
                                                     strict=True):
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale, end)
@@ -447,12 +450,14 @@ class Fitter:
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
     # The prior loosens as the fit settles. On the 9 posed cases at a 6 s bound, 3, 3 and 4
     # rounds with the prior at 1.0 to the end gave 8.5 mm and 4.2 degrees; these 5.8 and 2.4.
-    # The last stage's prior: 0.5 left body 30001 at 9.7-11.2 mm with its pose right (the shape
-    # slides along the surface towards the mean body), 0.3 at 7.9-9.3 mm with body 20003 at
-    # 7.1-7.8 (from 6.4-6.7); 0.2 took body 20003 to 8.4-11.6 mm (bench/fit.py --cases posed
-    # --pose-seeds 30000, and 20000, --bodies 4 --variant "fin:SCHEDULE=...").
+    # The last stage: 10 rounds, not 5, where the bound leaves them (body 20000 noisy+cut, still
+    # converging: 10.2 -> 5.5 mm; mean of the tests' 9 posed cases 6.3 -> 5.4 mm). Its prior:
+    # 0.5 left body 30001 at 9.7-10.2 mm with its pose right (the shape slides along the surface
+    # towards the mean body), 0.4 at 9.0-9.4, 0.3 at 7.7-8.4 with body 20003 at 6.7-8.3 (10.6 in
+    # noisy+cut before the second limb search) (bench/fit.py --cases posed --pose-seeds 30000,
+    # and 20000, --variant "NAME:SCHEDULE=...").
     START = (0, 2, 0.25, 4.0)
-    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.3))
+    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 10, 0.03, 0.3))
     START_SHARE = 0.3  # of the time bound for the starts
     SHARES = (0.15, 0.2, 0.35)  # per stage
     SHAPE_PRIOR = 1e-3  # metres of residual that one standard deviation of a shape code costs

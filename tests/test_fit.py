@@ -240,6 +240,22 @@ def test_posed_bodies_of_any_mesh(humans, fitter, kind, index):
     assert result.seconds <= FIT_SECONDS + 0.1, result.seconds
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, kind", [(30000, "noisy+cut"), (30001, "shuffled")])
+def test_held_out_posed_bodies(humans, fitter, seed, kind):
+    """Bodies the fit was not tuned on, which it once got wrong: 30000 with its right elbow cut
+    away (the wrong start chosen, then a twisted upper arm: 27 mm and 47 degrees), 30001 whose
+    shape slid towards the mean body (10.3 mm). With room for the whole schedule, so that the
+    choices are tested, not the machine's load."""
+    assert seed in upright_seeds(humans, 2, start=30_000)
+    truth, surface, quats = body(humans, seed, True)
+    vertices, faces = remesh(surface, humans.faces.numpy(), kind, seed)
+    _, result, rest = fit_file(humans, fitter, to_file(vertices, "y", "cm"), faces, seconds=6.0)
+    assert not result.timed_out
+    assert shape_error_mm(rest, truth) <= SHAPE_MM, shape_error_mm(rest, truth)
+    assert pose_error_deg(result, quats) <= POSE_DEG, pose_error_deg(result, quats)
+
+
 # --- through the service -----------------------------------------------------------------
 
 @pytest.fixture(scope="module")
