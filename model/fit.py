@@ -11,8 +11,9 @@ codes (against the codes the generators draw) and on the turns. Each round fixes
 correspondences and takes Levenberg-Marquardt steps on all the parameters at once (analytic
 Jacobian of the pose, normal equations summed per model point). It runs coarse to fine (120,
 250, 800 and 2,500 template vertices) within a CPU-time bound, from the best few of 65 typical
-poses x 8 headings, with a search that swaps each limb for the candidates' after the starts,
-and is measured on all vertices (bench/fit.py: docs/evaluation.md).
+poses x 8 headings, the two whose bodies lie nearest the mesh's samples refined through the
+first stage before one is kept, with a search that swaps each limb for the candidates' (before
+and after that stage), and is measured on all vertices (bench/fit.py: docs/evaluation.md).
 
 Axes and units are found from the body before fitting: the up axis is its long one among Y and Z
 and the unit is the one that makes it between 0.4 and 2.6 m across; evidence that points nowhere
@@ -501,6 +502,7 @@ class Fitter:
         return done
 
     def _selection_cost(self, state: dict, target: "Target") -> float:
+        """How far the mesh's samples lie from the state's body at COVER_LEVEL (m)."""
         with torch.no_grad():
             placed = self._points(state["x"], state["posed"], self.subsets[self.COVER_LEVEL])
         cost = float(target.cover_cost(placed[None])[0])
@@ -753,8 +755,8 @@ class Fitter:
             k = int(torch.argmin(costs))
             if k == 0:
                 continue
-            # the coarse chamfer alone took a twisted upper arm for the right one where the
-            # mesh had lost its elbow (body 30000, noisy+cut: 4.9 -> 15.2 degrees)
+            # the chamfer at 250 vertices alone took a twisted upper arm for the right one
+            # where the mesh had lost its elbow (body 30000 noisy+cut: 4.9 -> 15.2 degrees)
             covers = target.cover_cost(placed(trial[[0, k]], self.COVER_LEVEL))
             if float(covers[1]) < float(covers[0]):
                 current = trial[k:k + 1]
@@ -857,9 +859,9 @@ class Target:
 
     def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) bodies that differ only in the (P,) `moved` points -> (B,) chamfer
-        distances to a finer sample of the mesh, the points that stay measured once (all
-        points in every body: 23 ms a limb for 65 candidates; against the coarse sample, 11 ms,
-        body 40001 noisy+cut ended 14.8 degrees off at bench/fit.py --seconds 6)."""
+        distances to a finer sample of the mesh, the points that stay measured once (5-9 ms a
+        limb for 65 candidates, 26-34 ms measuring every point of every body; the coarse sample
+        instead left body 40001 noisy+cut 14.8 degrees off at bench/fit.py --seconds 6)."""
         stay = torch.cdist(placed[0, ~moved], self.medium)  # (P - M, Q)
         near = torch.cdist(placed[:, moved], self.medium.expand(len(placed), -1, -1))
         there = (stay.amin(1).sum() + near.amin(2).sum(1)) / placed.shape[1]
