@@ -11,8 +11,9 @@ codes (against the codes the generators draw) and on the turns. Each round fixes
 correspondences and takes Levenberg-Marquardt steps on all the parameters at once (analytic
 Jacobian of the pose, normal equations summed per model point). It runs coarse to fine (120,
 250, 800 and 2,500 template vertices) within a CPU-time bound, from the best few of 65 typical
-poses x 8 headings, with a search that swaps each limb for the candidates' after the starts,
-and is measured on all vertices (bench/fit.py: docs/evaluation.md).
+poses x 8 headings, the two whose bodies lie nearest the mesh's samples refined through the
+first stage before one is kept, with a search that swaps each limb for the candidates' (before
+and after that stage), and is measured on all vertices (bench/fit.py: docs/evaluation.md).
 
 Axes and units are found from the body before fitting: the up axis is its long one among Y and Z
 and the unit is the one that makes it between 0.4 and 2.6 m across; evidence that points nowhere
@@ -381,7 +382,7 @@ class Fitter:
             normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
             target = KnownTarget(torch.from_numpy(points).float(),
                                  torch.from_numpy(np.asarray(normals)).float(), self.subsets[0],
-                                 self.subsets[1])
+                                 self.subsets[1], self.subsets[self.COVER_LEVEL])
         else:
             points, normals = sample_surface(vertices, faces, samples, seed)
             target = Target(torch.from_numpy(points).float(), torch.from_numpy(normals).float())
@@ -393,7 +394,7 @@ class Fitter:
         begin = cpu_clock()
         shares = np.cumsum((self.START_SHARE,) + self.SHARES)
         stage_ends = [begin + share * (deadline - begin) for share in shares]
-        best, rounds = None, 0
+        rounds = 0
         starts = self._starts(target, pose, self.KEEP)
         level, count, trim, prior = self.START
         for i, state in enumerate(starts):
@@ -402,18 +403,21 @@ class Fitter:
             end = max(begin + (i + 1) / len(starts) * (stage_ends[0] - begin), cpu_clock())
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale,
                                    end + 1e-3)
-            with torch.no_grad():
-                placed = self._points(state["x"], state["posed"], self.subsets[level])
-            cost = float(target.start_cost(placed[None])[0])
-            if not state["posed"]:
-                cost *= 0.9  # the rest pose, unless a pose fits clearly better
-            if best is None or cost < best[0]:
-                best = (cost, state)
-        state = best[1]
+        finalists = sorted(starts, key=lambda s: self._selection_cost(s, target))
+        finalists = finalists[: self.FINALISTS]
+        for state in finalists:
+            self._limb_search(state, target)
+        rounds += self._finalists_stage(finalists, target, self.SCHEDULE[0], prior_scale,
+                                        stage_ends[1])
+        state = min(finalists, key=lambda s: self._selection_cost(s, target))
+        # and again on the one chosen, its shape and place now nearer (body 20003 noisy+cut,
+        # left hand cut away, right forearm twisted: 9.6 mm and 6.8 degrees -> 7.1 and 1.7)
         self._limb_search(state, target)
-        for (level, count, trim, prior), end in zip(self.SCHEDULE, stage_ends[1:], strict=True):
+        for (level, count, trim, prior), end in zip(self.SCHEDULE[1:], stage_ends[2:],
+                                                    strict=True):
             rounds += self._rounds(state, target, level, count, trim, prior * prior_scale, end)
-        timed_out = rounds < len(starts) * self.START[1] + sum(s[1] for s in self.SCHEDULE)
+        timed_out = rounds < (len(starts) * self.START[1] + len(finalists) * self.SCHEDULE[0][1]
+                              + sum(s[1] for s in self.SCHEDULE[1:]))
         code, pose_code, heading, translation = self._unpack(state["x"], state["posed"])
         code = code[None].clone()
         with torch.no_grad():
@@ -447,8 +451,14 @@ class Fitter:
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
     # The prior loosens as the fit settles. On the 9 posed cases at a 6 s bound, 3, 3 and 4
     # rounds with the prior at 1.0 to the end gave 8.5 mm and 4.2 degrees; these 5.8 and 2.4.
+    # The last stage: 10 rounds, not 5, where the bound leaves them (body 20000 noisy+cut, still
+    # converging: 10.2 -> 5.5 mm; mean of the tests' 9 posed cases 6.3 -> 5.4 mm). Its prior:
+    # 0.5 left body 30001 at 9.7-10.2 mm with its pose right (the shape slides along the surface
+    # towards the mean body), 0.4 at 9.0-9.4, 0.3 at 7.7-8.4 with body 20003 at 6.7-8.3 (10.6 in
+    # noisy+cut before the second limb search) (bench/fit.py --cases posed --pose-seeds 30000,
+    # and 20000, --variant "NAME:SCHEDULE=...").
     START = (0, 2, 0.25, 4.0)
-    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 5, 0.03, 0.5))
+    SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 10, 0.03, 0.3))
     START_SHARE = 0.3  # of the time bound for the starts
     SHARES = (0.15, 0.2, 0.35)  # per stage
     SHAPE_PRIOR = 1e-3  # metres of residual that one standard deviation of a shape code costs
@@ -467,6 +477,37 @@ class Fitter:
         m = self.pose_mean.numel() + 3 * len(self.limb_free) if posed else 0
         return (x[..., :n], (x[..., n:n + m] if posed else None), x[..., n + m],
                 x[..., n + m + 1:n + m + 4])
+
+    # The starts are told apart at 2,500 vertices by how far the mesh's samples lie from the
+    # model (bench/fit.py --pose-seeds 30000: body 30000 had one right start of five, which the
+    # both-ways chamfer at 120 vertices ranked fourth in one mesh of three, this first in all).
+    COVER_LEVEL = 3
+    # The best starts that take the limb search and the first stage before one is chosen:
+    # then the cover cost tells the right start from the wrong (bench/fit.py --pose-seeds 40000
+    # --seconds 6: body 40001 in shuffled and noisy+cut took a start that ends 15-18 degrees
+    # off, ranked first before the search; body 40002 in noisy+cut one that ends 10 degrees
+    # off, ranked first after the search, 15.1 against 12.8 mm after the stage).
+    FINALISTS = 2
+
+    def _finalists_stage(self, finalists, target, stage, prior_scale, deadline) -> int:
+        """The first stage for every finalist, a round each in turn, so that all have had as
+        many when the bound stops them (the first round, late or not)."""
+        level, count, trim, prior = stage
+        done = 0
+        for i in range(count):
+            if i and cpu_clock() > deadline:
+                break
+            for state in finalists:
+                done += self._rounds(state, target, level, 1, trim, prior * prior_scale, math.inf)
+        return done
+
+    def _selection_cost(self, state: dict, target: "Target") -> float:
+        """How far the mesh's samples lie from the state's body at COVER_LEVEL (m)."""
+        with torch.no_grad():
+            placed = self._points(state["x"], state["posed"], self.subsets[self.COVER_LEVEL])
+        cost = float(target.cover_cost(placed[None])[0])
+        # the rest pose, unless a pose fits clearly better
+        return cost if state["posed"] else 0.9 * cost
 
     def pose_rotations(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, M + 3C) pose parameters -> (B, C, 3, 3) joint rotations."""
@@ -687,32 +728,38 @@ class Fitter:
     @torch.no_grad()
     def _limb_search(self, state: dict, target: "Target") -> None:
         """Each limb in turn takes the rotations of the candidate pose that fits best there (all
-        candidates in one batch, the rest of the body as fitted); the mixed pose is encoded to
-        a code and kept when its decoding fits better than the pose before."""
+        candidates in one batch, the rest of the body as fitted), when the swap also brings the
+        model nearer the mesh's samples at the finer level; the joints' turns take the
+        swapped limbs there."""
         if not state["posed"]:
             return
         x = state["x"]
         code, pose, heading, translation = self._unpack(x, True)
-        index = self.subsets[1]
-        points, heads = self.rest(self.shape_decoder(code[None]), index)
+        coefficients = self.shape_decoder(code[None])
         turn = heading_matrices(heading)
 
-        def cost(rotations: torch.Tensor) -> torch.Tensor:
+        def placed(rotations: torch.Tensor, level: int) -> torch.Tensor:
+            index = self.subsets[level]
+            points, heads = self.rest(coefficients, index)
             posed = self.skin(points.expand(len(rotations), -1, -1),
                               heads.expand(len(rotations), -1, -1), rotations, index)
-            return torch.cat([target.limb_cost(chunk) for chunk in
-                              (posed @ turn.T + translation).split(16)])
+            return posed @ turn.T + translation
 
         before = self.pose_rotations(pose[None])
-        current, best = before, float(cost(before)[0])
+        current = before
         candidates = self.candidate_rotations
         for joints in self.limbs:
-            trial = current.expand(len(candidates), -1, -1, -1).clone()
-            trial[:, joints] = candidates[:, joints]
-            costs = cost(trial)
+            trial = current.expand(len(candidates) + 1, -1, -1, -1).clone()  # 0: as it is
+            trial[1:, joints] = candidates[:, joints]
+            costs = target.limb_cost(placed(trial, 1), self._moved_by(joints, 1))
             k = int(torch.argmin(costs))
-            if float(costs[k]) < best:
-                current, best = trial[k:k + 1], float(costs[k])
+            if k == 0:
+                continue
+            # the chamfer at 250 vertices alone took a twisted upper arm for the right one
+            # where the mesh had lost its elbow (body 30000 noisy+cut: 4.9 -> 15.2 degrees)
+            covers = target.cover_cost(placed(trial[[0, k]], self.COVER_LEVEL))
+            if float(covers[1]) < float(covers[0]):
+                current = trial[k:k + 1]
         if current is before:
             return
         # the pose code stays; the joints' turns take the swapped limbs there
@@ -721,6 +768,12 @@ class Fitter:
         turns = roma.rotmat_to_rotvec(decoded.transpose(-1, -2) @ current)[0]  # (C, 3)
         n = self.shape_mean.numel()
         state["x"] = torch.cat([x[:n + m], turns.flatten(), x[n + len(pose):]])
+
+    def _moved_by(self, joints: list[int], level: int) -> torch.Tensor:
+        """(P,) the points of a level that the joints (and those below them) move."""
+        index = self.subsets[level]
+        below = self.descendants[joints].amax(0) > 0  # (C,)
+        return (self.weights[index][:, below] > 0).any(1)
 
     def _pose_code_of(self, rotations: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """(1, M) the pose code whose decoding is nearest (1, C, 3, 3) rotations, from
@@ -804,9 +857,21 @@ class Target:
         """(B, P, 3) placed coarse model points -> (B,) chamfer distances to the mesh."""
         return _chamfer(placed, self.coarse)
 
-    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        """(B, P, 3) -> (B,) chamfer distances to a finer sample of the mesh."""
-        return _chamfer(placed, self.medium)
+    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) bodies that differ only in the (P,) `moved` points -> (B,) chamfer
+        distances to a finer sample of the mesh, the points that stay measured once (5-9 ms a
+        limb for 65 candidates, 26-34 ms measuring every point of every body; the coarse sample
+        instead left body 40001 noisy+cut 14.8 degrees off at bench/fit.py --seconds 6)."""
+        stay = torch.cdist(placed[0, ~moved], self.medium)  # (P - M, Q)
+        near = torch.cdist(placed[:, moved], self.medium.expand(len(placed), -1, -1))
+        there = (stay.amin(1).sum() + near.amin(2).sum(1)) / placed.shape[1]
+        return there + torch.minimum(near.amin(1), stay.amin(0)).mean(1)
+
+    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) -> (B,) mean distance from the finer sample to the nearest model point:
+        the direction a hole in the mesh does not pull (a cut elbow drew the other direction's
+        arm into the gap)."""
+        return torch.cdist(self.medium.expand(len(placed), -1, -1), placed).amin(2).mean(1)
 
     def correspondences(self, model: torch.Tensor, trim: float, normals: torch.Tensor,
                         index=None, back_count: int | None = None, agree: float = 0.3):
@@ -833,16 +898,20 @@ class KnownTarget(Target):
     with no search and nothing dropped (the back direction adds nothing)."""
 
     def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor,
-                 medium_index: torch.Tensor):
+                 medium_index: torch.Tensor, cover_index: torch.Tensor):
         self.points, self.normals = points, normals
         self.coarse = points[coarse_index]
         self.medium = points[medium_index]
+        self.cover = points[cover_index]
 
     def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
         return (placed - self.coarse).norm(dim=-1).mean(1)
 
-    def limb_cost(self, placed: torch.Tensor) -> torch.Tensor:
+    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
         return (placed - self.medium).norm(dim=-1).mean(1)
+
+    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
+        return (placed - self.cover).norm(dim=-1).mean(1)
 
     def correspondences(self, model, trim, normals, index=None, back_count=None,
                         agree: float = 0.3):
