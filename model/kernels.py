@@ -1,14 +1,16 @@
-"""Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: the shape
-basis product, enclosed volume, vertex normals and linear-blend skinning. No HTTP, no torch.
+"""Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
+volume, vertex normals and linear-blend skinning. No HTTP, no torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
-the batch (no BLAS choosing its kernel by the row count), so a body's bits are the same alone
-or in any batch, and all bodies of a batch share one pass over the memory they read. They run
+the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same
+alone or in any batch; one body's arrays stay in the cache while it is computed. They run
 without the GIL. Compiled on first call and cached on disk (numba's `cache=True`: beside this
-file, or in the user's cache directory where this one is read-only).
+file, in the user's cache directory where this one is read-only, or in NUMBA_CACHE_DIR).
 
-Measured on the 2-core machine, one body of the default template (13,718 vertices): normals
-0.25 ms against 0.9-1.0 ms for numpy's sparse product, skinning 0.25 against 0.9 ms.
+Measured on the 2-core machine, a body of the default template (13,718 vertices) at batch 64:
+normals 0.26 ms against 0.9-1.4 ms for numpy's sparse product, skinning 0.25 against 0.9 ms,
+volume 0.28 ms against 0.96 for torch's gather with the other measures. The PCA basis product
+stays with MKL: a kernel for it took 0.74 ms a body against MKL's 0.61.
 """
 
 import numba
