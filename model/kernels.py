@@ -8,7 +8,7 @@ without the GIL. Compiled on first call and cached on disk (numba's `cache=True`
 file, in the user's cache directory where this one is read-only, or in NUMBA_CACHE_DIR).
 
 Measured on the 2-core machine, a body of the default template (13,718 vertices) at batch 64:
-normals 0.26 ms against 0.9-1.4 ms for numpy's sparse product, skinning 0.25 against 0.9 ms,
+normals 0.22 ms against 0.9-1.4 ms for numpy's sparse product, skinning 0.25 against 0.9 ms,
 volume 0.28 ms against 0.96 for torch's gather with the other measures. The PCA basis product
 stays with MKL: a kernel for it took 0.74 ms a body against MKL's 0.61.
 """
@@ -41,8 +41,8 @@ def vertex_normals(vertices, faces, degenerate, out):
     """Area-weighted unit normals of (B, V, 3) float32 meshes into (B, V, 3) float32 `out`:
     face normals in float32, summed onto their corners in float64 in face order, normalised in
     float64; a vertex without area gets `degenerate` (3,). (A vertex's few float32 terms sum
-    exactly in float64, so this gives the bits of np.bincount's corner-by-corner order, 30%
-    faster: 0.26 against 0.37 ms a body.)"""
+    exactly in float64, so this gives the bits of np.bincount's corner-by-corner order, and
+    one pass over the faces instead of four: 0.22 against 0.30 ms a body at batch 64.)"""
     count = vertices.shape[1]
     sums = np.empty((count, 3))
     for b in range(vertices.shape[0]):

@@ -20,8 +20,8 @@ def waist_m(vertices: torch.Tensor, waist_loop: torch.Tensor) -> torch.Tensor:
 
 def volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Enclosed volume of closed (..., V, 3) meshes: the signed tetrahedra (origin, face)
-    summed in float64, body by body (`model.kernels.enclosed_volume`: 0.28 ms a body where the
-    torch gather and triple products took 0.8 ms), so a body has the bits it has alone."""
+    summed in float64, body by body (`model.kernels.enclosed_volume`), so a body has the bits
+    it has alone."""
     batch, count = vertices.shape[:-2], vertices.shape[-2]
     flat = vertices.detach().reshape(-1, count, 3).to("cpu", torch.float32).contiguous().numpy()
     out = np.empty(len(flat))

@@ -441,7 +441,7 @@ def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarra
 
 
 def skin_vertices(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, affine: np.ndarray,
-         out: np.ndarray) -> np.ndarray:
+                  out: np.ndarray) -> np.ndarray:
     """(B, V, 3) rest vertices blended by the sparse (V, J) weights of the (B, J, 12) bone
     transforms into `out` (B, V, 3) float64 (`model.kernels.skin_points`, ~2.5 influences a
     vertex)."""
