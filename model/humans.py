@@ -28,18 +28,22 @@ from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
 ROWS = 2  # the fixed block shape of every batched product (see the module docstring)
+# The shape basis product (a 21 MB matrix) in blocks of 4: its cost is reading the basis, once
+# a block. One thread, this machine, ms a body alone / at batch 64: 2 rows 0.84 / 0.44,
+# 4 rows 0.96 / 0.29, 8 rows 1.29 / 0.18.
+BASIS_ROWS = 4
 
 
-def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor
-              ) -> tuple[torch.Tensor, ...]:
-    """`function` over blocks of exactly ROWS rows of `inputs` (the last block padded with
+def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor,
+              rows: int = ROWS) -> tuple[torch.Tensor, ...]:
+    """`function` over blocks of exactly `rows` rows of `inputs` (the last block padded with
     zeros), its outputs' rows concatenated and cut back to the batch: batch-invariant bits."""
     count = len(inputs[0])
-    padded = -(-count // ROWS) * ROWS
+    padded = -(-count // rows) * rows
     if padded != count:
         inputs = tuple(torch.cat([x, x.new_zeros((padded - count, *x.shape[1:]))]) for x in inputs)
-    blocks = [function(*(x[start:start + ROWS] for x in inputs))
-              for start in range(0, padded, ROWS)]
+    blocks = [function(*(x[start:start + rows] for x in inputs))
+              for start in range(0, padded, rows)]
     return tuple(torch.cat(parts)[:count] for parts in zip(*blocks, strict=True))
 
 
@@ -184,42 +188,63 @@ class HumanModel:
         several requests); see `category_labels`. A pose that fails the bundle's plausibility
         check is drawn again from its seed's stream (`redraw_noise`), up to `pose_redraws`
         times."""
+        return self._draw_poses(seeds, truncation, categories, per_seed)[0]
+
+    @torch.no_grad()
+    def sample_poses(self, seeds: list[int], truncation: float | list[float] = 1.0,
+                     categories: list[str] | None = None,
+                     per_seed: list[list[str] | None] | None = None) -> Poses:
+        """`decode_poses(pose_codes_from_seeds(...))` with the same bits, without decoding
+        the poses a second time: the plausibility check has decoded them already."""
+        codes, rotations = self._draw_poses(seeds, truncation, categories, per_seed)
+        return Poses(codes, matrix_to_quat(rotations))
+
+    def _draw_poses(self, seeds, truncation, categories, per_seed
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, pose_latent) codes and their (B, C, 3, 3) decoded rotations (see
+        `pose_codes_from_seeds`)."""
         # The pose noise follows the shape noise in each seed's stream.
         z = self.noise(seeds, self.config.pose_noise, truncation, offset=self.config.shape_noise)
         per_seed = per_seed if per_seed is not None else [categories] * len(seeds)
-        resolved = {}
-        for names in per_seed:
-            key = None if names is None else tuple(names)
-            if key not in resolved:
-                resolved[key] = self.resolve_categories(names)
-        labels = None
-        if self.conditional:
-            labels = []
-            for seed, names in zip(seeds, per_seed, strict=True):
-                [label] = self.category_labels([seed], resolved[None if names is None
-                                                               else tuple(names)])
-                labels.append(self.categories.names.index(label))
-            labels = torch.tensor(labels, device=self.device)
+        labels = self._pose_labels(seeds, per_seed)
         scales = [truncation] * len(seeds) if isinstance(truncation, int | float) else truncation
 
-        def draw(rows: torch.Tensor, attempt: int) -> torch.Tensor:
+        def draw(rows: torch.Tensor, attempt: int) -> tuple[torch.Tensor, torch.Tensor]:
             picked = rows.tolist()
             noise = z[rows] if attempt == 0 else self.redraw_noise(
                 [seeds[r] for r in picked], attempt, [scales[r] for r in picked])
             if labels is None:
-                return in_blocks(lambda z: (self.net.pose_gen(z),), noise)[0]
-            return in_blocks(lambda z, labels: (self.net.pose_gen(z, labels),), noise,
-                             labels[rows])[0]
+                codes = in_blocks(lambda z: (self.net.pose_gen(z),), noise)[0]
+            else:
+                codes = in_blocks(lambda z, labels: (self.net.pose_gen(z, labels),), noise,
+                                  labels[rows])[0]
+            return codes, in_blocks(lambda c: (self.net.pose_ae.decode(c),), codes)[0]
 
-        def implausible(codes: torch.Tensor) -> torch.Tensor:
-            [rotations] = in_blocks(lambda c: (self.net.pose_ae.decode(c),), codes)
-            return self.plausibility.implausible(rotations.cpu())  # row by row: no blocks
+        def implausible(samples: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+            return self.plausibility.implausible(samples[1])  # pose by pose: no blocks
 
         with self.timer("pose", "sample"):
             if self.plausibility is None or self.pose_redraws == 0:
                 return draw(torch.arange(len(seeds)), 0)
             return plausibility.redraw_implausible(draw, implausible, len(seeds),
                                                    self.pose_redraws)
+
+    def _pose_labels(self, seeds: list[int], per_seed: list[list[str] | None]
+                     ) -> torch.Tensor | None:
+        """(B,) the category label of each seed's pose (None for a bundle without
+        categories), each drawn from its own seed's list of categories."""
+        resolved = {}
+        for names in per_seed:
+            key = None if names is None else tuple(names)
+            if key not in resolved:
+                resolved[key] = self.resolve_categories(names)  # refuses unknown ones
+        if not self.conditional:
+            return None
+        labels = []
+        for seed, names in zip(seeds, per_seed, strict=True):
+            [label] = self.category_labels([seed], resolved[None if names is None else tuple(names)])
+            labels.append(self.categories.names.index(label))
+        return torch.tensor(labels, device=self.device)
 
     def _after_noise(self, seed: int) -> torch.Generator:
         """The seed's stream past its shape and pose noise, where its category draw and then
@@ -249,12 +274,13 @@ class HumanModel:
 
         def decode(codes):
             coefficients = self.net.shape_ae.decoder(codes)
-            vertices = self.net.shape_ae.unproject(coefficients)
             heads = torch.addmm(self.head_mean, coefficients, self.head_basis)
-            return vertices, heads.unflatten(1, (-1, 3))
+            return coefficients, heads.unflatten(1, (-1, 3))
 
         with self.timer("shape", "decode"):
-            vertices, heads = in_blocks(decode, codes)
+            coefficients, heads = in_blocks(decode, codes)
+            [vertices] = in_blocks(lambda c: (self.net.shape_ae.unproject(c),), coefficients,
+                                   rows=BASIS_ROWS)
         # Measurements reduce each body on its own (row-invariant without blocks), and
         # the volume is the dearest part of a decode: padding rows would multiply it.
         return Shapes(codes, vertices, heads, self.measure(vertices))

@@ -1,5 +1,6 @@
 """Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
-volume, vertex normals and linear-blend skinning. No HTTP, no torch.
+volume, vertex normals, linear-blend skinning, and the plausibility check of sampled poses. No
+HTTP, no torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
 the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same
@@ -9,8 +10,11 @@ file, in the user's cache directory where this one is read-only, or in NUMBA_CAC
 
 Measured on the 2-core machine, a body of the default template (13,718 vertices) at batch 64:
 normals 0.22 ms against 0.9-1.4 ms for numpy's sparse product, skinning 0.25 against 0.9 ms,
-volume 0.28 ms against 0.96 for torch's gather with the other measures. The PCA basis product
-stays with MKL: a kernel for it took 0.74 ms a body against MKL's 0.61.
+volume 0.28 ms against 0.96 for torch's gather with the other measures. The pose check: 0.012 ms
+for one pose against 0.81 for the torch version it replaced, 0.003 against 0.034 a pose at
+batch 64, with the same answers on 20,000 sampled poses. The PCA basis product stays with MKL
+(in fixed blocks, `model.humans.BASIS_ROWS`): kernels for it took 0.74 ms a body against MKL's
+0.61, and a blocked one 0.40 against MKL's 0.29 at batch 64.
 """
 
 import numba
@@ -83,3 +87,115 @@ def skin_points(vertices, indptr, indices, weights, affine, out):
                 out[b, i, a] = (blend[4 * a] * x + blend[4 * a + 1] * y + blend[4 * a + 2] * z
                                 + blend[4 * a + 3])
     return out
+
+
+@_jit
+def _rotation_vector(r, out):
+    """(3, 3) rotation matrix -> its rotation vector (axis times angle, angle in [0, pi]) in
+    float64 `out` (3,), through the quaternion with w >= 0 (Shepperd's choice of pivot)."""
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace >= r[0, 0] and trace >= r[1, 1] and trace >= r[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + trace, 0.0))
+        w, x = 0.25 * s, (r[2, 1] - r[1, 2]) / s
+        y, z = (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
+        w, x = (r[2, 1] - r[1, 2]) / s, 0.25 * s
+        y, z = (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif r[1, 1] >= r[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 - r[0, 0] + r[1, 1] - r[2, 2], 0.0))
+        w, x = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s
+        y, z = 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(max(1.0 - r[0, 0] - r[1, 1] + r[2, 2], 0.0))
+        w, x = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s
+        y, z = (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sine = np.sqrt(x * x + y * y + z * z)
+    if sine < 1e-12:  # near the identity: angle / sine -> 2
+        scale = 2.0
+    else:
+        scale = 2.0 * np.arctan2(sine, w) / sine
+    out[0], out[1], out[2] = x * scale, y * scale, z * scale
+
+
+@_jit
+def _segment_distance(s, i, j) -> float:
+    """Shortest distance between segments i and j of (K, 2, 3) `s` (start, stop), as
+    `model.realism.segment_distances`."""
+    a = b = c = e = f = 0.0
+    for k in range(3):
+        d1, d2, r = s[i, 1, k] - s[i, 0, k], s[j, 1, k] - s[j, 0, k], s[i, 0, k] - s[j, 0, k]
+        a, e, b, c, f = a + d1 * d1, e + d2 * d2, b + d1 * d2, c + d1 * r, f + d2 * r
+    u = min(max((b * f - c * e) / max(a * e - b * b, 1e-12), 0.0), 1.0)
+    t = min(max((b * u + f) / max(e, 1e-12), 0.0), 1.0)
+    u = min(max((b * t - c) / max(a, 1e-12), 0.0), 1.0)
+    squared = 0.0
+    for k in range(3):
+        on_i = s[i, 0, k] + (s[i, 1, k] - s[i, 0, k]) * u
+        on_j = s[j, 0, k] + (s[j, 1, k] - s[j, 0, k]) * t
+        squared += (on_i - on_j) * (on_i - on_j)
+    return np.sqrt(squared)
+
+
+@_jit
+def _rotate(r, x, out):
+    """out = r @ x for a (3, 3) r and (3,) x."""
+    for a in range(3):
+        out[a] = r[a, 0] * x[0] + r[a, 1] * x[1] + r[a, 2] * x[2]
+
+
+@_jit
+def pose_checks(rotations, low, high, parents, joint_offsets, root_head, end_owner,
+                end_offsets, starts, stops, pairs, contact, beyond, penetrating):
+    """The plausibility check of (B, C, 3, 3) local joint rotations, pose by pose in float64
+    (`model.plausibility.PlausibilityCheck` holds the skeleton's arrays): `beyond` (B,) where a
+    joint's rotation vector leaves [low, high] (C, 3); `penetrating` (B,) where two capsules of
+    `pairs` (P, 2) come closer than `contact` (P,). A capsule runs between the means of two
+    posed capsule-end points (`starts`, `stops`: (K, 2) end indices); an end point moves
+    rigidly with its owning joint."""
+    joints, ends = rotations.shape[1], end_owner.shape[0]
+    local = np.empty((3, 3))
+    world = np.empty((joints, 3, 3))
+    heads = np.empty((joints, 3))
+    rotvec, step = np.empty(3), np.empty(3)
+    points = np.empty((ends, 3))
+    segments = np.empty((starts.shape[0], 2, 3))
+    for b in range(rotations.shape[0]):
+        outside = False
+        for c in range(joints):
+            for a in range(3):
+                for d in range(3):
+                    local[a, d] = rotations[b, c, a, d]
+            _rotation_vector(local, rotvec)
+            for a in range(3):
+                outside |= rotvec[a] < low[c, a] or rotvec[a] > high[c, a]
+            p = parents[c]
+            if p < 0:
+                world[c] = local
+                heads[c] = root_head
+                continue
+            for a in range(3):
+                for d in range(3):
+                    world[c, a, d] = (world[p, a, 0] * local[0, d] + world[p, a, 1] * local[1, d]
+                                      + world[p, a, 2] * local[2, d])
+            _rotate(world[p], joint_offsets[c], step)
+            for a in range(3):
+                heads[c, a] = heads[p, a] + step[a]
+        beyond[b] = outside
+        for u in range(ends):
+            owner = end_owner[u]
+            _rotate(world[owner], end_offsets[u], step)
+            for a in range(3):
+                points[u, a] = step[a] + heads[owner, a]
+        for k in range(starts.shape[0]):
+            for a in range(3):
+                segments[k, 0, a] = 0.5 * (points[starts[k, 0], a] + points[starts[k, 1], a])
+                segments[k, 1, a] = 0.5 * (points[stops[k, 0], a] + points[stops[k, 1], a])
+        touching = False
+        for q in range(pairs.shape[0]):
+            if _segment_distance(segments, pairs[q, 0], pairs[q, 1]) < contact[q]:
+                touching = True
+                break
+        penetrating[b] = touching

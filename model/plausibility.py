@@ -10,9 +10,10 @@ nearest canonical ancestor-or-self (`Rig.canonical_tree`).
 import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
-from model import realism
+from model import kernels, realism
 from model.rig import Rig
 from model.rotations import matrix_to_quat, quat_to_axis_angle
 
@@ -22,6 +23,8 @@ LIMIT_MARGIN_RAD = math.radians(5.0)
 # Redraws of a sample that fails the check; after them the last draw is kept. On the default
 # bundle the worst category (acrobatics) fails 25% of first draws, so 8 redraws leave about 4e-6.
 REDRAWS = 8
+
+Samples = torch.Tensor | tuple[torch.Tensor, ...]
 
 
 def rotation_vectors(rotations: torch.Tensor) -> torch.Tensor:
@@ -46,7 +49,6 @@ class PlausibilityCheck:
         parents, owner = rig.canonical_tree()
         self.parents = parents
         self.joint_heads = rest_heads[rig.canonical_bones].float()  # (C, 3)
-        self.offsets = [self.joint_heads[c] - self.joint_heads[p] for c, p in enumerate(parents)]
 
         capsules = realism.build_capsules(rig.bone_names, rest_heads, rest_vertices)
         used = sorted({b for start, stop in capsules.ends for b in (*start, *stop)})
@@ -66,55 +68,53 @@ class PlausibilityCheck:
         i, j = capsules.pairs.unbind(1)
         self.contact = (1.0 - realism.DEPTH) * (capsules.radii[i] + capsules.radii[j])
 
+        self._arrays = self._kernel_arrays()
+
+    def _kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """The skeleton and capsules as `model.kernels.pose_checks` takes them (float64)."""
+        joint_heads = self.joint_heads.double()
+        offsets = torch.stack([torch.zeros(3, dtype=torch.float64) if p < 0 else
+                               joint_heads[c] - joint_heads[p] for c, p in enumerate(self.parents)])
+        root = joint_heads[self.parents.index(-1)]
+        end_offsets = self.end_heads.double() - joint_heads[self.end_owner]
+        arrays = (self.low, self.high, torch.tensor(self.parents), offsets, root, self.end_owner,
+                  end_offsets, self.starts, self.stops, self.pairs, self.contact)
+        return tuple(np.ascontiguousarray(a.numpy(), dtype=np.float64 if a.is_floating_point()
+                                          else np.int64) for a in arrays)
+
+    def checks(self, rotations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) beyond the limits and (B,) penetrating, pose by pose (a compiled kernel: a pose
+        is checked alike alone and in any batch)."""
+        count = len(rotations)
+        beyond, penetrating = np.empty(count, dtype=bool), np.empty(count, dtype=bool)
+        kernels.pose_checks(np.ascontiguousarray(rotations.detach().cpu().numpy(), np.float32),
+                            *self._arrays, beyond, penetrating)
+        return torch.from_numpy(beyond), torch.from_numpy(penetrating)
+
     def beyond_limits(self, rotations: torch.Tensor) -> torch.Tensor:
         """(B,) True where a joint's rotation vector leaves the learned box."""
-        return realism.beyond_limits(rotation_vectors(rotations.float()), self.low, self.high)
-
-    def end_positions(self, rotations: torch.Tensor) -> torch.Tensor:
-        """(B, U, 3) posed positions of the bone heads at the capsules' ends (root in place)."""
-        # One joint at a time, parents first: 20 small products cost less than indexed
-        # writes into a (B, C, 3, 3) tensor level by level (1.6 ms against 0.3 ms at B = 1).
-        # Products as elementwise sums, not matmul, so that each row's bits do not depend on
-        # the batch (BLAS picks its kernel by size): a sample passes alone as in any batch.
-        local = rotations.float().unbind(1)
-        world: list[torch.Tensor] = []
-        heads: list[torch.Tensor] = []
-        for c, p in enumerate(self.parents):
-            if p < 0:
-                world.append(local[c])
-                heads.append(self.joint_heads[c].expand(len(rotations), 3))
-            else:
-                world.append((world[p][..., :, :, None] * local[c][..., None, :, :]).sum(-2))
-                heads.append(heads[p] + (world[p] * self.offsets[c]).sum(-1))
-        # A point x moving with joint c goes to world_c (x - head_c) + posed head_c.
-        owner = self.end_owner
-        offsets = self.end_heads - self.joint_heads[owner]  # (U, 3)
-        moved = (torch.stack(world, 1)[:, owner] * offsets[:, None, :]).sum(-1)
-        return moved + torch.stack(heads, 1)[:, owner]
+        return self.checks(rotations)[0]
 
     def penetrating(self, rotations: torch.Tensor) -> torch.Tensor:
         """(B,) True where two capsules that do not meet at a joint overlap by more than
         `realism.DEPTH` of their radii."""
-        ends = self.end_positions(rotations)
-        starts = 0.5 * (ends[:, self.starts[:, 0]] + ends[:, self.starts[:, 1]])  # (B, K, 3)
-        stops = 0.5 * (ends[:, self.stops[:, 0]] + ends[:, self.stops[:, 1]])
-        i, j = self.pairs.unbind(1)
-        distances = realism.segment_distances(starts[:, i], stops[:, i], starts[:, j], stops[:, j])
-        return (distances < self.contact).any(1)
+        return self.checks(rotations)[1]
 
     def implausible(self, rotations: torch.Tensor) -> torch.Tensor:
         """(B,) True where a pose is beyond the limits or penetrates itself."""
-        return self.beyond_limits(rotations) | self.penetrating(rotations)
+        beyond, penetrating = self.checks(rotations)
+        return beyond | penetrating
 
 
-def redraw_implausible(draw: Callable[[torch.Tensor, int], torch.Tensor],
-                       implausible: Callable[[torch.Tensor], torch.Tensor], count: int,
-                       redraws: int = REDRAWS) -> torch.Tensor:
+def redraw_implausible(draw: Callable[[torch.Tensor, int], Samples],
+                       implausible: Callable[[Samples], torch.Tensor], count: int,
+                       redraws: int = REDRAWS) -> Samples:
     """`count` samples, each the first of its draws that passes the check.
 
     `draw(rows, attempt)` returns the samples of those rows at that attempt (0 first, then 1, 2, ...;
     each row's attempts must not depend on the other rows, so that a sample is the same whatever
-    it is drawn with); `implausible(samples)` flags the ones to redraw. After `redraws` redraws
+    it is drawn with): a tensor, or a tuple of tensors whose rows go together (a code and what
+    it decodes to); `implausible(samples)` flags the ones to redraw. After `redraws` redraws
     the last draw is kept."""
     samples = draw(torch.arange(count), 0)
     failing = implausible(samples).nonzero()[:, 0]
@@ -122,7 +122,11 @@ def redraw_implausible(draw: Callable[[torch.Tensor, int], torch.Tensor],
         if len(failing) == 0:
             break
         fresh = draw(failing, attempt)
-        samples[failing] = fresh
+        if isinstance(samples, tuple):
+            for part, fresh_part in zip(samples, fresh, strict=True):
+                part[failing] = fresh_part
+        else:
+            samples[failing] = fresh
         failing = failing[implausible(fresh)]
     return samples
 

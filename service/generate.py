@@ -136,8 +136,7 @@ def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
     if what in ("human", "pose"):
         per_seed = [None if job.categories is None else list(job.categories)
                     for job in jobs for _ in range(job.count)]
-        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, truncation,
-                                                                 per_seed=per_seed))
+        poses = humans.sample_poses(seeds, truncation, per_seed=per_seed)
     drawn, start = [], 0
     for job in jobs:
         drawn.append(Drawn(_rows(shapes, start, start + job.count),
