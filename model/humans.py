@@ -3,8 +3,9 @@
 Noise is drawn on the CPU from a generator seeded per sample (sample i of a request with seed s
 uses seed s + i), so a seed gives the same human alone or in a batch, on any device.
 
-Batch invariance: every network and basis product runs on blocks of exactly `ROWS` rows (the
-last block padded with zeros), so a row's bits never depend on what else is in the batch. The
+Batch invariance: every network runs on blocks of exactly `ROWS` rows, the shape basis product
+on blocks of `BASIS_ROWS` (the last block padded with zeros), so a row's bits never depend on
+what else is in the batch. The
 CPU's BLAS (MKL) picks its kernel by the row count: a row came out different at batch 1 than
 at 2-10, and different again from 11 rows up, but a fixed block shape gives the same bits at
 every position (tests/test_batching.py checks every batch size 1-64). 2 rows: decoding one
