@@ -234,17 +234,17 @@ class HumanModel:
                      ) -> torch.Tensor | None:
         """(B,) the category label of each seed's pose (None for a bundle without
         categories), each drawn from its own seed's list of categories."""
-        resolved = {}
-        for names in per_seed:
-            key = None if names is None else tuple(names)
-            if key not in resolved:
-                resolved[key] = self.resolve_categories(names)  # refuses unknown ones
+        keys = [None if names is None else tuple(names) for names in per_seed]
+        resolved = {key: self.resolve_categories(None if key is None else list(key))
+                    for key in dict.fromkeys(keys)}  # refuses categories the bundle lacks
         if not self.conditional:
             return None
-        labels = []
-        for seed, names in zip(seeds, per_seed, strict=True):
-            [label] = self.category_labels([seed], resolved[None if names is None else tuple(names)])
-            labels.append(self.categories.names.index(label))
+        labels = [0] * len(seeds)
+        for key, names in resolved.items():  # one draw per seed, grouped by category list
+            rows = [i for i, k in enumerate(keys) if k == key]
+            drawn = self.category_labels([seeds[i] for i in rows], names)
+            for i, label in zip(rows, drawn, strict=True):
+                labels[i] = self.categories.names.index(label)
         return torch.tensor(labels, device=self.device)
 
     def _after_noise(self, seed: int) -> torch.Generator:

@@ -199,3 +199,45 @@ def pose_checks(rotations, low, high, parents, joint_offsets, root_head, end_own
                 touching = True
                 break
         penetrating[b] = touching
+
+
+_PI = np.float32(np.pi)
+_HALF_PI = np.float32(np.pi / 2)
+_TWO_PI = np.float32(2 * np.pi)
+_DEGREES = np.float32(180 / np.pi)
+
+
+@_jit
+def _wrapped_degrees(angle):
+    if angle < -_PI:
+        angle += _TWO_PI
+    elif angle > _PI:
+        angle -= _TWO_PI
+    return angle * _DEGREES
+
+
+@_jit
+def euler_xyz_degrees(quats, epsilon, out):
+    """Intrinsic XYZ Euler angles in degrees of (N, 4) float32 unit quaternions (w, x, y, z)
+    into (N, 3) float32 `out`, in float32 as `model.rotations.quat_to_euler_xyz_deg`; at gimbal
+    lock the third angle is 0. Quaternion by quaternion, so a pose's angles do not depend on
+    what it is computed with."""
+    eps = np.float32(epsilon)
+    for n in range(quats.shape[0]):
+        w, x, y, z = quats[n, 0], quats[n, 1], quats[n, 2], quats[n, 3]
+        a, b, c, d = w - y, z - x, y + w, -x - z
+        second = np.float32(2) * np.arctan2(np.hypot(c, d), np.hypot(a, b))
+        at_zero = abs(second) <= eps
+        at_pi = abs(second - _PI) <= eps
+        half_sum, half_diff = np.arctan2(b, a), np.arctan2(d, c)
+        third = np.float32(0) if at_zero or at_pi else half_sum - half_diff
+        if at_pi:
+            first = -(np.float32(2) * half_diff)
+        elif at_zero:
+            first = -(np.float32(2) * half_sum)
+        else:
+            first = -(half_sum + half_diff)
+        out[n, 0] = _wrapped_degrees(first)
+        out[n, 1] = _wrapped_degrees(second - _HALF_PI)
+        out[n, 2] = _wrapped_degrees(third)
+    return out

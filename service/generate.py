@@ -53,8 +53,10 @@ def require_finite(what: str, *arrays) -> None:
     for array in arrays:
         if array is None:
             continue
-        if isinstance(array, torch.Tensor):  # amax propagates NaN: 8x faster than isfinite
+        if isinstance(array, torch.Tensor) and array.device.type != "cpu":
             finite = array.numel() == 0 or bool(torch.isfinite(array.detach().abs().amax()))
+        elif isinstance(array, torch.Tensor):  # numpy: a tenth of torch's cost for a pose
+            finite = bool(np.isfinite(array.detach().numpy()).all())
         else:
             with np.errstate(over="ignore", invalid="ignore"):
                 finite = bool(np.isfinite(np.asarray(array, dtype=np.float32)).all())

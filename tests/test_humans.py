@@ -57,7 +57,7 @@ def test_volume_matches_the_gathers_and_a_body_keeps_its_bits_in_a_batch(humans,
     torch.testing.assert_close(humans.measure(vertices)["mass_kg"], volume * BODY_DENSITY_KG_M3)
 
 
-def test_euler_angles_are_bit_identical_to_roma():
+def test_euler_angles_agree_with_roma_and_do_not_depend_on_the_batch():
     generator = torch.Generator().manual_seed(0)
     random = torch.nn.functional.normalize(torch.randn(10000, 4, generator=generator), dim=-1)
     locked = euler_to_quat("XYZ", torch.tensor([[10.0, 90.0, 30.0], [10.0, -90.0, 30.0],
@@ -65,7 +65,16 @@ def test_euler_angles_are_bit_identical_to_roma():
                                                 [-180.0, 90.0, 180.0], [0.0, 0.0, 0.0]]))
     for quats in (random, locked, -locked, torch.eye(4), random.view(-1, 20, 4)):
         expected = roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(quats), degrees=True)
-        assert torch.equal(quat_to_euler_xyz_deg(quats), expected)
+        angles = quat_to_euler_xyz_deg(quats)
+        assert angles.shape == expected.shape
+        difference = (angles - expected).abs()
+        difference = torch.minimum(difference, 360.0 - difference)  # -180 and 180 are one angle
+        assert difference.max() < 1e-4  # two float32 steps at 180 degrees
+    # At gimbal lock every angle is decided the same way: exactly roma's angles.
+    assert torch.equal(quat_to_euler_xyz_deg(locked),
+                       roma.unitquat_to_euler("XYZ", wxyz_to_xyzw(locked), degrees=True))
+    alone = torch.cat([quat_to_euler_xyz_deg(random[i:i + 1]) for i in range(0, 10000, 97)])
+    assert torch.equal(alone, quat_to_euler_xyz_deg(random)[::97])
 
 
 def test_pose_samples_pass_the_plausibility_check_and_keep_their_seed(humans):
