@@ -10,13 +10,14 @@ request under load).
 
 import atexit
 import contextvars
-import json
 import logging
 import queue
 import sys
 import traceback
 from datetime import UTC, datetime
 from logging.handlers import QueueHandler, QueueListener
+
+import orjson
 
 # The id of the request being handled, set by the request middleware; every line logged while
 # it runs (in the event loop or in a thread that run_in_threadpool started) carries it.
@@ -47,7 +48,7 @@ class JsonFormatter(logging.Formatter):
                 line[key] = value
         if record.exc_info:
             line["exception"] = "".join(traceback.format_exception(*record.exc_info)).rstrip()
-        return json.dumps(line, default=str, ensure_ascii=False)
+        return orjson.dumps(line, default=str).decode()  # a third of json.dumps' time
 
 
 class _Handler(QueueHandler):
