@@ -132,9 +132,18 @@ class VertexOrder:
     texcoords: np.ndarray | None
     indices: np.ndarray
     template_index: np.ndarray = field(init=False)
+    kept: int = field(init=False)  # the first `kept` glTF vertices are template vertices 0, 1, ...
 
     def __post_init__(self):
         self.template_index = np.ascontiguousarray(self.vertex.astype(np.float32))
+        moved = np.flatnonzero(self.vertex != np.arange(len(self.vertex)))
+        self.kept = int(moved[0]) if len(moved) else len(self.vertex)
+
+    def gather(self, values: np.ndarray) -> np.ndarray:
+        """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
+        run in template order is copied whole (indexing all of a body's rows takes 4x longer)."""
+        moved = np.take(values, self.vertex[self.kept:], axis=0)
+        return np.concatenate([values[:self.kept], moved]) if self.kept else moved
 
 
 def split_seams(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> VertexOrder:
@@ -186,6 +195,7 @@ class Skin:
     fit: str
     children: list[list[int]] = field(init=False)
     root: int = field(init=False)
+    body_rigs: dict = field(init=False, default_factory=dict, repr=False)  # see `_body_rig`
 
     def __post_init__(self):
         self.children = [np.flatnonzero(self.parents == j).tolist() for j in range(len(self.bones))]
@@ -507,8 +517,12 @@ def quantize_positions(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) float positions -> (N, 4) uint16 (padded to 8 bytes, as attributes align to 4)
     and the (4, 4) dequantization matrix D (one scale for all axes, so normals stay normal):
     position = D @ (q, 1). 16 bits over a 2 m body: 0.03 mm steps."""
-    low = positions.min(0).astype(np.float64)
-    extent = float((positions.max(0) - low).max()) or 1.0
+    planes = np.ascontiguousarray(positions.T)  # reducing axis 0 of (N, 3) is 10x slower
+    low, high = planes.min(1), planes.max(1)
+    if not (low.all() and high.all()):  # a zero bound: keep the sign that axis 0's order gives
+        low, high = positions.min(0), positions.max(0)
+    low = low.astype(np.float64)
+    extent = float((high - low).max()) or 1.0
     scale = extent / 65535.0
     quantized = np.zeros((len(positions), 4), dtype=np.uint16)
     quantized[:, :3] = np.clip(np.rint((positions - low) / scale), 0, 65535)
@@ -696,24 +710,35 @@ class _Primitives:
             builder.extensions.add(_DRACO)
             self.shared = None
             return
-        attributes = {}
-        if order.texcoords is not None:
-            if self.quantized:
-                uv = np.rint(np.clip(order.texcoords, 0, 1) * 65535).astype(np.uint16)
-                attributes["TEXCOORD_0"] = builder.accessor(uv, _ARRAY_BUFFER, normalized=True)
-            else:
-                attributes["TEXCOORD_0"] = builder.accessor(order.texcoords, _ARRAY_BUFFER)
-        attributes[TEMPLATE_INDEX] = builder.accessor(order.template_index, _ARRAY_BUFFER)
-        if skin is not None:
-            joints, weights = self._skin_arrays()
-            for k in range(0, joints.shape[1], 4):
-                attributes[f"JOINTS_{k // 4}"] = builder.accessor(
-                    np.ascontiguousarray(joints[:, k:k + 4]), _ARRAY_BUFFER)
-                attributes[f"WEIGHTS_{k // 4}"] = builder.accessor(
-                    np.ascontiguousarray(weights[:, k:k + 4]), _ARRAY_BUFFER, normalized=True)
-        self.shared = {"attributes": attributes,
-                       "indices": builder.accessor(_index_array(order.indices, len(order.vertex)),
-                                                   _ELEMENT_ARRAY_BUFFER)}
+        attributes, indices = self._shared_arrays()
+        self.shared = {
+            "attributes": {name: builder.accessor(array, _ARRAY_BUFFER, normalized=normalized)
+                           for name, array, normalized in attributes},
+            "indices": builder.accessor(indices, _ELEMENT_ARRAY_BUFFER)}
+
+    def _shared_arrays(self) -> tuple[list[tuple[str, np.ndarray, bool]], np.ndarray]:
+        """The per-template attributes, as (name, contiguous array, normalized), and the
+        indices, built once per template and options."""
+        key = ("shared", id(self.skin), id(self.order), self.quantized)
+        cache = self.template._shared
+        if key not in cache:
+            order, attributes = self.order, []
+            if order.texcoords is not None:
+                if self.quantized:
+                    uv = np.rint(np.clip(order.texcoords, 0, 1) * 65535).astype(np.uint16)
+                    attributes.append(("TEXCOORD_0", uv, True))
+                else:
+                    attributes.append(("TEXCOORD_0", order.texcoords, False))
+            attributes.append((TEMPLATE_INDEX, order.template_index, False))
+            if self.skin is not None:
+                joints, weights = self._skin_arrays()
+                for k in range(0, joints.shape[1], 4):
+                    attributes.append((f"JOINTS_{k // 4}",
+                                       np.ascontiguousarray(joints[:, k:k + 4]), False))
+                    attributes.append((f"WEIGHTS_{k // 4}",
+                                       np.ascontiguousarray(weights[:, k:k + 4]), True))
+            cache[key] = attributes, _index_array(order.indices, len(order.vertex))
+        return cache[key]
 
     def _skin_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """JOINTS and WEIGHTS per glTF vertex, built once per template and options. Weights
@@ -734,8 +759,7 @@ class _Primitives:
     def add(self, rest: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray | None]:
         """The primitive of one body from its (V, 3) glTF-axes rest vertices and normals (in
         template order), and the dequantization matrix its positions need (None if float)."""
-        vertex = self.order.vertex
-        positions, normals = rest[vertex], normals[vertex]
+        positions, normals = self.order.gather(rest), self.order.gather(normals)
         if self.compress == "draco":
             return self._draco(positions, normals), None
         builder = self.builder
@@ -829,10 +853,11 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
     quats[..., 3] = 1.0
-    for i, body in enumerate(bodies):
-        if body.pose_quats is not None:
-            pose = _check(body.pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
-            quats[i, skin.canonical] = quats_to_gltf(pose)
+    with_pose = [i for i, body in enumerate(bodies) if body.pose_quats is not None]
+    if with_pose:
+        poses = np.stack([_check(bodies[i].pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
+                          for i in with_pose])
+        quats[np.ix_(with_pose, skin.canonical)] = quats_to_gltf(poses)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
     affine = bone_transforms(template, heads, rotations)
@@ -840,8 +865,18 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
     footprints, lowest = np.empty((len(bodies), 4)), np.empty(len(bodies))
     for i in range(len(bodies)):
         skin_vertices(skin.skin_matrix, rest[i:i + 1], affine[i:i + 1], posed)
-        footprints[i], lowest[i] = _footprints(posed)[0], posed[0, :, 1].min()
+        footprints[i], lowest[i] = _footprint(posed[0])
     return rest, heads, quats, footprints, lowest
+
+
+def _footprint(body: np.ndarray) -> tuple[np.ndarray, float]:
+    """[x_min, x_max, z_min, z_max] and the lowest y of one (V, 3) body, reduced over
+    contiguous planes (twice as fast as over strided columns)."""
+    planes = np.ascontiguousarray(body.T)
+    low, high = planes.min(1), planes.max(1)
+    if not (low.all() and high.all()):  # a zero bound: keep the sign the strided order gives
+        return _footprints(body[None])[0], body[:, 1].min()
+    return np.array([low[0], high[0], low[2], high[2]]), low[1]
 
 
 def _footprints(points: np.ndarray) -> np.ndarray:
@@ -867,59 +902,93 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     order = template.vertex_order(options.compress)
     rest, heads, quats, footprints, lowest = _poses(template, skin, bodies)
     offsets = layout_offsets(footprints, options.layout)
+    placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
+    # the skeletons' numbers for the whole batch at once, one conversion to lists each
+    bone_heads = heads[:, skin.bones]
+    translations = bone_heads - bone_heads[:, np.maximum(skin.parents, 0)]
+    translations[:, skin.root] = bone_heads[:, skin.root]
+    translations, rotations = _tuples(translations), _tuples(quats[:, skin.canonical])
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
     for i, body in enumerate(bodies):
-        prefix = f"h{i}_" if len(bodies) > 1 else ""
-        placement = (offsets[i, 0], -float(lowest[i]), offsets[i, 1])
         # normals body by body, as posing: 1.6-1.7 ms a body, batched 2.7 (count=64)
         primitive, dequantize = primitives.add(rest[i], vertex_normals(rest[i], template))
-        _add_human(builder, skin, body, prefix, placement, heads[i], quats[i], primitive,
-                   dequantize, nodes, meshes, skins, scene)
+        rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
+        nodes.append({"name": f"human_{i}_rig", "translation": placements[i],
+                      "children": rig.holder_children})
+        nodes += _skeleton_nodes(skin, rig, translations[i],
+                                 None if body.pose_quats is None else rotations[i])
+        skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
+                      "inverseBindMatrices": builder.accessor(
+                          _inverse_binds(bone_heads[i], dequantize)),
+                      "extras": {"humanoid_bones": rig.humanoid, "weights": skin.fit}})
+        meshes.append({"name": f"human_{i}", "primitives": [primitive]})
+        nodes.append({"name": f"human_{i}", "mesh": i, "skin": i, "extras": body.extras})
+        scene += [rig.holder, len(nodes) - 1]
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
                         "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
 
 
-def _add_human(builder, skin: Skin, body, prefix, placement, heads, quats, primitive,
-               dequantize, nodes, meshes, skins, scene):
-    bones = skin.bones
-    holder = len(nodes)
-    base = holder + 1
-    index = len(meshes)
-    nodes.append({"name": f"human_{index}_rig", "translation": [float(v) for v in placement],
-                  "children": [base + skin.root]})
-    parents = np.maximum(skin.parents, 0)
-    translations = heads[bones] - heads[bones[parents]]
-    translations[skin.root] = heads[bones[skin.root]]
-    translations, rotations = translations.tolist(), quats.tolist()  # one conversion each
-    posed = np.zeros(len(bones), dtype=bool)
-    if body.pose_quats is not None:
-        posed[skin.canonical] = True
-    posed = posed.tolist()
-    for j, name in enumerate(skin.names):
-        node = {"name": prefix + name, "translation": translations[j]}
-        if posed[j]:
-            node["rotation"] = rotations[j]
-        if skin.children[j]:
-            node["children"] = [base + c for c in skin.children[j]]
-        nodes.append(node)
+def _tuples(array: np.ndarray) -> list:
+    """(..., n) array -> nested lists of n-tuples of Python numbers. Tuples, not lists: the
+    garbage collector stops tracking tuples of numbers, and dicts holding only such values, so
+    a file's thousands of nodes do not bring on full collections of the loaded service's heap
+    (about 25 ms each: with lists they cost a count=64 file a fifth of its time)."""
+    row = np.dtype([(str(k), array.dtype) for k in range(array.shape[-1])])
+    return np.ascontiguousarray(array).view(row)[..., 0].tolist()
 
-    inverse_bind = np.tile(np.eye(4, dtype=np.float64), (len(bones), 1, 1))
-    inverse_bind[:, :3, 3] = -heads[bones]
+
+@dataclass
+class _BodyRig:
+    """What one body's rig nodes share with the same body of every other file: its holder node
+    index, the node names and humanoid rows (with the body's prefix), the joints' node indices,
+    and (bone, children's node indices) for every bone with children. Tuples: see `_tuples`."""
+
+    holder: int
+    holder_children: tuple[int]
+    names: list[str]
+    humanoid: list[dict]
+    joints: tuple[int, ...]
+    children: list[tuple[int, tuple[int, ...]]]
+
+
+def _body_rig(skin: Skin, prefix: str, holder: int) -> _BodyRig:
+    """The `_BodyRig` of the body whose holder node is `holder`, cached on the skin (a file of
+    n bodies reuses those of the files before it)."""
+    key = (prefix, holder)
+    if key not in skin.body_rigs:
+        base = holder + 1  # the body's bones follow its holder node
+        skin.body_rigs[key] = _BodyRig(
+            holder, (base + skin.root,), [prefix + name for name in skin.names],
+            [{**row, "node": prefix + row["node"]} for row in skin.humanoid],
+            tuple(range(base, base + len(skin.bones))),
+            [(j, tuple(base + c for c in children)) for j, children in enumerate(skin.children)
+             if children])
+    return skin.body_rigs[key]
+
+
+def _skeleton_nodes(skin: Skin, rig: _BodyRig, translations: list, rotations: list | None
+                    ) -> list[dict]:
+    """One body's bone nodes; `rotations` are the canonical joints' (None: the rest pose)."""
+    nodes = [{"name": name, "translation": translation}
+             for name, translation in zip(rig.names, translations)]
+    if rotations is not None:
+        for j, rotation in zip(skin.canonical.tolist(), rotations):
+            nodes[j]["rotation"] = rotation
+    for j, children in rig.children:
+        nodes[j]["children"] = children
+    return nodes
+
+
+def _inverse_binds(heads: np.ndarray, dequantize: np.ndarray | None) -> np.ndarray:
+    """(bones, 16) float32 column-major inverse bind matrices of bones at rest `heads`: a
+    translation by -head, after the dequantization of quantized positions if any."""
+    inverse_bind = np.tile(np.eye(4, dtype=np.float64), (len(heads), 1, 1))
+    inverse_bind[:, :3, 3] = -heads
     if dequantize is not None:  # quantized positions: the skin applies their dequantization
         inverse_bind = inverse_bind @ dequantize
-    inverse_bind = inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns
-    humanoid = [{**row, "node": prefix + row["node"]} for row in skin.humanoid]
-    skins.append({"joints": list(range(base, base + len(bones))),
-                  "skeleton": base + skin.root,
-                  "inverseBindMatrices": builder.accessor(inverse_bind),
-                  "extras": {"humanoid_bones": humanoid, "weights": skin.fit}})
-    name = f"human_{index}"
-    meshes.append({"name": name, "primitives": [primitive]})
-    nodes.append({"name": name, "mesh": index, "skin": len(skins) - 1,
-                  "extras": body.extras})
-    scene += [holder, len(nodes) - 1]
+    return inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns
 
 
 def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
@@ -929,16 +998,17 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     _check_count(bodies)
     order = template.vertex_order(options.compress)
     rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
-    offsets = layout_offsets(_footprints(rests), options.layout)
+    footprints, lowest = zip(*map(_footprint, rests))
+    offsets = layout_offsets(np.stack(footprints), options.layout)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
-    for body, rest, (x_offset, z_offset) in zip(bodies, rests, offsets):
+    for body, rest, low, (x_offset, z_offset) in zip(bodies, rests, lowest, offsets):
         primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})
         node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
-                "translation": [float(x_offset), -float(rest[:, 1].min()), float(z_offset)]}
+                "translation": [float(x_offset), -float(low), float(z_offset)]}
         if dequantize is not None:
             node["translation"] = (np.array(node["translation"]) + dequantize[:3, 3]).tolist()
             node["scale"] = [float(dequantize[0, 0])] * 3
