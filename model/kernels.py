@@ -241,3 +241,14 @@ def euler_xyz_degrees(quats, epsilon, out):
         out[n, 1] = _wrapped_degrees(second - _HALF_PI)
         out[n, 2] = _wrapped_degrees(third)
     return out
+
+
+@_jit
+def gltf_axes(points, out):
+    """(N, 3) Anny-axes points (Z up) into (N, 3) float32 `out` in glTF axes (Y up):
+    (x, y, z) -> (x, z, -y), in one pass (numpy's three strided column copies took 3x longer)."""
+    for i in range(points.shape[0]):
+        out[i, 0] = points[i, 0]
+        out[i, 1] = points[i, 2]
+        out[i, 2] = -points[i, 1]
+    return out

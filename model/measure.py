@@ -9,7 +9,8 @@ BODY_DENSITY_KG_M3 = 980.0
 
 
 def height_m(vertices: torch.Tensor) -> torch.Tensor:
-    return vertices[..., 2].amax(-1) - vertices[..., 2].amin(-1)
+    heights = vertices[..., 2].contiguous()  # reducing the strided column took 6x longer
+    return heights.amax(-1) - heights.amin(-1)
 
 
 def waist_m(vertices: torch.Tensor, waist_loop: torch.Tensor) -> torch.Tensor:

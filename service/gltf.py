@@ -103,11 +103,8 @@ class HumanGeometry:
 def to_gltf_axes(points: np.ndarray) -> np.ndarray:
     """(..., 3) Anny-axes points -> float32 glTF axes: (x, y, z) -> (x, z, -y)."""
     points = _numpy(points)
-    out = np.empty(points.shape, dtype=np.float32)
-    out[..., 0] = points[..., 0]
-    out[..., 1] = points[..., 2]
-    out[..., 2] = -points[..., 1]
-    return out
+    flat = np.ascontiguousarray(points.reshape(-1, 3))
+    return kernels.gltf_axes(flat, np.empty(flat.shape, np.float32)).reshape(points.shape)
 
 
 def quats_to_gltf(quats: np.ndarray) -> np.ndarray:
