@@ -5,13 +5,13 @@ uses seed s + i), so a seed gives the same human alone or in a batch, on any dev
 
 Batch invariance: every network runs on blocks of exactly `ROWS` rows, the shape basis product
 on blocks of `BASIS_ROWS` (the last block padded with zeros), so a row's bits never depend on
-what else is in the batch. The
-CPU's BLAS (MKL) picks its kernel by the row count: a row came out different at batch 1 than
-at 2-10, and different again from 11 rows up, but a fixed block shape gives the same bits at
-every position (tests/test_batching.py checks every batch size 1-64). 2 rows: decoding one
-body cost 3.1 ms of CPU at 1 row, 3.5-3.8 at 2, 4.8-5.3 at 4, 6.8-8.3 at 8 (padding rows are computed for
-nothing); at batch 64, 2.5 ms a body at 1 row, 1.9-2.0
-at 2, 1.6-2.4 at 4, 1.6-1.9 at 8 (this loaded 2-core machine, one thread).
+what else is in the batch. The CPU's BLAS (MKL) picks its kernel by the row count: a row came
+out different at batch 1 than at 2-10, and different again from 11 rows up, but a fixed block
+shape gives the same bits at every position (tests/test_batching.py checks every batch size
+1-64). Decoding one body, when every product ran in blocks of 2 rows, cost 3.1 ms of CPU at 1
+row, 3.5-3.8 at 2, 4.8-5.3 at 4, 6.8-8.3 at 8 (padding rows are computed for nothing); at batch
+64, 2.5 ms a body at 1 row, 1.9-2.0 at 2, 1.6-2.4 at 4, 1.6-1.9 at 8 (a loaded 2-core machine,
+one thread). The basis product alone is measured at `BASIS_ROWS`.
 """
 
 import contextlib
