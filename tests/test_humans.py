@@ -99,3 +99,17 @@ def test_pose_samples_pass_the_plausibility_check_and_keep_their_seed(humans):
     for seed in redrawn[:5].tolist():
         alone = humans.pose_codes_from_seeds([seed], categories=["acrobatics"])
         torch.testing.assert_close(alone[0], served[seed], rtol=0, atol=1e-6)
+
+
+def test_sampled_poses_are_the_decoded_codes_bit_for_bit(humans):
+    """`sample_poses` reuses the rotations the plausibility check decoded (redrawn rows
+    included): the same bits as decoding the served codes again, alone or in a batch."""
+    seeds = list(range(300, 364))
+    for categories in (None, ["acrobatics"]):
+        sampled = humans.sample_poses(seeds, categories=categories)
+        decoded = humans.decode_poses(humans.pose_codes_from_seeds(seeds, categories=categories))
+        assert torch.equal(sampled.codes, decoded.codes)
+        assert torch.equal(sampled.quats, decoded.quats)
+    alone = torch.cat([humans.sample_poses([s], categories=["acrobatics"]).quats
+                       for s in seeds[:8]])
+    assert torch.equal(alone, sampled.quats[:8])
