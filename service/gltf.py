@@ -909,7 +909,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
     for i, body in enumerate(bodies):
-        # normals body by body, as posing: 1.6-1.7 ms a body, batched 2.7 (count=64)
+        # normals body by body, as posing: a body's arrays stay in the cache meanwhile
         primitive, dequantize = primitives.add(rest[i], vertex_normals(rest[i], template))
         rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
         nodes.append({"name": f"human_{i}_rig", "translation": placements[i],
