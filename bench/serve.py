@@ -3,10 +3,12 @@
     .venv/bin/python bench/serve.py [--bundle checkpoints/default] [--duration 5] \
         [--workers 1,2] [--compare /work/main]
 
-Needs wrk (Debian: `apt-get install wrk`). For each checkout (this one, and `--compare`'s, e.g.
-the code before a change: the same run, the same load) and each number of workers it starts the
-real service and runs the scenarios below, then a burst of 16 concurrent count=64 requests while
-it samples every worker's memory and times /healthz. The same uvicorn serving prebuilt bytes of
+Needs wrk (Debian: `apt-get install wrk`). For each number of workers it starts the real
+service of every checkout (this one, and `--compare`'s, e.g. the code before a change) side by
+side, runs the scenarios below on them in turn, scenario by scenario, then on each a burst of 16
+concurrent count=64 requests while it samples every worker's memory and times /healthz. Taking
+turns keeps each comparison within a minute: this shared host's speed drifts (a GLB human
+in-process took 4.5 ms, then 8.3 ms ten minutes later, with nothing else running here). The same uvicorn serving prebuilt bytes of
 the same sizes gives the HTTP ceiling, and anny building bodies in-process at batch 1 and 64 the
 baseline a user would reach for instead. It ends with the targets of issue 16, (a)-(f), as
 ratios measured in this run.
@@ -207,42 +209,72 @@ def burst(base: str, pid: int, body_file: Path, duration: float) -> dict:
             "workers": len(pids)}
 
 
-def run_service(root: Path, workers: int, args, tmp: Path, bodies: dict, sizes: dict) -> dict:
-    """Every scenario and the burst against the service of checkout `root`."""
-    base = f"http://127.0.0.1:{args.port}"
+def start_service(root: Path, workers: int, port: int, args, tmp: Path) -> subprocess.Popen:
+    """The service of checkout `root` on `port`, answering /readyz."""
     env = {"DSPP_BUNDLE": str(args.bundle), "DSPP_DEVICE": "cpu"}
     if workers > 1:  # the workers' metrics are aggregated, as `python -m service` does
-        metrics = tmp / f"metrics-{root.name}-{workers}"
+        metrics = tmp / f"metrics-{port}-{workers}"
         metrics.mkdir()
         env["PROMETHEUS_MULTIPROC_DIR"] = str(metrics)
-    server = start_server("service.app:app", args.port, env, workers, tmp / "service.log", root)
-    rows = {}
+    server = start_server("service.app:app", port, env, workers, tmp / f"service-{port}.log",
+                          root)
     try:
-        wait_for(base + "/readyz")
+        wait_for(f"http://127.0.0.1:{port}/readyz")
+    except BaseException:
+        stop(server)
+        raise
+    return server
+
+
+def run_scenario(server: subprocess.Popen, port: int, key: str, args, tmp: Path,
+                 bodies: dict, sizes: dict) -> dict:
+    """One scenario's wrk run against a running service, with the server's CPU per request."""
+    base = f"http://127.0.0.1:{port}"
+    _, _, path, body, concurrency = next(s for s in SCENARIOS if s[0] == key)
+    if key not in bodies:
+        if body is None:
+            shape = json.loads(post(base + "/v1/sample", json.dumps(
+                {"what": "shape", "seed": 1, "format": "json"}).encode()))["samples"][0]
+            body = {"what": "shape", "vertices": shape["vertices"]}
+        bodies[key] = tmp / f"body-{key}.json"
+        bodies[key].write_text(json.dumps(body))
+    sizes.setdefault(key, len(post(base + path, bodies[key].read_bytes())))
+    pids = sorted({server.pid, *worker_pids(server.pid)})
+    cpu = cpu_seconds(pids)
+    duration = args.duration * (2 if key == "d" else 1)  # a few 64-body answers
+    row = wrk(base + path, bodies[key], concurrency, duration)
+    row["cpu_ms"] = (cpu_seconds(pids) - cpu) / max(row["requests"], 1) * 1000
+    return row
+
+
+def run_services(roots: list[Path], workers: int, args, tmp: Path, bodies: dict,
+                 sizes: dict) -> list[dict]:
+    """Every scenario and the burst against the service of each checkout, all of them running
+    at once (an idle one takes no CPU) and taking turns scenario by scenario, the order
+    reversed every other scenario: on a shared host whose speed drifts by minutes, each
+    comparison is then made within a minute."""
+    servers, results = [], [{} for _ in roots]
+    try:
+        for k, root in enumerate(roots):
+            servers.append(start_service(root, workers, args.port + k, args, tmp))
         time.sleep(2.0 if workers > 1 else 0.0)  # the other workers finish loading
-        for key, _, path, body, concurrency in SCENARIOS:
-            if key not in bodies:
-                if body is None:
-                    shape = json.loads(post(base + "/v1/sample", json.dumps(
-                        {"what": "shape", "seed": 1, "format": "json"}).encode()))["samples"][0]
-                    body = {"what": "shape", "vertices": shape["vertices"]}
-                bodies[key] = tmp / f"body-{key}.json"
-                bodies[key].write_text(json.dumps(body))
-            sizes.setdefault(key, len(post(base + path, bodies[key].read_bytes())))
-            pids = sorted({server.pid, *worker_pids(server.pid)})
-            cpu = cpu_seconds(pids)
-            duration = args.duration * (2 if key == "d" else 1)  # a few 64-body answers
-            rows[key] = wrk(base + path, bodies[key], concurrency, duration)
-            served = max(rows[key]["requests"], 1)
-            rows[key]["cpu_ms"] = (cpu_seconds(pids) - cpu) / served * 1000
+        for turn, (key, *_) in enumerate(SCENARIOS):
+            order = range(len(roots)) if turn % 2 == 0 else reversed(range(len(roots)))
+            for k in order:
+                results[k][key] = run_scenario(servers[k], args.port + k, key, args, tmp,
+                                               bodies, sizes)
         if workers <= args.burst_workers:
             burst_file = tmp / "burst.json"
             burst_file.write_text(json.dumps(BURST))
-            rows["burst"] = burst(base, server.pid, burst_file, args.duration)
-        rows["memory"] = memory_mb(server.pid)
+            for k, server in enumerate(servers):
+                results[k]["burst"] = burst(f"http://127.0.0.1:{args.port + k}", server.pid,
+                                            burst_file, args.duration)
+        for k, server in enumerate(servers):
+            results[k]["memory"] = memory_mb(server.pid)
     finally:
-        stop(server)
-    return rows
+        for server in servers:
+            stop(server)
+    return results
 
 
 def run_ceiling(workers: int, args, tmp: Path, bodies: dict, sizes: dict) -> dict:
@@ -331,12 +363,13 @@ def main() -> int:
     start_load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
     tmp = Path(tempfile.mkdtemp(prefix="dspp-bench-"))
     worker_counts = [int(w) for w in args.workers.split(",")]
-    bodies, sizes, results, ceilings = {}, {}, {}, {}
+    bodies, sizes, ceilings = {}, {}, {}
     checkouts = [("this checkout", ROOT)] + [(str(path), path.resolve()) for path in args.compare]
-    for label, root in checkouts:
-        results[label] = {}
-        for workers in worker_counts:
-            results[label][workers] = run_service(root, workers, args, tmp, bodies, sizes)
+    results = {label: {} for label, _ in checkouts}
+    for workers in worker_counts:
+        rows = run_services([root for _, root in checkouts], workers, args, tmp, bodies, sizes)
+        for (label, _), row in zip(checkouts, rows, strict=True):
+            results[label][workers] = row
     for workers in worker_counts:
         ceilings[workers] = run_ceiling(workers, args, tmp, bodies, sizes)
     anny = None if args.no_anny else anny_body_ms()
