@@ -848,7 +848,7 @@ def category_contact_sheet(bundle_dir: Path, out: Path, per_row: int = 8, seed: 
     bodies, titles = [], []
     seeds = list(range(seed, seed + per_row))
     for name in humans.categories.names:
-        poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds, categories=[name]))
+        poses = humans.sample_poses(seeds, categories=[name])
         bodies.append(humans.pose_vertices(humans.mean_shape, poses))
         titles += [f"{name}, seed {s}" for s in seeds]
     contact_sheet(torch.cat(bodies).numpy(), humans.faces.numpy(), titles, out, columns=per_row,

@@ -737,21 +737,23 @@ class Fitter:
         code, pose, heading, translation = self._unpack(x, True)
         coefficients = self.shape_decoder(code[None])
         turn = heading_matrices(heading)
+        rests = {level: self.rest(coefficients, self.subsets[level])  # the same for every limb
+                 for level in (1, self.COVER_LEVEL)}
 
         def placed(rotations: torch.Tensor, level: int) -> torch.Tensor:
-            index = self.subsets[level]
-            points, heads = self.rest(coefficients, index)
+            points, heads = rests[level]
             posed = self.skin(points.expand(len(rotations), -1, -1),
-                              heads.expand(len(rotations), -1, -1), rotations, index)
+                              heads.expand(len(rotations), -1, -1), rotations,
+                              self.subsets[level])
             return posed @ turn.T + translation
 
         before = self.pose_rotations(pose[None])
         current = before
         candidates = self.candidate_rotations
-        for joints in self.limbs:
+        for joints, moved in zip(self.limbs, self.limb_moved, strict=True):
             trial = current.expand(len(candidates) + 1, -1, -1, -1).clone()  # 0: as it is
             trial[1:, joints] = candidates[:, joints]
-            costs = target.limb_cost(placed(trial, 1), self._moved_by(joints, 1))
+            costs = target.limb_cost(placed(trial, 1), moved)
             k = int(torch.argmin(costs))
             if k == 0:
                 continue
@@ -769,11 +771,12 @@ class Fitter:
         n = self.shape_mean.numel()
         state["x"] = torch.cat([x[:n + m], turns.flatten(), x[n + len(pose):]])
 
-    def _moved_by(self, joints: list[int], level: int) -> torch.Tensor:
-        """(P,) the points of a level that the joints (and those below them) move."""
-        index = self.subsets[level]
-        below = self.descendants[joints].amax(0) > 0  # (C,)
-        return (self.weights[index][:, below] > 0).any(1)
+    @cached_property
+    def limb_moved(self) -> list[torch.Tensor]:
+        """Per limb, (P,) the level-1 points that its joints (and those below them) move."""
+        weights = self.weights[self.subsets[1]]
+        return [(weights[:, self.descendants[joints].amax(0) > 0] > 0).any(1)
+                for joints in self.limbs]
 
     def _pose_code_of(self, rotations: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """(1, M) the pose code whose decoding is nearest (1, C, 3, 3) rotations, from

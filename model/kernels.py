@@ -1,6 +1,6 @@
 """Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
-volume, vertex normals, linear-blend skinning, and the plausibility check of sampled poses. No
-HTTP, no torch.
+volume, vertex normals, linear-blend skinning, the glTF axis swap, and per pose the plausibility
+check of samples and the Euler angles of pose JSON. No HTTP, no torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
 the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same

@@ -138,7 +138,7 @@ class VertexOrder:
 
     def gather(self, values: np.ndarray) -> np.ndarray:
         """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
-        run in template order is copied whole (indexing all of a body's rows takes 4x longer)."""
+        run in template order is copied whole (indexing every row took 0.18 ms a body, this 0.012)."""
         moved = np.take(values, self.vertex[self.kept:], axis=0)
         return np.concatenate([values[:self.kept], moved]) if self.kept else moved
 
@@ -514,7 +514,7 @@ def quantize_positions(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) float positions -> (N, 4) uint16 (padded to 8 bytes, as attributes align to 4)
     and the (4, 4) dequantization matrix D (one scale for all axes, so normals stay normal):
     position = D @ (q, 1). 16 bits over a 2 m body: 0.03 mm steps."""
-    planes = np.ascontiguousarray(positions.T)  # reducing axis 0 of (N, 3) is 10x slower
+    planes = np.ascontiguousarray(positions.T)  # reducing axis 0 of (N, 3): 0.78 ms, this 0.03
     low, high = planes.min(1), planes.max(1)
     if not (low.all() and high.all()):  # a zero bound: keep the sign that axis 0's order gives
         low, high = positions.min(0), positions.max(0)
@@ -931,7 +931,8 @@ def _tuples(array: np.ndarray) -> list:
     """(..., n) array -> nested lists of n-tuples of Python numbers. Tuples, not lists: the
     garbage collector stops tracking tuples of numbers, and dicts holding only such values, so
     a file's thousands of nodes do not bring on full collections of the loaded service's heap
-    (about 25 ms each: with lists they cost a count=64 file a fifth of its time)."""
+    (with lists: 6 in 30 count=64 encodes, none with tuples; one gc.collect() of those 400,000
+    objects took 174 ms)."""
     row = np.dtype([(str(k), array.dtype) for k in range(array.shape[-1])])
     return np.ascontiguousarray(array).view(row)[..., 0].tolist()
 

@@ -42,7 +42,7 @@ from service.generate import human_geometries
 def bodies(humans: HumanModel, seed: int, count: int):
     seeds = list(range(seed, seed + count))
     shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds))
-    poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds))
+    poses = humans.sample_poses(seeds)
     return human_geometries(shapes, poses, seeds)
 
 

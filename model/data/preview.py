@@ -108,7 +108,7 @@ def preview_bundle(bundle_dir: Path, out: Path, count: int = 24, seed: int = 0) 
     humans = HumanModel(load_bundle(bundle_dir))
     seeds = list(range(seed, seed + count))
     shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds))
-    poses = humans.decode_poses(humans.pose_codes_from_seeds(seeds))
+    poses = humans.sample_poses(seeds)
     faces = humans.faces.numpy()
     m = shapes.measurements
     titles = [f"seed {s}: {h:.2f} m, {w:.0f} kg" for s, h, w in
