@@ -27,13 +27,17 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import roma
 import torch
 import trimesh
 from scipy.spatial import cKDTree
 
 from model.humans import HumanModel
-from model.rotations import matrix_to_quat, sixd_to_matrix
+from model.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_axis_angle,
+    matrix_to_quat,
+    sixd_to_matrix,
+)
 
 # Limbs whose rotations are swapped for the candidate poses' after the starts (an arm stuck
 # across the chest is a local minimum no gradient leaves).
@@ -512,7 +516,7 @@ class Fitter:
     def pose_rotations(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, M + 3C) pose parameters -> (B, C, 3, 3) joint rotations."""
         m = self.pose_mean.numel()
-        turn = roma.rotvec_to_rotmat(pose[:, m:].unflatten(1, (-1, 3)))
+        turn = axis_angle_to_matrix(pose[:, m:].unflatten(1, (-1, 3)))
         return self.rotations(pose[:, :m]) @ turn
 
     def _points(self, x: torch.Tensor, posed: bool, index) -> torch.Tensor:
@@ -654,7 +658,7 @@ class Fitter:
             eta = 0.5 * torch.stack([delta[..., 2, 1] - delta[..., 1, 2],
                                      delta[..., 0, 2] - delta[..., 2, 0],
                                      delta[..., 1, 0] - delta[..., 0, 1]], -1)  # (M, C, 3)
-            turns = roma.rotvec_to_rotmat(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
+            turns = axis_angle_to_matrix(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
             joints = (world @ heads[0, :, :, None])[..., 0] + shift  # (C, 3) posed joints
             moved = torch.einsum("dij,pj->pdi", world, points[0]) + shift  # (P, C, 3)
             weighted = weights[..., None] * moved
@@ -767,7 +771,7 @@ class Fitter:
         # the pose code stays; the joints' turns take the swapped limbs there
         m = self.pose_mean.numel()
         decoded = self.rotations(pose[None, :m])
-        turns = roma.rotmat_to_rotvec(decoded.transpose(-1, -2) @ current)[0]  # (C, 3)
+        turns = matrix_to_axis_angle(decoded.transpose(-1, -2) @ current)[0]  # (C, 3)
         n = self.shape_mean.numel()
         state["x"] = torch.cat([x[:n + m], turns.flatten(), x[n + len(pose):]])
 

@@ -1,0 +1,128 @@
+"""model/rotations.py against roma, the library it replaced at run time (roma stays a test
+dependency): the same rotations within float rounding, finite gradients at the identity, and
+the serving path's conversions batch-invariant."""
+
+import itertools
+
+import pytest
+import roma
+import torch
+
+from model import rotations as R
+
+TOLERANCE = {torch.float32: 2e-5, torch.float64: 1e-10}
+
+
+def random_quats(count: int, dtype=torch.float64, seed: int = 0) -> torch.Tensor:
+    q = torch.randn(count, 4, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+    q = q / q.norm(dim=-1, keepdim=True)
+    # rotations of every size, with the identity, half turns and tiny angles among them
+    special = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0], [1.0, 1e-6, 0, 0],
+                            [1e-7, 0.6, 0.8, 0]], dtype=dtype)
+    return torch.cat([special / special.norm(dim=-1, keepdim=True), q])
+
+
+def same_rotation(q1: torch.Tensor, q2: torch.Tensor, tolerance: float) -> None:
+    """q and -q are one rotation."""
+    assert torch.minimum((q1 - q2).abs().amax(-1), (q1 + q2).abs().amax(-1)).max() < tolerance
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_quaternion_and_matrix_conversions_agree_with_roma(dtype):
+    q = random_quats(2000, dtype)
+    tolerance = TOLERANCE[dtype]
+    matrices = R.quat_to_matrix(q)
+    assert torch.allclose(matrices, roma.unitquat_to_rotmat(R.wxyz_to_xyzw(q)), atol=tolerance)
+    back = R.matrix_to_quat(matrices)
+    assert (back[:, 0] >= 0).all()
+    same_rotation(back, q, 10 * tolerance)
+    same_rotation(back, R.xyzw_to_wxyz(roma.rotmat_to_unitquat(matrices)), 10 * tolerance)
+    p = random_quats(2000, dtype, seed=1)
+    assert torch.allclose(R.quat_mul(p, q), R.xyzw_to_wxyz(roma.quat_product(
+        R.wxyz_to_xyzw(p), R.wxyz_to_xyzw(q))), atol=tolerance)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rotation_vectors_agree_with_roma(dtype):
+    q = random_quats(2000, dtype)
+    tolerance = TOLERANCE[dtype]
+    rotvec = R.quat_to_axis_angle(q)
+    expected = roma.unitquat_to_rotvec(R.wxyz_to_xyzw(q))
+    # a half turn is the same about +axis and -axis: roma and this choose differently
+    unambiguous = expected.norm(dim=-1) < torch.pi - 1e-3
+    assert torch.allclose(rotvec[unambiguous], expected[unambiguous], atol=20 * tolerance)
+    assert rotvec.norm(dim=-1).max() <= torch.pi + 1e-6
+    same_rotation(R.axis_angle_to_quat(rotvec), q, 20 * tolerance)
+    assert torch.allclose(R.axis_angle_to_matrix(rotvec), roma.rotvec_to_rotmat(rotvec),
+                          atol=10 * tolerance)
+    matrices = R.quat_to_matrix(q)
+    assert torch.allclose(R.matrix_to_axis_angle(matrices)[unambiguous],
+                          roma.rotmat_to_rotvec(matrices)[unambiguous], atol=50 * tolerance)
+    assert torch.allclose(R.quat_power(q, 0.3)[unambiguous], R.xyzw_to_wxyz(
+        roma.rotvec_to_unitquat(0.3 * expected))[unambiguous], atol=20 * tolerance)
+
+
+def test_geodesic_angles_agree_with_roma_and_stay_precise_near_zero():
+    q1, q2 = random_quats(1000), random_quats(1000, seed=2)
+    m1, m2 = R.quat_to_matrix(q1), R.quat_to_matrix(q2)
+    expected = torch.rad2deg(roma.rotmat_geodesic_distance(m1, m2))
+    assert torch.allclose(R.geodesic_deg(m1, m2), expected, atol=1e-8)
+    # 1e-4 degrees apart in float32: an arccos of the trace alone gives about 0.03 degrees
+    turn = R.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 1e-4 * torch.pi / 180]]))
+    angle = R.geodesic_deg(torch.eye(3)[None], turn)
+    assert abs(angle.item() - 1e-4) < 1e-6
+
+
+@pytest.mark.parametrize("convention", ["".join(p) for p in itertools.product("XYZ", repeat=3)
+                                        if p[0] != p[1] and p[1] != p[2]][::2]
+                         + ["xyz", "zyx", "zxz", "yxz", "X", "zy"])
+def test_euler_angles_agree_with_roma(convention):
+    angles = torch.empty(500, len(convention), dtype=torch.float64).uniform_(
+        -180, 180, generator=torch.Generator().manual_seed(3))
+    expected = roma.euler_to_unitquat(convention, angles, degrees=True)
+    same_rotation(R.euler_to_quat(convention, angles), R.xyzw_to_wxyz(expected), 1e-12)
+
+
+def test_bad_euler_conventions_are_refused():
+    with pytest.raises(ValueError, match="one case"):
+        R.euler_to_quat("Xyz", torch.zeros(3))
+    with pytest.raises(ValueError, match="3 angles expected"):
+        R.euler_to_quat("XYZ", torch.zeros(2))
+
+
+def test_gradients_are_finite_at_the_identity_and_match_roma():
+    """The fit starts from the rest pose: zero rotation vectors."""
+    for rotvec in (torch.zeros(4, 3, dtype=torch.float64),
+                   torch.randn(4, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))):
+        mine = rotvec.clone().requires_grad_()
+        theirs = rotvec.clone().requires_grad_()
+        weights = torch.arange(36, dtype=torch.float64).reshape(4, 3, 3)
+        (R.axis_angle_to_matrix(mine) * weights).sum().backward()
+        (roma.rotvec_to_rotmat(theirs) * weights).sum().backward()
+        assert torch.isfinite(mine.grad).all()
+        assert torch.allclose(mine.grad, theirs.grad, atol=1e-8)
+    x = torch.tensor([[1.0, 0, 0, 0, 1, 0]], requires_grad=True)
+    R.sixd_to_matrix(x).sum().backward()
+    assert torch.isfinite(x.grad).all()
+
+
+def test_gram_schmidt_agrees_with_roma_and_gives_rotations():
+    x = torch.randn(3000, 6, generator=torch.Generator().manual_seed(5))
+    matrices = R.sixd_to_matrix(x)
+    expected = roma.special_gramschmidt(x.reshape(-1, 2, 3).transpose(-1, -2))
+    assert torch.allclose(matrices, expected, atol=1e-5)
+    assert torch.allclose(matrices @ matrices.transpose(-1, -2), torch.eye(3).expand(3000, 3, 3),
+                          atol=1e-5)
+    assert torch.allclose(torch.linalg.det(matrices), torch.ones(3000), atol=1e-5)
+    assert torch.allclose(R.matrix_to_6d(matrices)[:, :3], x[:, :3] / x[:, :3].norm(dim=-1,
+                                                                                    keepdim=True))
+
+
+def test_the_serving_conversions_give_a_row_the_same_bits_in_any_batch():
+    x = torch.randn(67, 20, 6, generator=torch.Generator().manual_seed(6))
+    whole = R.matrix_to_quat(R.sixd_to_matrix(x))
+    for size in (1, 2, 5, 16, 33):
+        for start in range(0, 67 - size + 1, size * 3 + 1):
+            part = R.matrix_to_quat(R.sixd_to_matrix(x[start:start + size]))
+            assert torch.equal(part, whole[start:start + size])
+            assert torch.equal(R.quat_to_matrix(part), R.quat_to_matrix(whole)[start:start + size])
