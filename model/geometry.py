@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from model import kernels
+from model import bulk, kernels
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
@@ -13,12 +13,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray,
 
     Face normals in float32, summed onto the vertices in float64 in face order, body by body
     (`model.kernels.vertex_normals`), so a body's normals have the same bits alone or in a
-    batch. Normalised in float64: unit to ~1e-7 in float32.
+    batch, and a bulk batch is split over the cores (`model.bulk`). Normalised in float64: unit
+    to ~1e-7 in float32.
     """
     vertices = np.asarray(vertices, dtype=np.float32)
     single = vertices.ndim == 2
     batch = np.ascontiguousarray(vertices[None] if single else vertices)
+    faces = np.ascontiguousarray(faces, dtype=np.int32)
+    degenerate = np.asarray(degenerate, dtype=np.float32)
     out = np.empty(batch.shape, dtype=np.float32)
-    kernels.vertex_normals(batch, np.ascontiguousarray(faces, dtype=np.int32),
-                           np.asarray(degenerate, dtype=np.float32), out)
+    bulk.run(lambda start, stop: kernels.vertex_normals(batch[start:stop], faces, degenerate,
+                                                        out[start:stop]), len(batch))
     return out[0] if single else out

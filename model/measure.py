@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from model import kernels
+from model import bulk, kernels
 
 BODY_DENSITY_KG_M3 = 980.0
 
@@ -22,11 +22,13 @@ def waist_m(vertices: torch.Tensor, waist_loop: torch.Tensor) -> torch.Tensor:
 def volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Enclosed volume of closed (..., V, 3) meshes: the signed tetrahedra (origin, face)
     summed in float64, body by body (`model.kernels.enclosed_volume`), so a body has the bits
-    it has alone."""
+    it has alone; a bulk batch is split over the cores (`model.bulk`)."""
     batch, count = vertices.shape[:-2], vertices.shape[-2]
     flat = vertices.detach().reshape(-1, count, 3).to("cpu", torch.float32).contiguous().numpy()
+    faces = np.ascontiguousarray(faces.cpu().numpy(), dtype=np.int32)
     out = np.empty(len(flat))
-    kernels.enclosed_volume(flat, np.ascontiguousarray(faces.cpu().numpy(), dtype=np.int32), out)
+    bulk.run(lambda start, stop: kernels.enclosed_volume(flat[start:stop], faces,
+                                                         out[start:stop]), len(flat))
     return torch.from_numpy(out).to(vertices.device, torch.float32).view(batch)
 
 

@@ -85,7 +85,8 @@ def settings_help() -> str:
     """The environment variables, their defaults and descriptions, from the Settings model."""
     lines = ["settings (environment variables):"]
     for name, field in Settings.model_fields.items():
-        default = field.default if field.default not in ("", None) else "empty"
+        default = field.get_default(call_default_factory=True)  # a factory's: this machine's
+        default = default if default not in ("", None) else "empty"
         lines.append(f"  DSPP_{name.upper():<26} default {default}")
         if field.description:
             lines.append(f"      {field.description}")

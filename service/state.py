@@ -9,6 +9,7 @@ from typing import Annotated
 import torch
 from fastapi import Depends, Request
 
+from model import bulk
 from model.bundle import Bundle, BundleError, load_bundle
 from model.humans import HumanModel
 from service.batching import Batcher
@@ -42,6 +43,7 @@ class ServiceState:
         """Load the bundle, pre-encode the template and warm the networks up."""
         try:
             torch.set_num_threads(self.settings.torch_threads)
+            bulk.configure(self.settings.bulk_threads)
             device = self.settings.resolved_device()
             bundle = load_bundle(self.settings.bundle, device)
             self.humans = HumanModel(bundle, device, timer=inference_timer(device))
