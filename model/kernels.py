@@ -1,6 +1,7 @@
 """Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
-volume, vertex normals, linear-blend skinning, the glTF axis swap, and per pose the plausibility
-check of samples and the Euler angles of pose JSON. No HTTP, no torch.
+volume, vertex normals, linear-blend skinning and the posed footprints of a GLB's layout, the glTF
+axis swap, and per pose the plausibility check of samples and the Euler angles of pose JSON. No
+HTTP, no torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
 the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same
@@ -252,3 +253,52 @@ def gltf_axes(points, out):
         out[i, 1] = points[i, 2]
         out[i, 2] = -points[i, 1]
     return out
+
+
+@_jit
+def posed_footprints(vertices, indptr, indices, weights, affine, footprints, lowest, unsure):
+    """The footprints [x_min, x_max, z_min, z_max] (B, 4) and lowest y (B,) of the bodies that
+    `skin_points` poses (same arguments), without writing the posed vertices: a vertex's 12
+    blended numbers in scalars and its posed coordinates in the float operations of
+    `skin_points` (so each has its bits), folded into the bounds as they come, body by body.
+    `unsure` (B,) marks a body with a NaN coordinate, which the fold drops, or a bound of zero,
+    whose sign numpy's reduction order would decide (a posed zero is +0: it ends with `+ blend`,
+    which starts at +0, so never -0; marked all the same): the caller poses such a body with
+    `skin_points` and reduces it with numpy. Unsigned indices spare the checks for negative ones
+    (0.248 against 0.266 ms a body at batch 64). Timings: `service.gltf.posed_footprints`."""
+    twelve = np.uint64(12)
+    for b in range(vertices.shape[0]):
+        a = affine[b].ravel()
+        x_low = y_low = z_low = np.inf
+        x_high = z_high = -np.inf
+        nan = False
+        for i in range(vertices.shape[1]):
+            b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = b8 = b9 = b10 = b11 = 0.0
+            for s in range(np.uint64(indptr[i]), np.uint64(indptr[i + 1])):
+                w, row = weights[s], twelve * np.uint64(indices[s])
+                b0 += w * a[row]
+                b1 += w * a[row + 1]
+                b2 += w * a[row + 2]
+                b3 += w * a[row + 3]
+                b4 += w * a[row + 4]
+                b5 += w * a[row + 5]
+                b6 += w * a[row + 6]
+                b7 += w * a[row + 7]
+                b8 += w * a[row + 8]
+                b9 += w * a[row + 9]
+                b10 += w * a[row + 10]
+                b11 += w * a[row + 11]
+            x, y, z = vertices[b, i, 0], vertices[b, i, 1], vertices[b, i, 2]
+            px = b0 * x + b1 * y + b2 * z + b3
+            py = b4 * x + b5 * y + b6 * z + b7
+            pz = b8 * x + b9 * y + b10 * z + b11
+            nan |= np.isnan(px) | np.isnan(py) | np.isnan(pz)
+            x_low, x_high = min(x_low, px), max(x_high, px)
+            y_low = min(y_low, py)
+            z_low, z_high = min(z_low, pz), max(z_high, pz)
+        footprints[b, 0], footprints[b, 1] = x_low, x_high
+        footprints[b, 2], footprints[b, 3] = z_low, z_high
+        lowest[b] = y_low
+        unsure[b] = (nan or x_low == 0.0 or x_high == 0.0 or z_low == 0.0 or z_high == 0.0
+                     or y_low == 0.0)
+    return unsure

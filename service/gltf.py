@@ -25,7 +25,7 @@ import numpy as np
 import orjson
 import scipy.sparse
 
-from model import kernels
+from model import bulk, kernels
 from model.geometry import vertex_normals as _vertex_normals
 from model.rig import CANONICAL_JOINTS
 from model.skinning import dense_weights, humanoid_map, humanoid_skeleton
@@ -845,7 +845,8 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
     """For the whole batch: glTF-axes rest vertices (B, V, 3), heads (B, J, 3), per-exported-
     bone quaternions (B, bones, 4), and the posed bodies' footprints (B, 4) and lowest y (B,).
 
-    The bones' transforms are computed for the batch at once, the skinning body by body."""
+    The bones' transforms are computed for the batch at once, the footprints body by body
+    (`posed_footprints`)."""
     rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
@@ -857,13 +858,32 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
         quats[np.ix_(with_pose, skin.canonical)] = quats_to_gltf(poses)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
-    affine = bone_transforms(template, heads, rotations)
-    posed = np.empty((1, template.vertex_count, 3))  # body by body: it stays in the cache
-    footprints, lowest = np.empty((len(bodies), 4)), np.empty(len(bodies))
-    for i in range(len(bodies)):
-        skin_vertices(skin.skin_matrix, rest[i:i + 1], affine[i:i + 1], posed)
-        footprints[i], lowest[i] = _footprint(posed[0])
+    footprints, lowest = posed_footprints(skin.skin_matrix, rest,
+                                          bone_transforms(template, heads, rotations))
     return rest, heads, quats, footprints, lowest
+
+
+def posed_footprints(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, affine: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The footprints (B, 4) and lowest y (B,) of the bodies `skin_vertices` poses (same
+    arguments), with its bits and those of `_footprint`, without writing the posed vertices
+    (`model.kernels.posed_footprints`; alternated medians, one run: 0.36 against 0.59 ms a body
+    at batch 64, 0.39 against 0.67 alone; a whole human GLB encode 2.90 against 3.13 ms, count=64
+    110 against 128 ms). A body the kernel marks (a zero bound or a NaN coordinate) is posed and
+    reduced as before."""
+    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+    affine = np.ascontiguousarray(affine, dtype=np.float64)
+    footprints, lowest = np.empty((len(vertices), 4)), np.empty(len(vertices))
+    unsure = np.empty(len(vertices), np.bool_)
+    bulk.run(lambda start, stop: kernels.posed_footprints(
+        vertices[start:stop], weights.indptr, weights.indices, weights.data, affine[start:stop],
+        footprints[start:stop], lowest[start:stop], unsure[start:stop]), len(vertices))
+    if unsure.any():
+        posed = np.empty((1,) + vertices.shape[1:])
+        for i in np.flatnonzero(unsure):
+            skin_vertices(weights, vertices[i:i + 1], affine[i:i + 1], posed)
+            footprints[i], lowest[i] = _footprint(posed[0])
+    return footprints, lowest
 
 
 def _footprint(body: np.ndarray) -> tuple[np.ndarray, float]:
@@ -891,8 +911,9 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     node holding the root of its own skeleton and the body's place (so Blender makes one
     armature per body). With several bodies, node names get an `h{i}_` prefix. The per-template
     arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
-    Rest vertices, bone heads and rotations are converted for all bodies at once; posing and
-    normals run body by body (faster than batched: see `_poses`).
+    Rest vertices, bone heads and rotations are converted for all bodies at once; the
+    footprints and normals are kernels that walk the bodies one by one, a bulk batch split
+    over the cores (`model.bulk`).
     """
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
@@ -908,9 +929,9 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, skin)
     nodes, meshes, skins, scene = [], [], [], []
+    normals = vertex_normals(rest, template)  # the batch at once: split over the cores
     for i, body in enumerate(bodies):
-        # normals body by body, as posing: a body's arrays stay in the cache meanwhile
-        primitive, dequantize = primitives.add(rest[i], vertex_normals(rest[i], template))
+        primitive, dequantize = primitives.add(rest[i], normals[i])
         rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
         nodes.append({"name": f"human_{i}_rig", "translation": placements[i],
                       "children": rig.holder_children})
@@ -1001,8 +1022,10 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
-    for body, rest, low, (x_offset, z_offset) in zip(bodies, rests, lowest, offsets):
-        primitive, dequantize = primitives.add(rest, vertex_normals(rest, template))
+    normals = vertex_normals(rests, template)
+    for body, rest, normal, low, (x_offset, z_offset) in zip(bodies, rests, normals, lowest,
+                                                              offsets):
+        primitive, dequantize = primitives.add(rest, normal)
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})
         node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,

@@ -10,9 +10,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import scipy.sparse
 import torch
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
+from model import kernels
 from model.rig import CANONICAL_JOINTS, Rig
 from model.skinning import (
     HUMANOID_BONES,
@@ -28,13 +30,17 @@ from service.gltf import (
     GlbOptions,
     GlbTemplate,
     HumanGeometry,
+    _footprint,
+    bone_transforms,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
     layout_offsets,
+    posed_footprints,
     posed_lowest_y,
     quat_matrices,
     quats_to_gltf,
+    skin_vertices,
     to_gltf_axes,
     truncate_influences,
     truncation_error_mm,
@@ -362,6 +368,69 @@ def test_posed_lowest_point_matches_the_rig_on_many_bodies(template, tiny_shapes
         lowest = posed_lowest_y(template, to_gltf_axes(rest[i].numpy()),
                                 to_gltf_axes(heads[i].numpy()).astype(np.float64), rotations)
         assert lowest == pytest.approx(float(expected[i]), abs=2e-6)
+
+
+def skinned_footprints(weights, vertices: np.ndarray, affine: np.ndarray):
+    """The first version: each body skinned (`skin_vertices`), then reduced (`_footprint`)."""
+    posed = np.empty((1,) + vertices.shape[1:])
+    footprints, lowest = np.empty((len(vertices), 4)), np.empty(len(vertices))
+    for i in range(len(vertices)):
+        skin_vertices(weights, vertices[i:i + 1], affine[i:i + 1], posed)
+        footprints[i], lowest[i] = _footprint(posed[0])
+    return footprints, lowest
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return np.array_equal(a, b, equal_nan=True) and np.array_equal(a.view(np.uint64),
+                                                                   b.view(np.uint64))
+
+
+@pytest.mark.parametrize("influences, skeleton", [(8, "full"), (4, "humanoid")])
+def test_posed_footprints_are_those_of_the_skinned_bodies(template, bodies, influences,
+                                                          skeleton):
+    """The footprint kernel gives the bits of skinning a body and reducing it, alone or in a
+    batch."""
+    weights = template.skin(influences, skeleton).skin_matrix
+    rest = to_gltf_axes(np.stack([body.rest_vertices for body in bodies]))
+    heads = to_gltf_axes(np.stack([body.bone_heads for body in bodies])).astype(np.float64)
+    rotations = quat_matrices(quats_to_gltf(np.stack([body.pose_quats for body in bodies]))
+                              .reshape(-1, 4)).reshape(len(bodies), -1, 3, 3)
+    affine = bone_transforms(template, heads, rotations)
+    expected = skinned_footprints(weights, rest, affine)
+    alone = [posed_footprints(weights, rest[i:i + 1], affine[i:i + 1]) for i in range(len(rest))]
+    for footprints, lowest in [posed_footprints(weights, rest, affine),
+                               [np.concatenate(arrays) for arrays in zip(*alone)]]:
+        assert same_bits(footprints, expected[0]) and same_bits(lowest, expected[1])
+
+
+def test_posed_footprints_with_a_zero_bound_or_nan():
+    """Bounds of exactly zero, whose sign numpy's reduction order keeps (and a NaN, which the
+    fold would drop): the kernel marks the body and `posed_footprints` gives the first version's
+    bits; a body without either is not marked."""
+    weights = scipy.sparse.csr_matrix((np.array([1.0, 0.25, 0.75, 1.0, 1.0]),  # two bones
+                                       np.array([0, 0, 1, 1, 0], np.int32),
+                                       np.array([0, 1, 3, 4, 5], np.int32)), shape=(4, 2))
+    rest = np.array([[0.0, 1.0, -1.0], [-0.0, -0.5, 0.0], [0.4, -0.2, 0.3], [1.0, 2.0, 3.0]],
+                    np.float32)
+    identity = np.eye(3, 4).reshape(12)
+    moved = identity.copy()
+    moved[[3, 7, 11]] = 1.5, 2.5, -3.5
+    shifted = identity.copy()
+    shifted[[3, 7, 11]] = -0.0, 0.0, -0.0
+    vertices = np.stack([rest, rest + 1.0, rest, rest])
+    vertices[3, 2, 1] = np.nan
+    affine = np.stack([np.stack([identity, shifted]), np.stack([moved, moved]),
+                       np.stack([shifted, identity]), np.stack([moved, identity])])
+    expected = skinned_footprints(weights, vertices, affine)
+    assert (expected[0][[0, 2], 0] == 0.0).all() and np.isnan(expected[1][3])
+    raw = np.empty((4, 4)), np.empty(4)
+    unsure = kernels.posed_footprints(vertices, weights.indptr, weights.indices, weights.data,
+                                      affine, *raw, np.empty(4, bool))
+    assert unsure.tolist() == [True, False, True, True]
+    # without NaN the kernel's own bounds have the bits too: a posed zero is always +0
+    assert same_bits(raw[0][:3], expected[0][:3]) and same_bits(raw[1][:3], expected[1][:3])
+    footprints, lowest = posed_footprints(weights, vertices, affine)
+    assert same_bits(footprints, expected[0]) and same_bits(lowest, expected[1])
 
 
 # ---- weights and normals --------------------------------------------------------------------
