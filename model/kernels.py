@@ -1,7 +1,7 @@
 """Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
 volume, vertex normals, linear-blend skinning and the posed footprints of a GLB's layout, the glTF
-axis swap, and per pose the plausibility check of samples and the Euler angles of pose JSON. No
-HTTP, no torch.
+axis swap, and per pose the plausibility check of samples, the decoded rotations (6D to matrix to
+quaternion) and the Euler angles of pose JSON. No HTTP, no torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
 the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same
@@ -302,3 +302,60 @@ def posed_footprints(vertices, indptr, indices, weights, affine, footprints, low
         unsure[b] = (nan or x_low == 0.0 or x_high == 0.0 or z_low == 0.0 or z_high == 0.0
                      or y_low == 0.0)
     return unsure
+
+
+@_jit
+def sixd_to_matrix(x, out):
+    """(N, 6) float32 6D rotations -> (N, 3, 3) float32 matrices `out` by Gram-Schmidt, in the
+    float32 operations of `model.rotations.sixd_to_matrix`'s torch ops, one after the other,
+    for inference, where no gradient is needed (the same answers to float32 rounding: torch's
+    vectorised sqrt is not correctly rounded, this one is)."""
+    for n in range(x.shape[0]):
+        a0, a1, a2, b0, b1, b2 = x[n, 0], x[n, 1], x[n, 2], x[n, 3], x[n, 4], x[n, 5]
+        length = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        e0, e1, e2 = a0 / length, a1 / length, a2 / length
+        dot = e0 * b0 + e1 * b1 + e2 * b2
+        s0, s1, s2 = b0 - dot * e0, b1 - dot * e1, b2 - dot * e2
+        length = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        f0, f1, f2 = s0 / length, s1 / length, s2 / length
+        out[n, 0, 0], out[n, 1, 0], out[n, 2, 0] = e0, e1, e2
+        out[n, 0, 1], out[n, 1, 1], out[n, 2, 1] = f0, f1, f2
+        out[n, 0, 2] = e1 * f2 - e2 * f1
+        out[n, 1, 2] = e2 * f0 - e0 * f2
+        out[n, 2, 2] = e0 * f1 - e1 * f0
+    return out
+
+
+@_jit
+def matrix_to_quat(matrices, out):
+    """(N, 3, 3) float32 rotation matrices -> (N, 4) float32 unit quaternions (w, x, y, z),
+    w >= 0, `out`: Shepperd's method in the float32 operations of `model.rotations.
+    matrix_to_quat`'s torch ops, for inference."""
+    one = np.float32(1.0)
+    q = np.empty(4, np.float32)
+    for n in range(matrices.shape[0]):
+        m = matrices[n]
+        r00, r01, r02 = m[0, 0], m[0, 1], m[0, 2]
+        r10, r11, r12 = m[1, 0], m[1, 1], m[1, 2]
+        r20, r21, r22 = m[2, 0], m[2, 1], m[2, 2]
+        trace = r00 + r11 + r22
+        pivot, largest = 0, trace  # the first of the largest, as torch.argmax
+        if r00 > largest:
+            pivot, largest = 1, r00
+        if r11 > largest:
+            pivot, largest = 2, r11
+        if r22 > largest:
+            pivot = 3
+        if pivot == 0:
+            q[0], q[1], q[2], q[3] = one + trace, r21 - r12, r02 - r20, r10 - r01
+        elif pivot == 1:
+            q[0], q[1], q[2], q[3] = r21 - r12, one + r00 - r11 - r22, r01 + r10, r02 + r20
+        elif pivot == 2:
+            q[0], q[1], q[2], q[3] = r02 - r20, r01 + r10, one - r00 + r11 - r22, r12 + r21
+        else:
+            q[0], q[1], q[2], q[3] = r10 - r01, r02 + r20, r12 + r21, one - r00 - r11 + r22
+        length = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        sign = -one if q[0] / length < 0 else one
+        for k in range(4):
+            out[n, k] = sign * (q[k] / length)
+    return out

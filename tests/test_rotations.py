@@ -126,3 +126,26 @@ def test_the_serving_conversions_give_a_row_the_same_bits_in_any_batch():
             part = R.matrix_to_quat(R.sixd_to_matrix(x[start:start + size]))
             assert torch.equal(part, whole[start:start + size])
             assert torch.equal(R.quat_to_matrix(part), R.quat_to_matrix(whole)[start:start + size])
+
+
+def test_the_compiled_kernels_agree_with_the_torch_ops_and_are_taken_without_autograd():
+    """Serving (no gradient, float32 on the CPU) takes the kernels; training's autograd the
+    torch ops. They agree to float32 rounding (torch's vectorised sqrt is not exact)."""
+    x = torch.randn(5000, 20, 6, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        assert R._compiled(x)
+        fast = R.sixd_to_matrix(x)
+        fast_quats = R.matrix_to_quat(fast)
+    traced = x.clone().requires_grad_()
+    assert not R._compiled(traced) and not R._compiled(x.double())
+    slow = R.sixd_to_matrix(traced)
+    slow_quats = R.matrix_to_quat(slow)
+    assert slow.requires_grad and slow_quats.requires_grad  # the torch ops ran
+    assert torch.allclose(fast, slow.detach(), atol=1e-5)
+    assert (fast_quats[..., 0] >= 0).all()
+    same_rotation(fast_quats.flatten(0, 1), slow_quats.detach().flatten(0, 1), 1e-5)
+    # every pivot of Shepperd's method, half turns and the identity among them
+    q = random_quats(5000, torch.float32)
+    with torch.no_grad():
+        same_rotation(R.matrix_to_quat(R.quat_to_matrix(q)), q, 1e-5)
+        assert torch.equal(R.matrix_to_quat(torch.eye(3)[None]), torch.tensor([[1.0, 0, 0, 0]]))
