@@ -6,9 +6,11 @@ differentiate through them).
 
 Written out here rather than taken from roma, which the tests still use as the reference
 (tests/test_rotations.py): importing roma imports torch._dynamo, which cost every service worker
-71 MB of resident memory and 2.4 s of start-up for these dozen formulas (issue 16). The serving
-path's conversions use only +, -, *, / and sqrt, one row at a time (no reductions, whose
-vectorised order could depend on the batch), so a pose has the same bits alone or in any batch.
+67 MB of resident memory (576 against 509 MB once the bundle was loaded) and about 2 s of
+start-up for these dozen formulas (issue 16). The torch ops use only +, -, *, / and sqrt row by
+row where the serving path needs them (no reductions, whose vectorised order could depend on the
+batch), and serving itself takes compiled kernels for the two conversions of every decoded pose
+(`_compiled`), so a pose has the same bits alone or in any batch.
 """
 
 import numpy as np
