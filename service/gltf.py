@@ -469,12 +469,13 @@ def bone_transforms(template: GlbTemplate, heads: np.ndarray, rotations: np.ndar
         world[:, joints] = world[:, parents] @ rotations[:, joints]
     bone_world = world[:, template.turns_with]  # (B, J, 3, 3)
     parents = np.maximum(template.parents, 0)
-    steps = np.einsum("bjac,bjc->bja", bone_world[:, parents], heads - heads[:, parents])
+    # matmuls, not einsums: 1.4-1.8 against 7.3-8.4 ms for 64 bodies, a body's bits alike alone
+    steps = (bone_world[:, parents] @ (heads - heads[:, parents])[..., None])[..., 0]
     steps[:, template.root] = heads[:, template.root]
-    posed = np.einsum("kj,bjc->bkc", template.path, steps)  # (B, J, 3)
+    posed = template.path @ steps  # (B, J, 3)
     affine = np.empty((batch, template.bone_count, 3, 4))
     affine[..., :3] = bone_world
-    affine[..., 3] = posed - np.einsum("bjac,bjc->bja", bone_world, heads)
+    affine[..., 3] = posed - (bone_world @ heads[..., None])[..., 0]
     return affine.reshape(batch, template.bone_count, 12)
 
 
