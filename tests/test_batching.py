@@ -5,11 +5,13 @@ is the point (503 + Retry-After, /healthz under a full bound, gzip).
 """
 
 import asyncio
+import time
 from pathlib import Path
 
 import pytest
 import torch
 from fastapi.testclient import TestClient
+from prometheus_client import REGISTRY
 
 from model.bundle import load_bundle
 from model.humans import ROWS, HumanModel
@@ -203,3 +205,50 @@ def test_json_is_gzipped_when_the_client_accepts_it(busy_client):
     topology = client.get("/v1/topology", headers={"Accept-Encoding": "gzip"})
     assert topology.headers["content-encoding"] == "gzip"
     assert topology.json()["vertex_count"] == 13718
+
+
+def test_a_request_whose_client_hangs_up_leaves_the_queue_at_once():
+    """Waiting for room in flight (the bound is full), a request whose client hangs up is
+    cancelled then and there: no answer is sent, its bodies leave the queue, it is counted as
+    499; without that it would wait out the 10 s queue timeout and then be computed for
+    nobody."""
+    app = create_app(Settings(bundle=BUNDLE, device="cpu", max_bodies_in_flight=64,
+                              queue_timeout_s=10.0, workers=1))
+    with TestClient(app):
+        state = app.state.service
+        assert state.ready.wait(300), state.error
+    body = b'{"what": "human", "seed": 3, "count": 8}'
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": "/v1/sample", "raw_path": b"/v1/sample",
+             "query_string": b"", "root_path": "", "client": ("127.0.0.1", 5000),
+             "server": ("127.0.0.1", 8000),
+             "headers": [(b"content-type", b"application/json"),
+                         (b"content-length", str(len(body)).encode())]}
+    before = REGISTRY.get_sample_value("dspp_http_request_duration_seconds_count", {
+        "route": "/v1/sample", "method": "POST", "status": "499"}) or 0.0
+
+    async def scenario():
+        await state.limiter.acquire(64)  # the bound is full
+        messages = [{"type": "http.request", "body": body, "more_body": False}]
+
+        async def receive():
+            if messages:
+                return messages.pop(0)
+            await asyncio.sleep(0.3)
+            return {"type": "http.disconnect"}
+
+        sent = []
+
+        async def send(message):
+            sent.append(message)
+
+        started = time.perf_counter()
+        await asyncio.wait_for(app(scope, receive, send), 5)
+        elapsed = time.perf_counter() - started
+        assert sent == [] and elapsed < 2.0
+        assert not state.limiter.waiters and state.limiter.in_flight == 64
+        state.limiter.release(64)
+
+    asyncio.run(scenario())
+    assert REGISTRY.get_sample_value("dspp_http_request_duration_seconds_count", {
+        "route": "/v1/sample", "method": "POST", "status": "499"}) == before + 1

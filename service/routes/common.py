@@ -1,14 +1,16 @@
 """What the routes share: turning `service.generate` outputs and errors into HTTP."""
 
+import asyncio
 import gzip
-from collections.abc import Iterator
+from collections.abc import Coroutine, Iterator
 from contextlib import contextmanager
+from typing import Any, TypeVar
 
 from fastapi import Request, Response
 
 from model.humans import CategoryError
 from service.encode import GLB_TYPE, JSON_TYPE
-from service.errors import ApiError
+from service.errors import ApiError, ClientDisconnected
 from service.generate import InvalidLatent, OutOfRange, Output
 from service.limits import Overloaded
 
@@ -16,6 +18,7 @@ GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
 # Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
 # level 6: 192 kB for 49 ms.
 GZIP_LEVEL = 1
+T = TypeVar("T")
 
 
 def accepts_gzip(request: Request) -> bool:
@@ -64,3 +67,34 @@ def api_errors() -> Iterator[None]:
     except Overloaded as error:
         raise ApiError(503, "overloaded", str(error),
                        headers={"Retry-After": str(error.retry_after_s)}) from None
+
+
+async def _disconnected(request: Request) -> None:
+    """Returns when the client hangs up (the request body has been read: every message left
+    is the disconnect)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+async def unless_disconnected(request: Request, work: Coroutine[Any, Any, T]) -> T:
+    """The work's result; if the client hangs up first, the work is cancelled, so that its
+    bodies leave the queue for room in flight and the next batch, and ClientDisconnected
+    (499: logged, never sent) is raised. A client that times out and retries under load would
+    otherwise have its abandoned requests computed all the same."""
+    task = asyncio.ensure_future(work)
+    watcher = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait((task, watcher), return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    finally:
+        watcher.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    await asyncio.wait((task,))  # let it unwind: its bodies leave the bound
+    for ended in (task, watcher):  # retrieved: nobody is left to tell
+        if ended.done() and not ended.cancelled():
+            ended.exception()
+    raise ClientDisconnected

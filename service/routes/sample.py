@@ -7,9 +7,9 @@ from fastapi import APIRouter, Depends, Request, Response
 from model.humans import HumanModel
 from service.encode import GLB_TYPE, JSON_TYPE, choose_format
 from service.errors import ApiError
-from service.generate import SampleJob
+from service.generate import Output, SampleJob
 from service.gltf import GlbOptions
-from service.routes.common import api_errors, output_response
+from service.routes.common import api_errors, output_response, unless_disconnected
 from service.schemas import (
     POST_ERRORS,
     SampleRequest,
@@ -18,7 +18,7 @@ from service.schemas import (
     error_responses,
     require_json,
 )
-from service.state import ReadyState
+from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 
@@ -68,6 +68,11 @@ async def sample(body: SampleRequest, request: Request,
         raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
     job = sample_job(body, fmt)
     with api_errors():
-        async with state.limiter.hold(job.count):
-            output = await state.batcher.run(job)
+        output = await unless_disconnected(request, generate(state, job))
     return output_response(output, request)
+
+
+async def generate(state: ServiceState, job: SampleJob) -> Output:
+    """The job's bytes, within the bound of bodies in flight."""
+    async with state.limiter.hold(job.count):
+        return await state.batcher.run(job)
