@@ -25,6 +25,7 @@ from model.bundle import load_bundle
 from model.humans import HumanModel
 from model.rig import Rig
 from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate
+from service.generate import human_geometries
 from service.gltf import (
     COMPRESSIONS,
     GlbOptions,
@@ -36,7 +37,6 @@ from service.gltf import (
     posed_vertices,
     quat_matrices,
 )
-from service.generate import human_geometries
 
 
 def bodies(humans: HumanModel, seed: int, count: int):
