@@ -6,8 +6,8 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from service.encode import GLB_TYPE
 from service.errors import ApiError
-from service.generate import InterpolateJob, run_interpolate
-from service.routes.common import api_errors, output_response
+from service.generate import InterpolateJob, Output, run_interpolate
+from service.routes.common import api_errors, output_response, unless_disconnected
 from service.routes.sample import check_categories
 from service.schemas import (
     POST_ERRORS,
@@ -18,7 +18,7 @@ from service.schemas import (
     error_responses,
     require_json,
 )
-from service.state import ReadyState
+from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 RESPONSES = {
@@ -50,9 +50,13 @@ async def interpolate(body: InterpolateRequest, request: Request,
     job = InterpolateJob(body.what, endpoint(body.start), endpoint(body.end), body.steps,
                          body.method, body.format, body.truncation,
                          None if names is None else tuple(names))
-    loop = asyncio.get_running_loop()
     with api_errors():
-        async with state.limiter.hold(job.steps):
-            output = await loop.run_in_executor(state.batcher.encoders, run_interpolate,
-                                                state.humans, state.glb, job)
+        output = await unless_disconnected(request, interpolate_within_bound(state, job))
     return output_response(output, request)
+
+
+async def interpolate_within_bound(state: ServiceState, job: InterpolateJob) -> Output:
+    """The job's bytes, within the bound of bodies in flight (a frame counts as a body)."""
+    async with state.limiter.hold(job.steps):
+        return await asyncio.get_running_loop().run_in_executor(
+            state.batcher.encoders, run_interpolate, state.humans, state.glb, job)
