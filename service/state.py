@@ -1,6 +1,7 @@
 """The loaded model, shared by the routes; loaded in the background so /healthz answers at once
 and /readyz says 503 until the bundle is loaded and warmed up."""
 
+import gc
 import logging
 import threading
 from dataclasses import dataclass, field
@@ -49,6 +50,11 @@ class ServiceState:
             self.humans = HumanModel(bundle, device, timer=inference_timer(device))
             self.glb = GlbTemplate.from_bundle(bundle)
             warm_up(self.humans, self.glb)
+            # The loaded objects (about 330,000) out of the collector's sight: else a full
+            # collection walks them all (144 ms, once in 4,000 pose requests), a stall every
+            # request then in flight waits out.
+            gc.collect()
+            gc.freeze()
             if MALLOC_TRIM is not None:  # what the load and warm-up freed: 21 MB resident
                 MALLOC_TRIM(0)
             settings = self.settings

@@ -5,6 +5,7 @@ is the point (503 + Retry-After, /healthz under a full bound, gzip).
 """
 
 import asyncio
+import gc
 import time
 from pathlib import Path
 
@@ -252,3 +253,16 @@ def test_a_request_whose_client_hangs_up_leaves_the_queue_at_once():
     asyncio.run(scenario())
     assert REGISTRY.get_sample_value("dspp_http_request_duration_seconds_count", {
         "route": "/v1/sample", "method": "POST", "status": "499"}) == before + 1
+
+
+def test_a_full_collection_after_the_load_walks_only_what_requests_left(busy_client):
+    """The load's objects are frozen out of the garbage collector (`gc.freeze`): a full
+    collection of the ~330,000 objects a loaded worker holds took 144 ms, once in 4,000 pose
+    requests, and every request in flight waited it out."""
+    client, _ = busy_client
+    for seed in range(20):
+        assert client.post("/v1/sample", json={"what": "pose", "seed": seed}).status_code == 200
+    assert gc.get_freeze_count() > 100_000
+    started = time.perf_counter()
+    gc.collect()
+    assert time.perf_counter() - started < 0.05
