@@ -10,18 +10,15 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-def usable_cores() -> int:
+def one_per_core() -> int:
+    """The usable cores, at most 4: the default of the server processes and of each one's bulk
+    threads. On this 2-core machine a second worker doubled GLB throughput (172 -> 460
+    humans/s at c=16, issue 16), and each worker holds its own model (about 500 MB)."""
     try:
-        return len(os.sched_getaffinity(0))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-def default_workers() -> int:
-    """One server process per usable core, at most 4: on this 2-core machine a second worker
-    doubled GLB throughput (172 -> 460 humans/s at c=16, issue 16), and each worker holds its
-    own model (about 500 MB)."""
-    return max(1, min(usable_cores(), 4))
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 4))
 
 
 def split_list(value: str) -> list[str]:
@@ -39,12 +36,12 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535)
     max_upload_mb: float = Field(20.0, gt=0)
     torch_threads: int = Field(1, ge=1, description="intra-op threads; requests run in parallel")
-    bulk_threads: int = Field(default_factory=lambda: min(usable_cores(), 4), ge=1, le=64,
+    bulk_threads: int = Field(default_factory=one_per_core, ge=1, le=64,
                               description="threads per worker sharing the compiled per-body "
                               "work of one large request (16 bodies or more; default: one per "
                               "core, at most 4)")
     log_level: str = "info"
-    workers: int = Field(default_factory=default_workers, ge=1,
+    workers: int = Field(default_factory=one_per_core, ge=1,
                          description="server processes (default: one per core, at most 4); "
                          "metrics are aggregated over them")
     max_bodies_in_flight: int = Field(256, ge=64, description="bodies (a count=64 request is "
