@@ -22,6 +22,18 @@ def random_quats(count: int, dtype=torch.float64, seed: int = 0) -> torch.Tensor
     return torch.cat([special / special.norm(dim=-1, keepdim=True), q])
 
 
+FLOAT32_EPS = torch.finfo(torch.float32).eps
+
+
+def conditioning(x: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (...): 1 / sine of the angle between the two halves of a 6D rotation, at
+    least 1: how much Gram-Schmidt amplifies a rounding step."""
+    first, second = x[..., :3].double(), x[..., 3:].double()
+    sine = torch.linalg.cross(first, second).norm(dim=-1) / (first.norm(dim=-1)
+                                                           * second.norm(dim=-1))
+    return (1 / sine).clamp(min=1).float()
+
+
 def same_rotation(q1: torch.Tensor, q2: torch.Tensor, tolerance: float) -> None:
     """q and -q are one rotation."""
     assert torch.minimum((q1 - q2).abs().amax(-1), (q1 + q2).abs().amax(-1)).max() < tolerance
@@ -141,9 +153,17 @@ def test_the_compiled_kernels_agree_with_the_torch_ops_and_are_taken_without_aut
     slow = R.sixd_to_matrix(traced)
     slow_quats = R.matrix_to_quat(slow)
     assert slow.requires_grad and slow_quats.requires_grad  # the torch ops ran
-    assert torch.allclose(fast, slow.detach(), atol=1e-5)
+    # Gram-Schmidt divides by the sine between the two 6D vectors: a rounding step of either
+    # path grows by its inverse, so nearly parallel pairs (cosine -0.99998 in 100,000 normal
+    # draws) differ by more on a CPU whose SIMD sqrt rounds otherwise.
+    bound = 16 * FLOAT32_EPS * conditioning(x)  # (5000, 20); 2.9 seen on 5 seeds here
+    assert ((fast - slow.detach()).abs().amax((-2, -1)) <= bound).all()
+    well_conditioned = conditioning(x) < 10
+    assert torch.allclose(fast[well_conditioned], slow.detach()[well_conditioned], atol=1e-5)
     assert (fast_quats[..., 0] >= 0).all()
-    same_rotation(fast_quats.flatten(0, 1), slow_quats.detach().flatten(0, 1), 1e-5)
+    quat_gap = torch.minimum((fast_quats - slow_quats.detach()).abs().amax(-1),
+                             (fast_quats + slow_quats.detach()).abs().amax(-1))
+    assert (quat_gap <= bound).all()
     # every pivot of Shepperd's method, half turns and the identity among them
     q = random_quats(5000, torch.float32)
     with torch.no_grad():
