@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import generate
+from service.meshes import MeshError
 
 CLIENT_CLOSED = 499  # nginx's code for "client closed the request": logged, never sent
 
@@ -100,6 +101,11 @@ def install_error_handlers(app: FastAPI) -> None:
     async def api_error(_: Request, error: ApiError):
         return error_response(error.status, error.code, error.message, error.headers,
                               error.errors)
+
+    @app.exception_handler(MeshError)
+    async def mesh_error(_: Request, error: MeshError):
+        status = 415 if error.code == "unsupported_media_type" else 422
+        return error_response(status, error.code, error.message)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, error: RequestValidationError):

@@ -24,8 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from service.errors import ApiError
-
 FORMATS = {"glb": "glb", "gltf": "gltf", "obj": "obj", "ply": "ply", "stl": "stl"}
 MEDIA_TYPES = {"model/gltf-binary": "glb", "model/gltf+json": "gltf", "model/obj": "obj",
                "text/plain": None, "application/octet-stream": None, "model/stl": "stl",
@@ -41,8 +39,26 @@ _HARMLESS_PREFIXES = ("KHR_materials_", "KHR_texture_", "EXT_texture_", "KHR_lig
 _GLB_MAGIC, _CHUNK_JSON, _CHUNK_BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
 
 
-def invalid(message: str) -> ApiError:
-    return ApiError(422, "invalid_mesh", message)
+class MeshError(ValueError):
+    """An upload that is no readable human mesh: `code` names the kind (invalid_mesh,
+    unsupported_extension, unsupported_media_type); the message is for the client."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
+def invalid(message: str) -> MeshError:
+    return MeshError("invalid_mesh", message)
+
+
+@dataclass(frozen=True)
+class MeshLimits:
+    """The most an upload may hold (DSPP_MAX_MESH_VERTICES, DSPP_MAX_MESH_FACES): checked
+    against what the file declares before anything is decoded or allocated."""
+
+    max_vertices: int = 2_000_000
+    max_faces: int = 4_000_000
 
 
 @dataclass
@@ -99,13 +115,13 @@ def mesh_format(filename: str | None, content_type: str | None) -> str:
     suffix = (filename or "").rsplit(".", 1)[-1].lower() if filename and "." in filename else ""
     fmt = FORMATS.get(suffix) or MEDIA_TYPES.get((content_type or "").split(";")[0].lower())
     if fmt is None:
-        raise ApiError(415, "unsupported_media_type",
+        raise MeshError("unsupported_media_type",
                        f"Cannot tell the mesh format of {filename or 'the upload'!r}: send a "
                        ".glb, .gltf (embedded), .obj, .ply or .stl file.")
     return fmt
 
 
-def read_mesh(data: bytes, fmt: str) -> MeshFile:
+def read_mesh(data: bytes, fmt: str, limits: MeshLimits = MeshLimits()) -> MeshFile:
     """The file's triangles, all meshes of its scene merged, in its own axes and units."""
     if fmt in ("glb", "gltf"):
         mesh = GltfReader(data, fmt).mesh()
@@ -162,7 +178,7 @@ class GltfReader:
         for name in self.doc.get("extensionsRequired", []):
             if name in supported or str(name).startswith(_HARMLESS_PREFIXES):
                 continue
-            raise ApiError(422, "unsupported_extension", (
+            raise MeshError("unsupported_extension", (
                 f"The file requires the glTF extension {name}, which this service cannot "
                 "decode; export without it (plain or KHR_mesh_quantization"
                 + (", Draco" if _draco() else "") + (", meshopt" if _meshopt() else "")

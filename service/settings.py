@@ -58,6 +58,10 @@ class Settings(BaseSettings):
                                 "per worker")
     fit_seconds: float = Field(2.0, gt=0, le=60, description="CPU-time bound of one "
                                "/v1/reconstruct fit (meshes not in the template topology)")
+    max_mesh_vertices: int = Field(2_000_000, ge=1, description="vertices an uploaded mesh "
+                                   "may hold (all its primitives together), else 422")
+    max_mesh_faces: int = Field(4_000_000, ge=1, description="triangles an uploaded mesh may "
+                                "hold, else 422")
     body_timeout_s: float = Field(30.0, gt=0, description="a request body must arrive within "
                                   "this time, else 408")
     require_bundle: bool = Field(False, description="refuse to start (exit 1) when the bundle "

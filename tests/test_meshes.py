@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.errors import ApiError
-from service.meshes import TEMPLATE_INDEX, read_mesh, same_faces
+from service.meshes import TEMPLATE_INDEX, MeshError, read_mesh, same_faces
 
 SPHERE = trimesh.creation.icosphere(subdivisions=2)
 VERTICES = np.asarray(SPHERE.vertices) * np.array([0.3, 0.2, 0.9])  # a stretched blob
@@ -189,9 +188,9 @@ def test_meshopt_compressed_views_decode():
 def test_required_extensions_it_cannot_decode_are_refused_by_name():
     data = plain_glb(extensionsUsed=["EXT_mesh_gpu_instancing"],
                      extensionsRequired=["EXT_mesh_gpu_instancing"])
-    with pytest.raises(ApiError) as error:
+    with pytest.raises(MeshError) as error:
         read_mesh(data, "glb")
-    assert error.value.status == 422 and error.value.code == "unsupported_extension"
+    assert error.value.code == "unsupported_extension"
     assert "EXT_mesh_gpu_instancing" in error.value.message
     # Material extensions move no vertex: accepted.
     read_mesh(plain_glb(extensionsRequired=["KHR_materials_unlit"]), "glb")
@@ -207,7 +206,7 @@ def test_embedded_gltf_and_external_buffers():
     mesh = read_mesh(json.dumps(document).encode(), "gltf")
     np.testing.assert_allclose(mesh.vertices, VERTICES, atol=1e-6)
     document["buffers"][0]["uri"] = "body.bin"
-    with pytest.raises(ApiError, match="external file"):
+    with pytest.raises(MeshError, match="external file"):
         read_mesh(json.dumps(document).encode(), "gltf")
 
 
@@ -217,9 +216,9 @@ def test_embedded_gltf_and_external_buffers():
     (plain_glb()[:-40], "past the end"),
 ])
 def test_broken_files_are_422_with_a_reason(data, fragment):
-    with pytest.raises(ApiError) as error:
+    with pytest.raises(MeshError) as error:
         read_mesh(data, "glb")
-    assert error.value.status == 422 and fragment in error.value.message
+    assert error.value.code == "invalid_mesh" and fragment in error.value.message
 
 
 # --- the template order -----------------------------------------------------------------

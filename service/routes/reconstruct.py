@@ -30,7 +30,7 @@ from service.encode import GLB_TYPE, JSON_OPTIONS, measurement_dicts, pose_dicts
 from service.errors import ApiError, require_finite, validation_api_error
 from service.generate import check_outputs, human_geometries
 from service.gltf import encode_humans, encode_shapes
-from service.meshes import MeshFile, mesh_format, read_mesh
+from service.meshes import MeshFile, MeshLimits, mesh_format, read_mesh
 from service.metrics import FIT_SECONDS, encode_timer
 from service.routes.common import api_errors, glb_response, json_response
 from service.schemas import (
@@ -98,7 +98,8 @@ async def read_input(request: Request, state: ServiceState):
             raise ApiError(422, "invalid_request", "multipart body needs a 'file' part")
         data = await upload.read()
         fmt = mesh_format(upload.filename, upload.content_type)
-        mesh = await run_in_threadpool(read_mesh, data, fmt)
+        limits = MeshLimits(state.settings.max_mesh_vertices, state.settings.max_mesh_faces)
+        mesh = await run_in_threadpool(read_mesh, data, fmt, limits)
         require_finite("uploaded mesh", mesh.vertices)  # 1e39 in an OBJ is inf as float32
         return "mesh", mesh
     raise ApiError(415, "unsupported_media_type",
