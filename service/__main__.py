@@ -12,6 +12,7 @@ from pathlib import Path
 
 import uvicorn
 
+from service.connections import PROTOCOL
 from service.logs import uvicorn_log_config
 from service.settings import Settings
 
@@ -44,9 +45,14 @@ def multiprocess_dir() -> Iterator[Path]:
 def serve(settings: Settings) -> None:
     # JSON lines from uvicorn's own loggers too, in the supervisor of several workers as well;
     # the access line is the middleware's (service/logs.py).
+    # Forwarded headers only from the proxies named: uvicorn's default trusts 127.0.0.1, so a
+    # loopback client could set its own address for the rate limit and the log.
+    proxies = settings.trusted_proxy_list
     uvicorn.run("service.app:app", host=settings.host, port=settings.port,
                 log_level=settings.log_level, workers=settings.workers,
-                log_config=uvicorn_log_config(settings.log_level), access_log=False)
+                log_config=uvicorn_log_config(settings.log_level), access_log=False,
+                http=PROTOCOL, timeout_keep_alive=settings.keep_alive_s,
+                proxy_headers=bool(proxies), forwarded_allow_ips=",".join(proxies) or None)
 
 
 def port_problem(host: str, port: int) -> str | None:

@@ -46,7 +46,8 @@ def create_app(settings: Settings | None = None, load: bool = True) -> FastAPI:
     if settings.api_key_list or settings.rate_limit_per_minute:
         app.add_middleware(AccessControl, keys=settings.api_key_list,
                            per_minute=settings.rate_limit_per_minute,
-                           burst=settings.rate_limit_burst)
+                           burst=settings.rate_limit_burst,
+                           failures_per_minute=settings.auth_failures_per_minute)
     if settings.cors_origin_list:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origin_list,
                            allow_methods=["GET", "POST"],

@@ -46,6 +46,12 @@ BODIES_LIMIT = Gauge("dspp_bodies_in_flight_limit", "The bound of bodies in flig
                      multiprocess_mode="livesum")
 OVERLOADED = Counter("dspp_overloaded_total", "Requests answered 503 after waiting "
                      "DSPP_QUEUE_TIMEOUT_S for room in flight")
+AUTH_FAILURES = Counter("dspp_auth_failures_total", "Requests to the /v1 routes with a missing or "
+                        "wrong API key, by answer (401, or 429 past "
+                        "DSPP_AUTH_FAILURES_PER_MINUTE)", ["status"])
+CONNECTIONS_CLOSED = Counter("dspp_connections_closed_total", "Connections the server closed "
+                             "before a request: no headers within DSPP_HEADER_TIMEOUT_S, or "
+                             "the oldest waiting one past DSPP_MAX_CONNECTIONS", ["reason"])
 # Every worker loads the same bundle and sets 1: "max" shows one series per (bundle, device)
 # across workers, labelled as in a single process (no pid label).
 MODEL_INFO = Gauge("dspp_model_info", "The loaded bundle", ["bundle_id", "device"],

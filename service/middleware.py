@@ -15,7 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import CLIENT_CLOSED, ClientDisconnected, error_response
 from service.logs import REQUEST_ID
-from service.metrics import REQUEST_DURATION
+from service.metrics import AUTH_FAILURES, REQUEST_DURATION
 
 access_log = logging.getLogger("dspp.access")
 
@@ -143,15 +143,19 @@ class RequestBody:
 class AccessControl:
     """API keys (`Authorization: Bearer <key>` or `X-API-Key`) and a token-bucket rate limit per
     key, or per client address without keys, on the /v1 routes; the ops routes (health,
-    readiness, metrics) stay open for probes and scrapers. Buckets live in this process: with
-    several workers each one allows the rate."""
+    readiness, metrics) stay open for probes and scrapers. A missing or wrong key takes a token
+    from its address's bucket of failures (`failures_per_minute`, 10 at once), so guessing keys
+    gets 429 while valid keys are never slowed by it. The client address is the peer's, or what
+    a trusted proxy forwarded (service/__main__.py). Buckets live in this process: with several
+    workers each one allows the rate."""
 
-    MAX_BUCKETS = 10_000  # least recently seen callers are forgotten beyond this
+    FAILURE_BURST = 10
 
-    def __init__(self, app: ASGIApp, keys: list[str], per_minute: float, burst: int):
+    def __init__(self, app: ASGIApp, keys: list[str], per_minute: float, burst: int,
+                 failures_per_minute: float = 10.0):
         self.app, self.keys = app, [key.encode() for key in keys]
-        self.rate, self.burst = per_minute / 60.0, burst
-        self.buckets: OrderedDict[bytes, tuple[float, float]] = OrderedDict()
+        self.requests = TokenBuckets(per_minute, burst)
+        self.failures = TokenBuckets(failures_per_minute, self.FAILURE_BURST)
 
     def _key(self, headers: dict[bytes, bytes]) -> bytes | None:
         auth = headers.get(b"authorization", b"")
@@ -164,7 +168,49 @@ class AccessControl:
                 match = key
         return match
 
-    def _retry_after(self, caller: bytes) -> int:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope["path"].startswith("/v1/"):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        address = (scope.get("client") or ("unknown",))[0].encode()
+        caller = None
+        if self.keys:
+            caller = self._key(headers)
+            if caller is None:
+                wait = self.failures.retry_after(address)
+                AUTH_FAILURES.labels("429" if wait else "401").inc()
+                if wait:
+                    response = error_response(429, "rate_limited", "Too many requests without "
+                                              f"a valid API key; retry in {wait} s.",
+                                              {"Retry-After": str(wait)})
+                else:
+                    response = error_response(401, "unauthorized", "This service needs an API "
+                                              "key: send `Authorization: Bearer <key>` or "
+                                              "`X-API-Key`.", {"WWW-Authenticate": "Bearer"})
+                await response(scope, receive, send)
+                return
+        if self.requests.rate > 0:
+            wait = self.requests.retry_after(caller or address)
+            if wait:
+                response = error_response(429, "rate_limited", "Too many requests: the limit is "
+                                          f"{self.requests.rate * 60:g} a minute; retry in "
+                                          f"{wait} s.", {"Retry-After": str(wait)})
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+class TokenBuckets:
+    """A token bucket per caller: `per_minute` tokens a minute, `burst` at most."""
+
+    MAX_BUCKETS = 10_000  # least recently seen callers are forgotten beyond this
+
+    def __init__(self, per_minute: float, burst: int):
+        self.rate, self.burst = per_minute / 60.0, burst
+        self.buckets: OrderedDict[bytes, tuple[float, float]] = OrderedDict()
+
+    def retry_after(self, caller: bytes) -> int:
         """0 when the caller may go on (a token is taken), else seconds until a token."""
         now = time.monotonic()
         tokens, then = self.buckets.pop(caller, (float(self.burst), now))
@@ -174,28 +220,3 @@ class AccessControl:
         while len(self.buckets) > self.MAX_BUCKETS:
             self.buckets.popitem(last=False)
         return wait
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not scope["path"].startswith("/v1/"):
-            await self.app(scope, receive, send)
-            return
-        headers = dict(scope.get("headers") or [])
-        caller = None
-        if self.keys:
-            caller = self._key(headers)
-            if caller is None:
-                response = error_response(401, "unauthorized", "This service needs an API key: "
-                                          "send `Authorization: Bearer <key>` or `X-API-Key`.",
-                                          {"WWW-Authenticate": "Bearer"})
-                await response(scope, receive, send)
-                return
-        if self.rate > 0:
-            caller = caller or (scope.get("client") or ("unknown",))[0].encode()
-            wait = self._retry_after(caller)
-            if wait:
-                response = error_response(429, "rate_limited", f"Too many requests: the limit "
-                                          f"is {self.rate * 60:g} a minute; retry in {wait} s.",
-                                          {"Retry-After": str(wait)})
-                await response(scope, receive, send)
-                return
-        await self.app(scope, receive, send)

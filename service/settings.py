@@ -21,6 +21,16 @@ def one_per_core() -> int:
     return max(1, min(cores, 4))
 
 
+def below_the_file_limit() -> int:
+    """Open connections a worker keeps at most: its open-file limit less 256 for the bundle,
+    the metrics files and the logs (1,024 here: 768), within 64-16,384."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    soft = 16_640 if soft == resource.RLIM_INFINITY else soft
+    return max(64, min(soft - 256, 16_384))
+
+
 def split_list(value: str) -> list[str]:
     return [part.strip() for part in value.split(",") if part.strip()]
 
@@ -64,6 +74,18 @@ class Settings(BaseSettings):
                                 "hold, else 422")
     body_timeout_s: float = Field(30.0, gt=0, description="a request body must arrive within "
                                   "this time, else 408")
+    header_timeout_s: float = Field(10.0, gt=0, description="a connection must send a "
+                                    "request's headers within this time of opening or of its "
+                                    "last response, else it is closed")
+    keep_alive_s: float = Field(5.0, gt=0, description="an idle keep-alive connection is "
+                                "closed after this time")
+    max_connections: int = Field(default_factory=below_the_file_limit, ge=8, description="open "
+                                 "connections per worker; past it a new one closes the oldest "
+                                 "that is still waiting for headers (default: the open-file "
+                                 "limit less 256)")
+    trusted_proxies: str = Field("", description="comma-separated addresses or networks whose "
+                                 "X-Forwarded-For and X-Forwarded-Proto are believed (\"*\": "
+                                 "any); empty: none, the peer address is the client's")
     require_bundle: bool = Field(False, description="refuse to start (exit 1) when the bundle "
                                  "cannot be read or fails its integrity check")
     api_keys: str = Field("", description="comma-separated keys; when set, the /v1 routes need "
@@ -71,6 +93,9 @@ class Settings(BaseSettings):
     rate_limit_per_minute: float = Field(0.0, ge=0, description="requests a minute per API key "
                                          "(per client address without keys); 0: no limit")
     rate_limit_burst: int = Field(10, ge=1, description="requests allowed at once above the rate")
+    auth_failures_per_minute: float = Field(10.0, gt=0, description="requests with a missing or "
+                                            "wrong API key a minute per client address, 10 at "
+                                            "once; past it 429 (with API keys set)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS; "
                               "empty: CORS off")
 
@@ -92,6 +117,10 @@ class Settings(BaseSettings):
     @property
     def api_key_list(self) -> list[str]:
         return split_list(self.api_keys)
+
+    @property
+    def trusted_proxy_list(self) -> list[str]:
+        return split_list(self.trusted_proxies)
 
     @property
     def cors_origin_list(self) -> list[str]:
