@@ -8,6 +8,9 @@ services:
     image: dspp-humans:latest
     environment:
       DSPP_WORKERS: "2"
+      # Nothing fronts the service here, so no forwarded header is believed; put a reverse
+      # proxy's address here when one does.
+      DSPP_TRUSTED_PROXIES: ""
     ports:
       - "127.0.0.1:8000:8000"
 

@@ -41,6 +41,11 @@ spec:
               value: "1"
             - name: DSPP_TORCH_THREADS
               value: "1"
+            # No proxy is believed by default: the rate limit and the log use the peer
+            # address. Behind an Ingress, name its controller's pod network (for example
+            # "10.244.0.0/16"), so that X-Forwarded-For gives the client's address.
+            - name: DSPP_TRUSTED_PROXIES
+              value: ""
           resources:
             requests:
               cpu: "1"
