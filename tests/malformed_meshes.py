@@ -10,7 +10,6 @@ import struct
 
 import numpy as np
 import trimesh
-
 from mesh_files import FACES, VERTICES, Builder, embedded_gltf, glb, plain_glb
 
 NASTY_VALUES = [-1, -12, -2**31, -1_000_000, 0, 1, 3, 4, 7, 252, 2**31 - 1, 2**32, 2**40, 2**63,

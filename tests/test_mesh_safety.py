@@ -12,8 +12,8 @@ import httpx
 import pytest
 from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
-
 from malformed_meshes import NAMED_CASES, base_files, mutate, ply_declaring, stl_declaring
+
 from service.meshes import MeshError, MeshFile, MeshLimits, read_mesh
 
 BASES = base_files()
@@ -122,14 +122,13 @@ def test_over_5000_generated_malformed_files_are_read_or_refused():
 
 @pytest.mark.slow
 def test_a_real_service_answers_every_malformed_upload_without_a_5xx_or_a_crash(tmp_path):
-    from servers import service, wait_until
-    from test_hardening import DEFAULT_BUNDLE
+    from servers import ROOT, service, wait_until
 
     rng = random.Random(28)
     uploads = [(name, fmt, data) for name, (data, fmt, _) in NAMED_CASES.items()]
     uploads += [(f"generated {i}", fmt, mutate(fmt, data, rng))
                 for i, (fmt, data) in enumerate(rng.choices(BASES, k=400))]
-    with service(tmp_path, 2, DEFAULT_BUNDLE) as server:
+    with service(tmp_path, 2, ROOT / "checkpoints" / "default") as server:
         wait_until(lambda: httpx.get(f"{server.url}/readyz", timeout=5).status_code == 200,
                    180, "ready", server.log)
         statuses: dict[int, int] = {}

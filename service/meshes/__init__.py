@@ -42,7 +42,10 @@ def mesh_format(filename: str | None, content_type: str | None) -> str:
     return fmt
 
 
-def read_mesh(data: bytes, fmt: str, limits: MeshLimits = MeshLimits()) -> MeshFile:
+DEFAULT_LIMITS = MeshLimits()
+
+
+def read_mesh(data: bytes, fmt: str, limits: MeshLimits = DEFAULT_LIMITS) -> MeshFile:
     """The file's triangles, all meshes of its scene merged, in its own axes and units."""
     if fmt in ("glb", "gltf"):
         mesh = GltfReader(data, fmt, limits).mesh()
