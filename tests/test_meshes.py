@@ -255,3 +255,38 @@ def test_a_posed_skin_reads_its_bind_pose_or_as_shown_when_quantised():
     right = VERTICES[:, 0] >= 0
     expected[right] = VERTICES[right] @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
     np.testing.assert_allclose(mesh.vertices, expected, atol=1e-4)
+
+
+def flip_diagonals(faces: np.ndarray, count: int) -> np.ndarray:
+    """The faces with `count` disjoint pairs of edge-sharing triangles re-split along their
+    quad's other diagonal, as another tool's triangulation of the same quads would be."""
+    faces, used = faces.copy(), set()
+    flipped = 0
+    for i in range(len(faces)):
+        if flipped == count:
+            break
+        for j in range(i + 1, len(faces)):
+            shared = set(faces[i]) & set(faces[j])
+            if len(shared) == 2 and not {i, j} & used:
+                a = next(v for v in faces[i] if v not in shared)
+                d = next(v for v in faces[j] if v not in shared)
+                at = list(faces[i]).index(a)
+                b, c = faces[i][(at + 1) % 3], faces[i][(at + 2) % 3]  # a, b, c as stored
+                faces[i], faces[j] = [a, b, d], [a, d, c]
+                used |= {i, j}
+                flipped += 1
+                break
+    return faces
+
+
+def test_the_template_is_recognised_whatever_diagonal_splits_its_quads():
+    other_split = flip_diagonals(FACES, 6)
+    assert not same_faces(other_split, FACES)
+    mesh = read_mesh(plain_glb(faces=other_split), "glb")
+    np.testing.assert_allclose(mesh.template_order(FACES), VERTICES, atol=1e-6)
+    assert mesh.flipped_diagonals == 6
+    assert read_mesh(plain_glb(), "glb").template_order(FACES) is not None
+    # a changed vertex in one face is another topology, not another diagonal
+    broken = other_split.copy()
+    broken[0, 0] = (broken[0, 0] + 7) % len(VERTICES)
+    assert read_mesh(plain_glb(faces=broken), "glb").template_order(FACES) is None
