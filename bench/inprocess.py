@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/inprocess.py [--bundle checkpoints/default] [--repeats 200]
 
-Calls service/generate.py (the routes' work, without HTTP or batching) directly, one torch thread as the service runs, seeds varying;
+Calls service/generate.py and service/reconstruct.py (the routes' work, without HTTP or
+batching) directly, one torch thread as the service runs, seeds varying;
 prints the median wall time and the median CPU time of the thread (steadier than wall time on a
 shared machine, whose other tenants' work shows as steal and waiting, not as our CPU time).
 To compare two checkouts on a busy machine, run this file against each in turn
@@ -20,7 +21,7 @@ import torch
 sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
 
 from service.generate import SampleJob, run_sample
-from service.routes.reconstruct import reconstruct_shape
+from service.reconstruct import reconstruct_shape
 from service.settings import Settings
 from service.state import ServiceState
 
@@ -61,7 +62,7 @@ def main() -> int:
     shape = state.humans.decode_shapes(state.humans.shape_codes_from_seeds([1]))
     vertices = shape.rest_vertices[0].numpy()
     row["reconstruct shape json"] = median_ms(
-        lambda i: reconstruct_shape(state, vertices, "json"), args.repeats)
+        lambda i: reconstruct_shape(state.humans, state.glb, vertices, "json"), args.repeats)
     print(f"{torch.__version__}, {args.repeats} requests each; median ms, wall / CPU: "
           + ", ".join(f"{name} {wall:.2f} / {cpu:.2f}" for name, (wall, cpu) in row.items()))
     return 0

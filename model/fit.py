@@ -31,6 +31,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from model.errors import FitError
 from model.humans import HumanModel
 from model.rotations import (
     axis_angle_to_matrix,
@@ -60,14 +61,6 @@ def cpu_clock() -> float:
     and left the fit at its coarse stages). It does not count torch's intra-op threads: the
     service runs one (DSPP_TORCH_THREADS=1)."""
     return time.thread_time()
-
-
-class FitError(ValueError):
-    """A surface that cannot be fitted; `code` names the reason for the service."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
 
 
 @dataclass

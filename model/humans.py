@@ -23,6 +23,7 @@ import torch
 
 from model import plausibility
 from model.bundle import Bundle
+from model.errors import CategoryError
 from model.measure import BodyMeasure
 from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
@@ -64,10 +65,6 @@ class Shapes:
 class Poses:
     codes: torch.Tensor  # (B, pose_latent)
     quats: torch.Tensor  # (B, C, 4) unit quaternions (w, x, y, z), w >= 0
-
-
-class CategoryError(ValueError):
-    """A pose category the bundle does not know, or categories asked of a bundle without them."""
 
 
 @dataclass

@@ -1,4 +1,6 @@
-"""The JSON error object of the API, {"error": {"code", "message", "errors"?}}, and its handlers.
+"""The JSON error object of the API, {"error": {"code", "message", "errors"?}}, and its handlers:
+the one map from domain errors (model/errors.py, service/meshes.py's MeshError, service/limits.py's
+Overloaded) to HTTP answers.
 
 Messages are ours: library exception text and local paths never reach a client (they go to the
 log). A request with several validation problems gets them all in `errors`, beside the first
@@ -11,7 +13,9 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service import generate
+from model.errors import DomainError
+from service import checks
+from service.limits import Overloaded
 from service.meshes import MeshError
 
 CLIENT_CLOSED = 499  # nginx's code for "client closed the request": logged, never sent
@@ -81,13 +85,25 @@ def describe_validation_error(error: RequestValidationError | ValidationError) -
     return validation_api_error(error).message
 
 
+# Domain error codes answered with another status than 422 (Unprocessable Content).
+DOMAIN_STATUS = {"unsupported_media_type": 415, "overloaded": 503}
+
+
+def domain_api_error(error: DomainError | MeshError | Overloaded) -> ApiError:
+    """A domain error as its HTTP answer."""
+    if isinstance(error, Overloaded):
+        return ApiError(503, "overloaded", str(error),
+                        headers={"Retry-After": str(error.retry_after_s)})
+    return ApiError(DOMAIN_STATUS.get(error.code, 422), error.code, error.message)
+
+
 def require_finite(what: str, *arrays) -> None:
-    """422 `out_of_range` when a network output (torch or numpy) is not finite in float32
-    (`service.generate.require_finite`, answered for the routes that call it directly)."""
+    """`service.checks.require_finite` raising its HTTP answer (ApiError 422 `out_of_range`;
+    tests/test_hardening.py checks the fast path through it)."""
     try:
-        generate.require_finite(what, *arrays)
-    except generate.OutOfRange as error:
-        raise ApiError(422, "out_of_range", str(error)) from None
+        checks.require_finite(what, *arrays)
+    except DomainError as error:
+        raise domain_api_error(error) from None
 
 
 STATUS_CODES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
@@ -102,10 +118,12 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(error.status, error.code, error.message, error.headers,
                               error.errors)
 
-    @app.exception_handler(MeshError)
-    async def mesh_error(_: Request, error: MeshError):
-        status = 415 if error.code == "unsupported_media_type" else 422
-        return error_response(status, error.code, error.message)
+    async def domain_error(_: Request, error: DomainError | MeshError | Overloaded):
+        api = domain_api_error(error)
+        return error_response(api.status, api.code, api.message, api.headers)
+
+    for domain in (DomainError, MeshError, Overloaded):
+        app.add_exception_handler(domain, domain_error)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, error: RequestValidationError):

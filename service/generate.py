@@ -11,11 +11,12 @@ whatever other jobs shared its batch.
 import secrets
 from dataclasses import dataclass, field
 
-import numpy as np
 import orjson
 import torch
 
+from model.errors import InvalidLatent
 from model.humans import HumanModel, Poses, Shapes, interpolate_codes
+from service.checks import require_finite
 from service.encode import (
     GLB_TYPE,
     JSON_OPTIONS,
@@ -33,35 +34,6 @@ from service.gltf import (
     encode_shapes,
 )
 from service.metrics import BATCH_SIZE, encode_timer
-
-
-class OutOfRange(ValueError):
-    """A network output that is not finite in float32 (inputs far outside the training data,
-    such as latents of 1e38): the input's fault, answered 422 `out_of_range`."""
-
-    def __init__(self, what: str):
-        super().__init__(f"The {what} overflows float32 inside the networks; send values on the "
-                         "scale of the data (latents of a few units, vertices in metres).")
-
-
-class InvalidLatent(ValueError):
-    """A latent code of the wrong size (422 `invalid_latent`)."""
-
-
-def require_finite(what: str, *arrays) -> None:
-    """OutOfRange unless every array (torch or numpy) is finite in float32."""
-    for array in arrays:
-        if array is None:
-            continue
-        if isinstance(array, torch.Tensor) and array.device.type != "cpu":
-            finite = array.numel() == 0 or bool(torch.isfinite(array.detach().abs().amax()))
-        elif isinstance(array, torch.Tensor):  # numpy: a tenth of torch's cost for a pose
-            finite = bool(np.isfinite(array.detach().numpy()).all())
-        else:
-            with np.errstate(over="ignore", invalid="ignore"):
-                finite = bool(np.isfinite(np.asarray(array, dtype=np.float32)).all())
-        if not finite:
-            raise OutOfRange(what)
 
 
 @dataclass(frozen=True)

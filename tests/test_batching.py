@@ -15,8 +15,8 @@ from fastapi.testclient import TestClient
 from prometheus_client import REGISTRY
 
 from model.bundle import load_bundle
+from model.errors import OutOfRange
 from model.humans import ROWS, HumanModel
-from service import generate
 from service.app import create_app
 from service.batching import Batcher
 from service.generate import SampleJob, draw, encode, run_sample
@@ -110,11 +110,11 @@ def test_a_failing_batch_fails_its_requests_and_the_batcher_goes_on(model, monke
     batcher = Batcher(humans, glb)
 
     def broken(humans, batch):
-        raise generate.OutOfRange("shape")
+        raise OutOfRange("shape")
 
     async def scenario():
         monkeypatch.setattr("service.batching.draw", broken)
-        with pytest.raises(generate.OutOfRange):
+        with pytest.raises(OutOfRange):
             await batcher.run(SampleJob(what="shape", seed=1))
         monkeypatch.setattr("service.batching.draw", draw)
         return await batcher.run(SampleJob(what="shape", fmt="json", seed=1))

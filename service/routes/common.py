@@ -1,18 +1,16 @@
-"""What the routes share: turning `service.generate` outputs and errors into HTTP."""
+"""What the routes share: turning `service.generate` outputs into HTTP responses, and
+cancelling work whose client hung up (errors: service/errors.py's handlers)."""
 
 import asyncio
 import gzip
-from collections.abc import Coroutine, Iterator
-from contextlib import contextmanager
+from collections.abc import Coroutine
 from typing import Any, TypeVar
 
 from fastapi import Request, Response
 
-from model.humans import CategoryError
 from service.encode import GLB_TYPE, JSON_TYPE
-from service.errors import ApiError, ClientDisconnected
-from service.generate import InvalidLatent, OutOfRange, Output
-from service.limits import Overloaded
+from service.errors import ClientDisconnected
+from service.generate import Output
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
 # Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
@@ -47,26 +45,11 @@ def glb_response(body: bytes, name: str) -> Response:
                     headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
 
 
-def output_response(output: Output, request: Request) -> Response:
+def output_response(output: Output, request: Request | None = None) -> Response:
+    """The work's bytes; JSON gzipped when `request` accepts it."""
     if output.media_type == JSON_TYPE:
         return json_response(output.body, request)
     return glb_response(output.body, output.filename)
-
-
-@contextmanager
-def api_errors() -> Iterator[None]:
-    """The domain errors of generation as their HTTP answers."""
-    try:
-        yield
-    except CategoryError as error:
-        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
-    except OutOfRange as error:
-        raise ApiError(422, "out_of_range", str(error)) from None
-    except InvalidLatent as error:
-        raise ApiError(422, "invalid_latent", str(error)) from None
-    except Overloaded as error:
-        raise ApiError(503, "overloaded", str(error),
-                       headers={"Retry-After": str(error.retry_after_s)}) from None
 
 
 async def _disconnected(request: Request) -> None:

@@ -4,11 +4,11 @@ import asyncio
 
 from fastapi import APIRouter, Depends, Request, Response
 
+from service.checks import check_categories
 from service.encode import GLB_TYPE
 from service.errors import ApiError
 from service.generate import InterpolateJob, Output, run_interpolate
-from service.routes.common import api_errors, output_response, unless_disconnected
-from service.routes.sample import check_categories
+from service.routes.common import output_response, unless_disconnected
 from service.schemas import (
     POST_ERRORS,
     Endpoint,
@@ -45,13 +45,12 @@ async def interpolate(body: InterpolateRequest, request: Request,
     if body.what == "human" and (body.start.latent is not None or body.end.latent is not None):
         raise ApiError(422, "invalid_request", "what=human interpolates between seeds; give "
                        "latents with what=shape or what=pose.")
-    check_categories(state.humans, body)
     names = category_list(body.pose_category)
+    check_categories(state.humans, body.what, names)
     job = InterpolateJob(body.what, endpoint(body.start), endpoint(body.end), body.steps,
                          body.method, body.format, body.truncation,
                          None if names is None else tuple(names))
-    with api_errors():
-        output = await unless_disconnected(request, interpolate_within_bound(state, job))
+    output = await unless_disconnected(request, interpolate_within_bound(state, job))
     return output_response(output, request)
 
 

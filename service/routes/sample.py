@@ -4,12 +4,12 @@ the work itself is service/generate.py."""
 
 from fastapi import APIRouter, Depends, Request, Response
 
-from model.humans import HumanModel
+from service.checks import check_categories
 from service.encode import GLB_TYPE, JSON_TYPE, choose_format
 from service.errors import ApiError
 from service.generate import Output, SampleJob
 from service.gltf import GlbOptions
-from service.routes.common import api_errors, output_response, unless_disconnected
+from service.routes.common import output_response, unless_disconnected
 from service.schemas import (
     POST_ERRORS,
     SampleRequest,
@@ -28,15 +28,6 @@ RESPONSES = {
           "description": "GLB (one scene, humans side by side) or JSON samples"},
     **error_responses(406, *POST_ERRORS),
 }
-
-
-def check_categories(humans: HumanModel, body) -> None:
-    """Reject a bad pose_category before any work (and before a shape-only request ignores it)."""
-    names = category_list(body.pose_category)
-    if names and body.what == "shape":
-        raise ApiError(422, "invalid_request", "pose_category applies to what=human or pose.")
-    with api_errors():
-        humans.resolve_categories(names)
 
 
 def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
@@ -62,13 +53,12 @@ async def sample(body: SampleRequest, request: Request,
     Retry-After.
     """
     default = "json" if body.what == "pose" else "glb"
-    check_categories(state.humans, body)
+    check_categories(state.humans, body.what, category_list(body.pose_category))
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
         raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
     job = sample_job(body, fmt)
-    with api_errors():
-        output = await unless_disconnected(request, generate(state, job))
+    output = await unless_disconnected(request, generate(state, job))
     return output_response(output, request)
 
 
