@@ -17,7 +17,8 @@ import collections
 from concurrent.futures import ThreadPoolExecutor
 
 from model.humans import HumanModel
-from service.generate import Drawn, Output, SampleJob, draw, encode
+from service.formats import Output
+from service.generate import Drawn, SampleJob, draw, encode
 from service.gltf import GlbTemplate
 from service.metrics import BATCH_REQUESTS
 

@@ -1,4 +1,5 @@
-"""JSON encoding of samples (orjson, numpy arrays serialised natively)."""
+"""JSON encoding of samples (orjson, numpy arrays serialised natively), and the media types
+(the formats themselves: service/formats.py)."""
 
 import numpy as np
 import orjson
@@ -44,21 +45,3 @@ def samples_document(model_id: str, seeds: list[int | None], latents: dict[str, 
 
 GLB_TYPE, JSON_TYPE = "model/gltf-binary", "application/json"
 
-
-def choose_format(requested: str | None, accept: str | None, default: str) -> str | None:
-    """The explicit `format`, else the Accept header, else `default`; None if Accept admits
-    neither GLB nor JSON."""
-    if requested:
-        return requested
-    if not accept:
-        return default
-    types = [part.split(";")[0].strip().lower() for part in accept.split(",")]
-    if GLB_TYPE in types and JSON_TYPE in types:
-        return default
-    if GLB_TYPE in types:
-        return "glb"
-    if JSON_TYPE in types:
-        return "json"
-    if any(t in ("*/*", "model/*", "application/*") for t in types):
-        return default
-    return None

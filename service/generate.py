@@ -11,36 +11,14 @@ whatever other jobs shared its batch.
 import secrets
 from dataclasses import dataclass, field
 
-import orjson
 import torch
 
 from model.errors import InvalidLatent
 from model.humans import HumanModel, Poses, Shapes, interpolate_codes
 from service.checks import require_finite
-from service.encode import (
-    GLB_TYPE,
-    JSON_OPTIONS,
-    JSON_TYPE,
-    measurement_dicts,
-    pose_dicts,
-    samples_document,
-)
-from service.gltf import (
-    GlbOptions,
-    GlbTemplate,
-    HumanGeometry,
-    encode_humans,
-    encode_morph_sequence,
-    encode_shapes,
-)
+from service.formats import FORMATS, Output, Samples, Sequence
+from service.gltf import GlbOptions, GlbTemplate
 from service.metrics import BATCH_SIZE, encode_timer
-
-
-@dataclass(frozen=True)
-class Output:
-    body: bytes
-    media_type: str
-    filename: str | None = None  # GLB downloads: Content-Disposition, without ".glb"
 
 
 @dataclass(frozen=True)
@@ -128,17 +106,6 @@ def check_outputs(shapes: Shapes | None, poses: Poses | None) -> None:
         require_finite("pose", poses.codes, poses.quats)
 
 
-def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGeometry]:
-    measurements = measurement_dicts(shapes.measurements)
-    count = len(seeds)
-    rest = shapes.rest_vertices.expand(count, -1, -1).cpu().numpy()
-    heads = shapes.bone_heads.expand(count, -1, -1).cpu().numpy()
-    quats = None if poses is None else poses.quats.cpu().numpy()
-    return [HumanGeometry(rest[i], heads[i], None if quats is None else quats[i],
-                          {"seed": seed, "measurements": measurements[min(i, len(measurements) - 1)]})
-            for i, seed in enumerate(seeds)]
-
-
 @torch.inference_mode()  # cheaper per tensor operation than no_grad
 def encode(humans: HumanModel, glb: GlbTemplate, job: SampleJob, drawn: Drawn) -> Output:
     """One job's bytes from its share of a batch."""
@@ -148,32 +115,11 @@ def encode(humans: HumanModel, glb: GlbTemplate, job: SampleJob, drawn: Drawn) -
         shapes = humans.mean_shape
     check_outputs(shapes, poses)
     name = f"{job.what}-{job.seed}" + (f"-x{job.count}" if job.count > 1 else "")
-    if job.fmt == "glb":
-        with encode_timer("glb"):
-            if job.what == "shape":
-                data = encode_shapes(glb, human_geometries(shapes, None, seeds), job.options)
-            else:
-                data = encode_humans(glb, human_geometries(shapes, poses, seeds), job.options)
-        return Output(data, GLB_TYPE, name)
-
-    with encode_timer("json"):
-        latents = {}
-        if job.what in ("human", "shape"):
-            latents["shape"] = shapes.codes
-        if poses is not None:
-            latents["pose"] = poses.codes
-        vertices = None
-        if job.what == "shape":
-            vertices = shapes.rest_vertices
-        elif job.what == "human" or with_body:
-            vertices = humans.pose_vertices(shapes, poses)
-            require_finite("posed body", vertices)
-        document = samples_document(
-            humans.bundle.bundle_id, seeds, latents, vertices=vertices,
-            poses=None if poses is None else pose_dicts(poses.quats, humans.joints),
-            measurements=None if shapes is None or with_body else
-            measurement_dicts(shapes.measurements))
-    return Output(document, JSON_TYPE)
+    fmt = FORMATS[job.fmt]
+    with encode_timer(job.fmt):
+        data = fmt.samples(humans, glb, Samples(job.what, seeds, shapes, poses, with_body,
+                                                job.options))
+    return fmt.output(data, name)
 
 
 def run_sample(humans: HumanModel, glb: GlbTemplate, job: SampleJob) -> Output:
@@ -234,25 +180,8 @@ def run_interpolate(humans: HumanModel, glb: GlbTemplate, job: InterpolateJob) -
     else:
         frames = humans.pose_vertices(shapes, poses)
         require_finite("posed body", frames)
-    if job.fmt == "glb":
-        with encode_timer("glb"):
-            data = encode_morph_sequence(glb, frames.cpu().numpy(), {
-                "what": job.what, "steps": job.steps, "method": job.method})
-        return Output(data, GLB_TYPE, f"interpolate-{job.what}")
-    with encode_timer("json"):
-        frame_docs = []
-        pose_docs = None if poses is None else pose_dicts(poses.quats, humans.joints)
-        measures = measurement_dicts(shapes.measurements) if "shape" in codes else None
-        vertices = frames.cpu().numpy()
-        for i in range(job.steps):
-            frame = {"t": i / (job.steps - 1),
-                     "latent": {d: c[i].cpu().numpy() for d, c in codes.items()},
-                     "vertices": vertices[i]}
-            if pose_docs is not None:
-                frame["pose"] = pose_docs[i]
-            if measures is not None:
-                frame["measurements"] = measures[i]
-            frame_docs.append(frame)
-        return Output(orjson.dumps({"model": humans.bundle.bundle_id, "what": job.what,
-                                    "method": job.method, "frames": frame_docs},
-                                   option=JSON_OPTIONS), JSON_TYPE)
+    fmt = FORMATS[job.fmt]
+    with encode_timer(job.fmt):
+        data = fmt.sequence(humans, glb, Sequence(job.what, job.method, codes, shapes, poses,
+                                                  frames))
+    return fmt.output(data, f"interpolate-{job.what}")

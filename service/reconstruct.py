@@ -19,9 +19,10 @@ from model.errors import DomainError, FitError
 from model.fit import FitResult, Fitter, Placement, detect_placement, to_anny_axes
 from model.humans import HumanModel, Poses
 from service.checks import require_finite
-from service.encode import GLB_TYPE, JSON_OPTIONS, JSON_TYPE, measurement_dicts, pose_dicts
-from service.generate import Output, check_outputs, human_geometries
-from service.gltf import GlbTemplate, encode_humans, encode_shapes
+from service.encode import JSON_OPTIONS, pose_dicts
+from service.formats import FORMATS, JSON, Output, Reconstruction
+from service.generate import check_outputs
+from service.gltf import GlbTemplate
 from service.meshes import MeshFile
 from service.metrics import FIT_SECONDS, encode_timer
 
@@ -112,21 +113,8 @@ def reconstruct_shape(humans: HumanModel, glb: GlbTemplate, vertices: np.ndarray
     check_outputs(shapes, None)
     require_finite("reconstruction error", *errors.values())
     error = {k: round(float(v[0]), 4) for k, v in errors.items()}
-    if fmt == "glb":
-        with encode_timer("glb"):
-            geometry = human_geometries(shapes, None, [None])
-            geometry[0].extras.update({"reconstruction_error": error, "method": "template",
-                                       **placement_fields(placement)})
-            return Output(encode_shapes(glb, geometry), GLB_TYPE, "reconstruction")
-    with encode_timer("json"):
-        return Output(orjson.dumps({
-            "model": humans.bundle.bundle_id, "what": "shape", "method": "template",
-            **placement_fields(placement),
-            "latent": shapes.codes[0].cpu().numpy(),
-            "vertices": shapes.rest_vertices[0].cpu().numpy(),
-            "measurements": measurement_dicts(shapes.measurements)[0],
-            "error": error, "seconds": round(time.perf_counter() - start, 4)},
-            option=JSON_OPTIONS), JSON_TYPE)
+    return reconstruction_output(humans, glb, fmt, Reconstruction(
+        "template", shapes, error, placement_fields(placement), start))
 
 
 @torch.inference_mode()
@@ -142,25 +130,16 @@ def fitted_output(humans: HumanModel, glb: GlbTemplate, result: FitResult,
            "seconds": round(result.wall_seconds, 4), "timed_out": result.timed_out,
            "rounds": result.rounds, "heading_deg": round(result.heading_deg, 3),
            "translation_m": result.translation.round(5)}
-    if fmt == "glb":
-        with encode_timer("glb"):
-            geometry = human_geometries(shapes, poses, [None])
-            geometry[0].extras.update({"fit_error": error, "method": "fit", "fit": fit,
-                                       **placement_fields(placement)})
-            encode = encode_shapes if poses is None else encode_humans
-            return Output(encode(glb, geometry), GLB_TYPE, "reconstruction")
-    with encode_timer("json"):
-        return Output(orjson.dumps({
-            "model": humans.bundle.bundle_id, "what": "shape", "method": "fit",
-            **placement_fields(placement),
-            "latent": shapes.codes[0].cpu().numpy(),
-            "pose_latent": None if poses is None else poses.codes[0].cpu().numpy(),
-            "vertices": shapes.rest_vertices[0].cpu().numpy(),
-            "posed_vertices": result.posed_vertices[0].cpu().numpy(),
-            "pose": None if poses is None else pose_dicts(poses.quats, humans.joints)[0],
-            "measurements": measurement_dicts(shapes.measurements)[0],
-            "error": error, "fit": fit, "seconds": round(time.perf_counter() - start, 4)},
-            option=JSON_OPTIONS), JSON_TYPE)
+    return reconstruction_output(humans, glb, fmt, Reconstruction(
+        "fit", shapes, error, placement_fields(placement), start, poses,
+        result.posed_vertices, fit))
+
+
+def reconstruction_output(humans: HumanModel, glb: GlbTemplate, fmt: str,
+                          reconstruction: Reconstruction) -> Output:
+    with encode_timer(fmt):
+        body = FORMATS[fmt].reconstruction(humans, glb, reconstruction)
+    return FORMATS[fmt].output(body, "reconstruction")
 
 
 @torch.inference_mode()
@@ -171,13 +150,13 @@ def reconstruct_pose(humans: HumanModel, quats: np.ndarray) -> Output:
     require_finite("reconstruction error", degrees)
     degrees = degrees[0].cpu().numpy()
     with encode_timer("json"):
-        return Output(orjson.dumps({
+        return JSON.output(orjson.dumps({
             "model": humans.bundle.bundle_id, "what": "pose",
             "latent": poses.codes[0].cpu().numpy(),
             "pose": pose_dicts(poses.quats, humans.joints)[0],
             "error": {"mean_deg": round(float(degrees.mean()), 4),
                       "max_deg": round(float(degrees.max()), 4),
                       "per_joint_deg": dict(zip(humans.joints, degrees.round(4).tolist(),
-                                                strict=True))}}, option=JSON_OPTIONS), JSON_TYPE)
+                                                strict=True))}}, option=JSON_OPTIONS), "reconstruction")
 
 

@@ -8,6 +8,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_valida
 from pydantic_core import PydanticCustomError
 
 from service.errors import ApiError
+from service.formats import FORMATS
 
 FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
 # 2**53 - 1: the largest integer every JSON parser holds exactly (JavaScript's doubles, and the
@@ -36,7 +37,7 @@ Integer = Annotated[int, Field(strict=False), BeforeValidator(_no_text_or_bool)]
 Seed = Annotated[int, Field(strict=False, ge=0, le=REQUEST_SEED_MAX,
                             description="non-negative integer"),
                  BeforeValidator(_no_text_or_bool)]
-Format = Literal["glb", "json"]
+Format = Literal[tuple(FORMATS)]  # "glb", "json": the registry's names
 CategoryName = Annotated[str, Field(min_length=1, max_length=64)]
 PoseCategory = Annotated[
     CategoryName | Annotated[list[CategoryName], Field(min_length=1, max_length=32)] | None,

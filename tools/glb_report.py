@@ -25,7 +25,7 @@ from model.bundle import load_bundle
 from model.humans import HumanModel
 from model.rig import Rig
 from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate
-from service.generate import human_geometries
+from service.formats import human_geometries
 from service.gltf import (
     COMPRESSIONS,
     GlbOptions,

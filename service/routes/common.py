@@ -8,9 +8,9 @@ from typing import Any, TypeVar
 
 from fastapi import Request, Response
 
-from service.encode import GLB_TYPE, JSON_TYPE
+from service.encode import JSON_TYPE
 from service.errors import ClientDisconnected
-from service.generate import Output
+from service.formats import Output
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
 # Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
@@ -40,16 +40,13 @@ def json_response(body: bytes, request: Request | None = None, headers: dict | N
     return Response(body, media_type=JSON_TYPE, headers=headers)
 
 
-def glb_response(body: bytes, name: str) -> Response:
-    return Response(body, media_type=GLB_TYPE,
-                    headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
-
-
 def output_response(output: Output, request: Request | None = None) -> Response:
-    """The work's bytes; JSON gzipped when `request` accepts it."""
-    if output.media_type == JSON_TYPE:
+    """The work's bytes: a download (Content-Disposition) or inline JSON, gzipped when
+    `request` accepts it."""
+    if output.filename is None:
         return json_response(output.body, request)
-    return glb_response(output.body, output.filename)
+    return Response(output.body, media_type=output.media_type, headers={
+        "Content-Disposition": f'attachment; filename="{output.filename}"'})
 
 
 async def _disconnected(request: Request) -> None:

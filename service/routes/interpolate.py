@@ -7,7 +7,8 @@ from fastapi import APIRouter, Depends, Request, Response
 from service.checks import check_categories
 from service.encode import GLB_TYPE
 from service.errors import ApiError
-from service.generate import InterpolateJob, Output, run_interpolate
+from service.formats import Output
+from service.generate import InterpolateJob, run_interpolate
 from service.routes.common import output_response, unless_disconnected
 from service.schemas import (
     POST_ERRORS,

@@ -21,6 +21,7 @@ from service.reconstruct import (  # noqa: F401 (pose_quaternions: tests/test_ha
 from service.routes.common import output_response
 from service.schemas import (
     POST_ERRORS,
+    Format,
     PoseInput,
     PoseReconstruction,
     ReconstructJson,
@@ -85,7 +86,7 @@ async def read_input(request: Request, state: ServiceState):
              response_class=Response)
 async def reconstruct(
     request: Request, state: ReadyState,
-    format: Annotated[Literal["json", "glb"], Query()] = "json",
+    format: Annotated[Format, Query()] = "json",
     up: Annotated[Literal["y", "z"] | None, Query(
         description="up axis of an uploaded mesh; detected from the body (its long axis) "
                     "when absent")] = None,

@@ -5,9 +5,10 @@ the work itself is service/generate.py."""
 from fastapi import APIRouter, Depends, Request, Response
 
 from service.checks import check_categories
-from service.encode import GLB_TYPE, JSON_TYPE, choose_format
+from service.encode import GLB_TYPE
 from service.errors import ApiError
-from service.generate import Output, SampleJob
+from service.formats import Output, choose_format, media_types
+from service.generate import SampleJob
 from service.gltf import GlbOptions
 from service.routes.common import output_response, unless_disconnected
 from service.schemas import (
@@ -56,7 +57,7 @@ async def sample(body: SampleRequest, request: Request,
     check_categories(state.humans, body.what, category_list(body.pose_category))
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
-        raise ApiError(406, "not_acceptable", f"Accept must admit {GLB_TYPE} or {JSON_TYPE}.")
+        raise ApiError(406, "not_acceptable", f"Accept must admit {media_types()}.")
     job = sample_job(body, fmt)
     output = await unless_disconnected(request, generate(state, job))
     return output_response(output, request)

@@ -1,0 +1,218 @@
+"""The output formats, one registry: each format's media type, download name and encoders.
+Adding a format (VRM, say) is one more `OutputFormat` in `FORMATS`; the request schemas, content
+negotiation, /v1/sample, /v1/interpolate and /v1/reconstruct read them from here.
+
+Encoders get the network outputs already checked finite (service/generate.py) and return bytes.
+A pose reconstruction (no body) is JSON whatever the format.
+"""
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import orjson
+import torch
+
+from model.humans import HumanModel, Poses, Shapes
+from service.checks import require_finite
+from service.encode import (
+    GLB_TYPE,
+    JSON_OPTIONS,
+    JSON_TYPE,
+    measurement_dicts,
+    pose_dicts,
+    samples_document,
+)
+from service.gltf import (
+    GlbOptions,
+    GlbTemplate,
+    HumanGeometry,
+    encode_humans,
+    encode_morph_sequence,
+    encode_shapes,
+)
+
+
+@dataclass(frozen=True)
+class Output:
+    body: bytes
+    media_type: str
+    filename: str | None = None  # a download's Content-Disposition name; None: inline JSON
+
+
+@dataclass(frozen=True)
+class Samples:
+    """What one sample job encodes: `shapes` (the mean body for poses shown on a body), `poses`
+    (None for shapes), sample i from seed i."""
+
+    what: str
+    seeds: list[int]
+    shapes: Shapes | None
+    poses: Poses | None
+    with_body: bool = False
+    options: GlbOptions = field(default_factory=GlbOptions)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """Interpolation frames: `frames` (T, V, 3) vertices, `codes` per domain (T, latent)."""
+
+    what: str
+    method: str
+    codes: dict[str, torch.Tensor]
+    shapes: Shapes
+    poses: Poses | None
+    frames: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A reconstructed shape: by the template encoder (`method` "template") or by the fit
+    ("fit": `fit` statistics, and `poses` and `posed_vertices` when it fitted a pose)."""
+
+    method: str
+    shapes: Shapes
+    error: dict
+    placement: dict
+    start: float  # time.perf_counter() at the request's start: JSON reports the seconds
+    poses: Poses | None = None
+    posed_vertices: torch.Tensor | None = None
+    fit: dict | None = None
+
+
+@dataclass(frozen=True)
+class OutputFormat:
+    media_type: str
+    extension: str | None  # a download's file extension; None: an inline JSON body
+    samples: Callable[[HumanModel, GlbTemplate, Samples], bytes]
+    sequence: Callable[[HumanModel, GlbTemplate, Sequence], bytes]
+    reconstruction: Callable[[HumanModel, GlbTemplate, Reconstruction], bytes]
+
+    def output(self, body: bytes, name: str) -> Output:
+        filename = None if self.extension is None else name + self.extension
+        return Output(body, self.media_type, filename)
+
+
+def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGeometry]:
+    measurements = measurement_dicts(shapes.measurements)
+    count = len(seeds)
+    rest = shapes.rest_vertices.expand(count, -1, -1).cpu().numpy()
+    heads = shapes.bone_heads.expand(count, -1, -1).cpu().numpy()
+    quats = None if poses is None else poses.quats.cpu().numpy()
+    return [HumanGeometry(rest[i], heads[i], None if quats is None else quats[i],
+                          {"seed": seed, "measurements": measurements[min(i, len(measurements) - 1)]})
+            for i, seed in enumerate(seeds)]
+
+
+# ---- GLB ----------------------------------------------------------------------------------
+
+def glb_samples(humans: HumanModel, glb: GlbTemplate, job: Samples) -> bytes:
+    if job.what == "shape":
+        return encode_shapes(glb, human_geometries(job.shapes, None, job.seeds), job.options)
+    return encode_humans(glb, human_geometries(job.shapes, job.poses, job.seeds), job.options)
+
+
+def glb_sequence(humans: HumanModel, glb: GlbTemplate, job: Sequence) -> bytes:
+    return encode_morph_sequence(glb, job.frames.cpu().numpy(), {
+        "what": job.what, "steps": len(job.frames), "method": job.method})
+
+
+def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction) -> bytes:
+    geometry = human_geometries(job.shapes, job.poses, [None])
+    if job.method == "template":
+        extras = {"reconstruction_error": job.error, "method": "template"}
+    else:
+        extras = {"fit_error": job.error, "method": "fit", "fit": job.fit}
+    geometry[0].extras.update({**extras, **job.placement})
+    encode = encode_shapes if job.poses is None else encode_humans
+    return encode(glb, geometry)
+
+
+# ---- JSON ---------------------------------------------------------------------------------
+
+def json_samples(humans: HumanModel, glb: GlbTemplate, job: Samples) -> bytes:
+    shapes, poses = job.shapes, job.poses
+    latents = {}
+    if job.what in ("human", "shape"):
+        latents["shape"] = shapes.codes
+    if poses is not None:
+        latents["pose"] = poses.codes
+    vertices = None
+    if job.what == "shape":
+        vertices = shapes.rest_vertices
+    elif job.what == "human" or job.with_body:
+        vertices = humans.pose_vertices(shapes, poses)
+        require_finite("posed body", vertices)
+    return samples_document(
+        humans.bundle.bundle_id, job.seeds, latents, vertices=vertices,
+        poses=None if poses is None else pose_dicts(poses.quats, humans.joints),
+        measurements=None if shapes is None or job.with_body else
+        measurement_dicts(shapes.measurements))
+
+
+def json_sequence(humans: HumanModel, glb: GlbTemplate, job: Sequence) -> bytes:
+    steps = len(job.frames)
+    frame_docs = []
+    pose_docs = None if job.poses is None else pose_dicts(job.poses.quats, humans.joints)
+    measures = measurement_dicts(job.shapes.measurements) if "shape" in job.codes else None
+    vertices = job.frames.cpu().numpy()
+    for i in range(steps):
+        frame = {"t": i / (steps - 1),
+                 "latent": {d: c[i].cpu().numpy() for d, c in job.codes.items()},
+                 "vertices": vertices[i]}
+        if pose_docs is not None:
+            frame["pose"] = pose_docs[i]
+        if measures is not None:
+            frame["measurements"] = measures[i]
+        frame_docs.append(frame)
+    return orjson.dumps({"model": humans.bundle.bundle_id, "what": job.what,
+                         "method": job.method, "frames": frame_docs}, option=JSON_OPTIONS)
+
+
+def json_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction) -> bytes:
+    shapes, poses = job.shapes, job.poses
+    document = {"model": humans.bundle.bundle_id, "what": "shape", "method": job.method,
+                **job.placement, "latent": shapes.codes[0].cpu().numpy()}
+    if job.method == "fit":
+        document["pose_latent"] = None if poses is None else poses.codes[0].cpu().numpy()
+    document["vertices"] = shapes.rest_vertices[0].cpu().numpy()
+    if job.method == "fit":
+        document["posed_vertices"] = job.posed_vertices[0].cpu().numpy()
+        document["pose"] = None if poses is None else pose_dicts(poses.quats, humans.joints)[0]
+    document["measurements"] = measurement_dicts(shapes.measurements)[0]
+    document["error"] = job.error
+    if job.fit is not None:
+        document["fit"] = job.fit
+    document["seconds"] = round(time.perf_counter() - job.start, 4)
+    return orjson.dumps(document, option=JSON_OPTIONS)
+
+
+# The registry. Its order is the schemas' (OpenAPI enum) order.
+FORMATS: dict[str, OutputFormat] = {
+    "glb": OutputFormat(GLB_TYPE, ".glb", glb_samples, glb_sequence, glb_reconstruction),
+    "json": OutputFormat(JSON_TYPE, None, json_samples, json_sequence, json_reconstruction),
+}
+JSON = FORMATS["json"]
+
+
+def choose_format(requested: str | None, accept: str | None, default: str) -> str | None:
+    """The explicit `format`, else the Accept header, else `default`; None if Accept admits
+    none of the formats."""
+    if requested:
+        return requested
+    if not accept:
+        return default
+    types = [part.split(";")[0].strip().lower() for part in accept.split(",")]
+    named = [name for name, fmt in FORMATS.items() if fmt.media_type in types]
+    if len(named) == 1:
+        return named[0]
+    if named:
+        return default if default in named else named[0]
+    if any(t in ("*/*", "model/*", "application/*") for t in types):
+        return default
+    return None
+
+
+def media_types() -> str:
+    """'model/gltf-binary or application/json': for the 406 answer."""
+    return " or ".join(fmt.media_type for fmt in FORMATS.values())
