@@ -27,9 +27,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
-from test_fit import (
+from model import fit as current_fit
+from model.bundle import load_bundle
+from model.humans import HumanModel
+from tests.helpers import (
     body,
     pose_error_deg,
     remesh,
@@ -37,10 +39,6 @@ from test_fit import (
     to_file,
     upright_seeds,
 )
-
-from model import fit as current_fit
-from model.bundle import load_bundle
-from model.humans import HumanModel
 
 POSED_KINDS = ["shuffled", "decimated", "noisy+cut"]
 REST_KINDS = ["decimated", "retriangulated+shuffled", "decimated+noisy+cut"]

@@ -24,12 +24,10 @@ from fastapi.testclient import TestClient
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-from test_fit import body, remesh, shape_error_mm, to_file, upright_seeds
 
 from service.app import create_app
 from service.settings import Settings
+from tests.helpers import body, remesh, shape_error_mm, to_file, upright_seeds
 
 
 def shape_files(client: TestClient, seed: int, faces: np.ndarray):

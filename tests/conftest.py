@@ -5,6 +5,8 @@ import hashlib
 import numpy as np
 import pytest
 
+from helpers import ready_client
+
 A_POSE = np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0)  # left arm direction, 45 degrees down
 
 
@@ -41,6 +43,25 @@ def _fake_template() -> dict[str, np.ndarray]:
                                  dtype=np.int32),
         "template_bone_heads": np.array([heads[n] for n in names], dtype=np.float32),
     }
+
+
+ANNY_FIXTURES = {"anny_model"}  # every fixture built from anny's model asks for this one
+
+
+def pytest_collection_modifyitems(items):
+    """The `anny` marker on every test that needs anny's model cache (through any fixture):
+    `-m "not slow and not anny"` runs the default tier without it."""
+    for item in items:
+        if ANNY_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.anny)
+
+
+@pytest.fixture(scope="module")
+def client():
+    """A TestClient of the service on the committed bundle, once ready; a module that needs
+    other settings has its own `client`, from `helpers.ready_client` too."""
+    with ready_client() as client:
+        yield client
 
 
 @pytest.fixture
@@ -85,7 +106,7 @@ def tiny_poses(tiny_data):
 def tiny_bundle(tiny_data, tmp_path_factory):
     """A bundle of 20 steps on the tiny data sets (its pose GAN conditioned on the DeepMimic
     categories), shared by every test that only reads one. Copy it before changing it."""
-    from test_train import run, write_config
+    from helpers import run, write_config
 
     tmp = tmp_path_factory.mktemp("tiny-bundle")
     return run(tmp, write_config(tmp, tiny_data, steps=20), "dspp")[0]

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_train import write_config
 
 import model.bundle as bundle_module
 import model.io as io_module
@@ -26,6 +25,8 @@ from model.bundle import (
     verify_bundle,
 )
 from model.train import main as train_cli
+
+from helpers import write_config
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 

@@ -14,12 +14,20 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from fastapi.testclient import TestClient
 
 from model.bundle import load_bundle
 from model.fit import FitError, Fitter, detect_placement, to_anny_axes
 from model.humans import HumanModel
-from model.rotations import geodesic_deg, quat_to_matrix
+
+from helpers import (
+    body,
+    pose_error_deg,
+    ready_client,
+    remesh,
+    shape_error_mm,
+    to_file,
+    upright_seeds,
+)
 
 BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 SHAPE_MM, POSE_DEG = 10.0, 10.0  # the issue's targets
@@ -32,7 +40,6 @@ MEASURING_S = 0.5
 # not the host's load: at the 2 s bound the same CI run, at half speed, left a posed shuffled
 # body at 13.8 mm. The 2 s bound's accuracy is bench/fit.py's to measure.
 SCHEDULE_SECONDS = 6.0
-SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
 @pytest.fixture(scope="module")
@@ -46,85 +53,11 @@ def fitter(humans) -> Fitter:
     return Fitter(humans)
 
 
-def body(humans: HumanModel, seed: int, posed: bool):
-    """(rest (V, 3), surface (V, 3), pose quats (C, 4) or None) of a decoded sample, in Anny
-    axes and metres. Seeds above 10,000 are far from the fitter's own candidate draws."""
-    shapes = humans.decode_shapes(humans.shape_codes_from_seeds([seed]))
-    rest = shapes.rest_vertices
-    if not posed:
-        return rest[0].numpy().astype(np.float64), rest[0].numpy().astype(np.float64), None
-    poses = humans.decode_poses(humans.pose_codes_from_seeds([seed]))
-    surface = humans.pose_vertices(shapes, poses)[0]
-    return rest[0].numpy().astype(np.float64), surface.numpy().astype(np.float64), poses.quats[0]
-
-
-def upright_seeds(humans: HumanModel, count: int, start: int = 10_000) -> list[int]:
-    """Seeds whose posed body stands (taller than 1.5 times its depth and about as tall as it
-    is wide): the bodies whose up axis a file's extents can tell. Lying, crouching and
-    cartwheeling poses are asked for their axes instead (see test_placement_*)."""
-    seeds = []
-    for seed in range(start, start + 400):
-        _, surface, _ = body(humans, seed, True)
-        extent = np.ptp(surface, axis=0)
-        if extent[2] > 1.6 * extent[1] and extent[2] > 0.8 * extent.max():
-            seeds.append(seed)
-        if len(seeds) == count:
-            return seeds
-    raise AssertionError("too few upright poses among the samples")
-
-
-def remesh(vertices: np.ndarray, faces: np.ndarray, kind: str, seed: int):
-    """Another mesh of the same surface: `kind` joins steps with '+'."""
-    rng = np.random.default_rng(seed)
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    for step in kind.split("+"):
-        if step == "subdivided":
-            mesh = mesh.subdivide()
-        elif step == "decimated":
-            pytest.importorskip("fast_simplification")
-            mesh = mesh.simplify_quadric_decimation(face_count=len(mesh.faces) // 4)
-        elif step == "retriangulated":  # finer, then back to about the template's count
-            pytest.importorskip("fast_simplification")
-            mesh = mesh.subdivide().simplify_quadric_decimation(face_count=len(faces))
-        elif step == "shuffled":
-            order = rng.permutation(len(mesh.vertices))
-            mesh = trimesh.Trimesh(mesh.vertices[order], np.argsort(order)[mesh.faces],
-                                   process=False)
-        elif step == "noisy":  # 1 mm per coordinate
-            mesh = trimesh.Trimesh(mesh.vertices + rng.normal(0, 0.001, mesh.vertices.shape),
-                                   mesh.faces, process=False)
-        elif step == "cut":  # the 10% of faces nearest a random vertex: one hole
-            centres = mesh.triangles_center
-            seed_point = mesh.vertices[rng.integers(len(mesh.vertices))]
-            distance = np.linalg.norm(centres - seed_point, axis=1)
-            keep = distance > np.quantile(distance, 0.1)
-            mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
-        elif step != "same":
-            raise ValueError(step)
-    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
-
-
-def to_file(vertices: np.ndarray, up: str, unit: str) -> np.ndarray:
-    """Anny axes and metres -> a file's axes and unit (Y-up as glTF: (x, y, z) -> (x, z, -y))."""
-    if up == "y":
-        vertices = np.stack([vertices[:, 0], vertices[:, 2], -vertices[:, 1]], 1)
-    return vertices * SCALE[unit]
-
-
 def fit_file(humans, fitter, vertices, faces, seconds=FIT_SECONDS):
     placement = detect_placement(vertices)
     result = fitter.fit(to_anny_axes(vertices, placement), faces, seconds=seconds)
     rest = humans.decode_shapes(result.shape_code).rest_vertices[0].numpy()
     return placement, result, rest
-
-
-def shape_error_mm(rest: np.ndarray, truth: np.ndarray) -> float:
-    difference = rest - truth
-    return float(np.linalg.norm(difference - difference.mean(0), axis=1).mean() * 1000.0)
-
-
-def pose_error_deg(result, quats) -> float:
-    return float(geodesic_deg(quat_to_matrix(result.quats[0]), quat_to_matrix(quats)).mean())
 
 
 # --- axes and units ----------------------------------------------------------------------
@@ -271,15 +204,7 @@ def test_held_out_posed_bodies(humans, fitter, seed, kind):
 
 @pytest.fixture(scope="module")
 def client():
-    from service.app import create_app
-    from service.settings import Settings
-
-    app = create_app(Settings(bundle=BUNDLE, device="cpu", fit_seconds=FIT_SECONDS))
-    with TestClient(app) as client:
-        deadline = time.time() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.time() < deadline, client.get("/readyz").json()
-            time.sleep(0.2)
+    with ready_client(fit_seconds=FIT_SECONDS) as client:
         yield client
 
 

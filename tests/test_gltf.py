@@ -4,15 +4,12 @@ Khronos glTF validator."""
 
 import json
 import struct
-import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import scipy.sparse
 import torch
-from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
 from model import kernels
 from model.rig import CANONICAL_JOINTS, Rig
@@ -46,6 +43,8 @@ from service.gltf import (
     truncation_error_mm,
     vertex_normals,
 )
+
+from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
 VERTICES, FACES, BONES = 13718, 27420, 104
 COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
@@ -909,22 +908,6 @@ def test_three_js_loads_every_variant(template, bodies, encodings):
 
 
 # ---- through the service ------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def client():
-    from fastapi.testclient import TestClient
-
-    from service.app import create_app
-    from service.settings import Settings
-
-    bundle = Path(__file__).parent.parent / "checkpoints" / "default"
-    with TestClient(create_app(Settings(bundle=bundle, device="cpu"))) as client:
-        deadline = time.time() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.time() < deadline, client.get("/readyz").json()
-            time.sleep(0.2)
-        yield client
-
 
 def test_sample_options_reach_the_file(client):
     body = {"seed": 3, "count": 2, "influences": 4, "skeleton": "humanoid", "layout": "grid",

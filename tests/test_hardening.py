@@ -23,37 +23,17 @@ import service.__main__ as service_main
 from service.app import create_app
 from service.settings import Settings
 
+from helpers import ready_client, wait_loaded, wait_ready
+
 ROOT = Path(__file__).parent.parent
 DEFAULT_BUNDLE = ROOT / "checkpoints" / "default"
 OPENAPI = ROOT / "openapi" / "openapi.json"
 JSON_ROUTES = ["/v1/sample", "/v1/interpolate", "/v1/reconstruct"]
 
 
-def wait_ready(client: TestClient, seconds: float = 120.0) -> None:
-    deadline = time.time() + seconds
-    while time.time() < deadline:
-        if client.get("/readyz").status_code == 200:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"not ready: {client.get('/readyz').json()}")
-
-
-def wait_loaded(client: TestClient, seconds: float = 60.0) -> dict:
-    """The /readyz answer once loading has finished, one way or the other."""
-    deadline = time.time() + seconds
-    while time.time() < deadline:
-        response = client.get("/readyz")
-        if response.status_code == 200 or "still loading" not in response.text:
-            return response.json()
-        time.sleep(0.1)
-    raise AssertionError("still loading")
-
-
 @pytest.fixture(scope="module")
 def client():
-    app = create_app(Settings(bundle=DEFAULT_BUNDLE, device="cpu"))
-    with TestClient(app, raise_server_exceptions=False) as client:
-        wait_ready(client)
+    with ready_client(raise_server_exceptions=False) as client:
         yield client
 
 

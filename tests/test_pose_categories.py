@@ -5,12 +5,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from fastapi.testclient import TestClient
 
 from model import realism
 from model.evaluate import coverage_recall, knn_radii_chunked
-from service.app import create_app
-from service.settings import Settings
+
+from helpers import ready_client
 
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 
@@ -24,19 +23,6 @@ def test_chunked_coverage_and_recall_are_realisms():
     assert coverage == pytest.approx(realism.density_coverage(real, fake, 5)[1], abs=1e-12)
     assert recall == pytest.approx(realism.precision_recall(real, fake, 5)[1], abs=1e-12)
     assert 0.0 < recall < 1.0 and 0.0 < coverage <= 1.0
-
-
-@pytest.fixture(scope="module")
-def client():
-    import time
-
-    app = create_app(Settings(bundle=DEFAULT_BUNDLE, device="cpu"))
-    with TestClient(app) as client:
-        deadline = time.time() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.time() < deadline, "not ready"
-            time.sleep(0.2)
-        yield client
 
 
 def error_of(response, status: int) -> dict:
@@ -127,14 +113,7 @@ def test_unknown_categories_name_the_known_ones(conditional_humans):
 
 @pytest.fixture(scope="module")
 def conditional_client(conditional_bundle):
-    import time
-
-    app = create_app(Settings(bundle=conditional_bundle, device="cpu"))
-    with TestClient(app) as client:
-        deadline = time.time() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.time() < deadline, "not ready"
-            time.sleep(0.2)
+    with ready_client(conditional_bundle) as client:
         yield client
 
 

@@ -12,26 +12,11 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.settings import Settings
 
+from helpers import wait_ready
+
 DEFAULT_BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 OPENAPI = Path(__file__).parent.parent / "openapi" / "openapi.json"
 VERTICES, FACES = 13718, 27420
-
-
-def wait_ready(client: TestClient, seconds: float = 120.0) -> None:
-    deadline = time.time() + seconds
-    while time.time() < deadline:
-        if client.get("/readyz").status_code == 200:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"not ready: {client.get('/readyz').json()}")
-
-
-@pytest.fixture(scope="module")
-def client():
-    app = create_app(Settings(bundle=DEFAULT_BUNDLE, device="cpu"))
-    with TestClient(app) as client:
-        wait_ready(client)
-        yield client
 
 
 def sample(client, **body):

@@ -14,39 +14,7 @@ import model.bundle as bundle_module
 from model.bundle import ASSETS, WEIGHTS, BundleError, load_bundle
 from model.train import main as train_cli
 
-TINY_CONFIG = """
-seed = 1
-[data]
-shapes = "{shapes}"
-poses = "{poses}"
-[model]
-shape_basis = 16
-shape_latent = 8
-shape_noise = 8
-pose_latent = 6
-pose_noise = 6
-hidden = 32
-geometry_points = 256
-[train]
-"""
-TINY_TRAIN = {"batch_size": 16, "save_every": 20, "log_every": 5, "pca_bodies": 32,
-              "eval_shapes": 8}
-
-
-def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml", **train):
-    """A tiny config over the tiny data sets; `train` overrides TINY_TRAIN's [train] values."""
-    path = tmp_path / name
-    values = {"steps": steps, **TINY_TRAIN, **train}
-    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses")
-                    + "".join(f"{key} = {value}\n" for key, value in values.items()))
-    return path
-
-
-def run(tmp_path, config, name, *extra):
-    out, run_dir = tmp_path / name, tmp_path / "runs" / name
-    assert train_cli(["--config", str(config), "--out", str(out), "--run-dir", str(run_dir),
-                      "--device", "cpu", *extra]) == 0
-    return out, run_dir
+from helpers import run, write_config
 
 
 def log_rows(run_dir):
