@@ -166,7 +166,7 @@ class Reference:
         """(B, J, 3) bone heads of the mean skeleton in the given (B, C, 3, 3) poses."""
         quats = matrix_to_quat(rotations)
         heads = self.mean_heads.expand(len(quats), -1, -1)
-        return self.rig.forward_kinematics(heads, self.rig.bone_rotations(quats))[1]
+        return self.rig.posed_heads(heads, quats)
 
     def pose_features(self, heads: torch.Tensor) -> torch.Tensor:
         """(B, K * 3) positions (m) of the canonical joints, hands and toes, root at the origin,
@@ -662,7 +662,7 @@ class PoseSpace:
     def posed_heads(self, rotations: torch.Tensor) -> torch.Tensor:
         quats = matrix_to_quat(rotations)
         heads = self.heads.expand(len(quats), -1, -1)
-        return torch.cat([self.rig.forward_kinematics(h, self.rig.bone_rotations(q))[1]
+        return torch.cat([self.rig.posed_heads(h, q)
                           for h, q in zip(heads.split(2048), quats.split(2048), strict=True)])
 
     def features(self, heads: torch.Tensor) -> torch.Tensor:

@@ -32,7 +32,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from model.errors import FitError
+from model.geometry import vertex_normals
 from model.humans import HumanModel
+from model.rig import blend, canonical_transforms
 from model.rotations import (
     axis_angle_to_matrix,
     matrix_to_axis_angle,
@@ -225,7 +227,6 @@ class Fitter:
         self.basis = (ae.basis * ae.coeff_std[:, None]).detach().cpu().unflatten(1, (-1, 3))
         self.faces = humans.faces.cpu().numpy()
         self.ring = FaceRing(self.faces, config.vertex_count)
-        self.faces_t = torch.from_numpy(self.faces.astype(np.int64))
         self._level_bases: dict = {}
         self._collapse_rig(humans)
         generator = torch.Generator().manual_seed(seed)
@@ -249,6 +250,9 @@ class Fitter:
             self.candidate_rotations = self.rotations(self.candidate_codes)
             self.candidate_rotations[0] = torch.eye(3)
         # Gathered now, not in the first fit: it cost that fit 0.7 s of its 2 s bound.
+        # Likewise the first torch optimizer, which imports torch._dynamo (torch 2.13: 3.7 s
+        # of this thread's CPU, which left the first posed fit at 5 s of a 2 s bound).
+        torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
         for index in self.subsets:
             self.level_basis(index)
 
@@ -256,10 +260,8 @@ class Fitter:
         """Only the canonical joints rotate, so every other bone moves with its nearest
         canonical ancestor-or-self: skinning needs C transforms, not J (20 against 104)."""
         rig = humans.rig
-        self.canonical_parent, owner = rig.canonical_tree()
-        onehot = torch.zeros(len(rig.bone_names), len(self.canonical_parent))
-        onehot[torch.arange(len(rig.bone_names)), owner] = 1.0
-        self.weights = rig.skin_weights.detach().cpu() @ onehot  # (V, C)
+        self.canonical_parent = rig.canonical_parent
+        self.weights = rig.canonical_weights.detach().cpu()  # (V, C)
         bones = rig.canonical_bones.cpu()
         self.head_mean = humans.head_mean.detach().cpu().unflatten(0, (-1, 3))[bones]  # (C, 3)
         head_basis = humans.head_basis.detach().cpu().unflatten(1, (-1, 3))
@@ -333,28 +335,15 @@ class Fitter:
         return sixd_to_matrix(self.pose_decoder(pose_code).unflatten(1, (-1, 6)))
 
     def bone_transforms(self, heads: torch.Tensor, rotations: torch.Tensor):
-        """World rotations (B, C, 3, 3) and shifts (B, C, 3): a rest point x of bone c goes to
-        R_c x + s_c. The shifts are linear in the heads."""
-        world: list[torch.Tensor] = []
-        posed: list[torch.Tensor] = []
-        for c, p in enumerate(self.canonical_parent):  # parents first
-            if p < 0:
-                world.append(rotations[:, c].expand(len(heads), 3, 3))
-                posed.append(heads[:, c])
-            else:
-                world.append(world[p] @ rotations[:, c])
-                offset = (heads[:, c] - heads[:, p])[..., None]
-                posed.append(posed[p] + (world[p] @ offset)[..., 0])
-        world_rot = torch.stack(world, 1)
-        return world_rot, torch.stack(posed, 1) - (world_rot @ heads[..., None])[..., 0]
+        """World rotations (B, C, 3, 3) and shifts (B, C, 3) of the canonical joints
+        (`model.rig.canonical_transforms`)."""
+        return canonical_transforms(heads, rotations, self.canonical_parent)
 
     def skin(self, points, heads, rotations, index):
         """Linear blend skinning with the collapsed rig: (B, P, 3) posed points."""
         world_rot, shift = self.bone_transforms(heads, rotations)
-        transforms = torch.cat([world_rot, shift[..., None]], -1).flatten(2)  # (B, C, 12)
         weights = self.weights if index is None else self.weights[index]
-        blended = (weights @ transforms).unflatten(-1, (3, 4))  # (B, P, 3, 4)
-        return (blended[..., :3] @ points[..., None])[..., 0] + blended[..., 3]
+        return blend(weights, world_rot, shift, points)
 
     # --- fitting -----------------------------------------------------------------------------
 
@@ -376,7 +365,7 @@ class Fitter:
             # priors, 0.7-0.9 mm and 0.2 degrees with a tenth of them)
             prior_scale = self.KNOWN_PRIOR
             points = vertices
-            normals = trimesh.Trimesh(vertices, self.faces, process=False).vertex_normals
+            normals = vertex_normals(vertices, self.faces)
             target = KnownTarget(torch.from_numpy(points).float(),
                                  torch.from_numpy(np.asarray(normals)).float(), self.subsets[0],
                                  self.subsets[1], self.subsets[self.COVER_LEVEL])
@@ -525,14 +514,10 @@ class Fitter:
 
     @torch.no_grad()
     def _normals(self, x: torch.Tensor, posed: bool, index) -> torch.Tensor:
-        """(P, 3) unit vertex normals of the placed model at a subset's vertices."""
-        full = self._points(x, posed, None)
-        corners = full[self.faces_t]  # (F, 3, 3)
-        face_normals = torch.linalg.cross(corners[:, 1] - corners[:, 0],
-                                          corners[:, 2] - corners[:, 0])
-        normals = torch.zeros_like(full).index_add_(0, self.faces_t.flatten(),
-                                                    face_normals.repeat_interleave(3, 0))
-        normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        """(P, 3) unit vertex normals of the placed model at a subset's vertices (zero where a
+        vertex has no area)."""
+        full = self._points(x, posed, None).numpy()
+        normals = torch.from_numpy(vertex_normals(full, self.faces, degenerate=(0.0, 0.0, 0.0)))
         return normals if index is None else normals[index]
 
     def _rounds(self, state, target, level, count, trim, prior, deadline) -> int:

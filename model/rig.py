@@ -50,31 +50,20 @@ class Rig:
 
     def __post_init__(self):
         self.canonical_bones = torch.tensor([self.bone_names.index(n) for n in CANONICAL_JOINTS])
-        depth = np.zeros(len(self.bone_names), dtype=int)
         for j, p in enumerate(self.parents.tolist()):
-            if p >= 0:
-                if p >= j:
-                    raise ValueError("bones must be ordered parents first")
-                depth[j] = depth[p] + 1
-        self.levels = [torch.from_numpy(np.flatnonzero(depth == d)) for d in range(1, depth.max() + 1)]
+            if p >= j:
+                raise ValueError("bones must be ordered parents first")
+        self.canonical_parent, self.owner = self.canonical_tree()
+        # Only the canonical joints rotate: a bone moves as its owner, so skinning needs C
+        # transforms, not J (20 against 104), with the weights summed per owner.
+        onehot = torch.zeros(len(self.bone_names), len(self.canonical_parent),
+                             dtype=self.skin_weights.dtype, device=self.skin_weights.device)
+        onehot[torch.arange(len(self.bone_names)), self.owner] = 1.0
+        self.canonical_weights = self.skin_weights @ onehot  # (V, C)
 
     def canonical_tree(self) -> tuple[list[int], torch.Tensor]:
-        """The canonical joints as a skeleton of their own. Only they rotate, so every other bone
-        moves with its nearest canonical ancestor-or-self, its owner. Returns each canonical
-        joint's canonical parent (-1 for the root; parents come first) and the (J,) owner of
-        every bone, as canonical indices."""
-        canonical = {int(b): c for c, b in enumerate(self.canonical_bones.tolist())}
-        owner = [0] * len(self.bone_names)
-        parents = [-1] * len(canonical)
-        for j, p in enumerate(self.parents.tolist()):  # parents first
-            if j in canonical:
-                parents[canonical[j]] = -1 if p < 0 else owner[p]
-                owner[j] = canonical[j]
-            else:
-                owner[j] = owner[p] if p >= 0 else 0
-        if parents.count(-1) != 1:
-            raise ValueError("the canonical joints must have one root")
-        return parents, torch.tensor(owner)
+        """`canonical_tree` of this rig's skeleton."""
+        return canonical_tree(self.bone_names, self.parents.tolist())
 
     @classmethod
     def from_sparse_weights(cls, bone_names, parents, indices, weights, vertex_count=None):
@@ -95,45 +84,76 @@ class Rig:
     def to(self, device) -> "Rig":
         return Rig(self.bone_names, self.parents.to(device), self.skin_weights.to(device))
 
-    def bone_rotations(self, quats: torch.Tensor) -> torch.Tensor:
-        """(B, C, 4) canonical-joint quaternions -> (B, J, 3, 3) local rotations of every bone."""
-        batch = quats.shape[0]
-        eye = torch.eye(3, dtype=quats.dtype, device=quats.device)
-        rotations = eye.expand(batch, len(self.bone_names), 3, 3).clone()
-        rotations[:, self.canonical_bones.to(quats.device)] = quat_to_matrix(quats)
-        return rotations
+    def transforms(self, rest_heads: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3) rest heads and (B, C, 3, 3) canonical-joint rotations -> every bone's
+        (B, J, 3, 4) affine transform of rest points: its owner's (`canonical_transforms`)."""
+        world_rot, shift = canonical_transforms(rest_heads[:, self.canonical_bones], rotations,
+                                                self.canonical_parent)
+        return torch.cat([world_rot, shift[..., None]], -1)[:, self.owner]
 
-    def forward_kinematics(self, rest_heads: torch.Tensor, rotations: torch.Tensor):
-        """World rotations (B, J, 3, 3) and posed head positions (B, J, 3), root left in place."""
-        parents = self.parents.to(rest_heads.device)
-        offsets = rest_heads - rest_heads[:, parents.clamp_min(0)]
-        world_rot = rotations.clone()
-        heads = rest_heads.clone()
-        for level in self.levels:
-            level = level.to(rest_heads.device)
-            p = parents[level]
-            world_rot[:, level] = world_rot[:, p] @ rotations[:, level]
-            heads[:, level] = heads[:, p] + (world_rot[:, p] @ offsets[:, level, :, None])[..., 0]
-        return world_rot, heads
-
-    def skinning_transforms(self, rest_heads: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
-        """(B, J, 3, 4) affine transforms taking rest-pose points to the posed body."""
-        world_rot, heads = self.forward_kinematics(rest_heads, self.bone_rotations(quats))
-        translation = heads - (world_rot @ rest_heads[..., None])[..., 0]
-        return torch.cat([world_rot, translation[..., None]], dim=-1)
+    def posed_heads(self, rest_heads: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
+        """(B, J, 3) bone heads of (B, J, 3) rest heads posed by (B, C, 4) quaternions, the root
+        left in place."""
+        transforms = self.transforms(rest_heads, quat_to_matrix(quats))
+        return (transforms[..., :3] @ rest_heads[..., None])[..., 0] + transforms[..., 3]
 
     def skin(self, rest_vertices: torch.Tensor, rest_heads: torch.Tensor, quats: torch.Tensor,
              on_ground: bool = True) -> torch.Tensor:
-        """Linear blend skinning of (B, V, 3) rest bodies with (B, C, 4) poses.
-
-        The per-vertex transform is a dense (V, J) weight matrix times the bones' transforms, which
-        is far cheaper than gathering a 4x4 matrix per influence.
-        """
-        transforms = self.skinning_transforms(rest_heads, quats)
-        blended = torch.einsum("vj,bjk->bvk", self.skin_weights.to(transforms),
-                               transforms.flatten(2)).unflatten(-1, (3, 4))
-        posed = (blended[..., :3] @ rest_vertices[..., None])[..., 0] + blended[..., 3]
+        """Linear blend skinning of (B, V, 3) rest bodies with (B, C, 4) poses: C transforms
+        blended by the (V, C) collapsed weights (`blend`)."""
+        world_rot, shift = canonical_transforms(rest_heads[:, self.canonical_bones],
+                                                quat_to_matrix(quats), self.canonical_parent)
+        posed = blend(self.canonical_weights.to(world_rot), world_rot, shift, rest_vertices)
         return place_on_ground(posed) if on_ground else posed
+
+
+def canonical_tree(bone_names: list[str], parents) -> tuple[list[int], torch.Tensor]:
+    """The canonical joints as a skeleton of their own. Only they rotate, so every other bone
+    moves with its nearest canonical ancestor-or-self, its owner. Returns each canonical
+    joint's canonical parent (-1 for the root; parents come first) and the (J,) owner of
+    every bone, as canonical indices."""
+    canonical = {bone_names.index(name): c for c, name in enumerate(CANONICAL_JOINTS)}
+    owner = [0] * len(bone_names)
+    canonical_parents = [-1] * len(canonical)
+    for j, p in enumerate(int(p) for p in parents):  # parents first
+        if j in canonical:
+            canonical_parents[canonical[j]] = -1 if p < 0 else owner[p]
+            owner[j] = canonical[j]
+        else:
+            owner[j] = owner[p] if p >= 0 else 0
+    if canonical_parents.count(-1) != 1:
+        raise ValueError("the canonical joints must have one root")
+    return canonical_parents, torch.tensor(owner)
+
+
+def canonical_transforms(heads: torch.Tensor, rotations: torch.Tensor,
+                         canonical_parent: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward kinematics of the canonical joints, the one home of this math (JSON and GLB
+    humans, the fit, the skin refit): (B, C, 3) rest heads and (B, C, 3, 3) local rotations ->
+    world rotations (B, C, 3, 3) and shifts (B, C, 3), a rest point x of joint c's bones going
+    to R_c x + s_c. Differentiable; the shifts are linear in the heads."""
+    world: list[torch.Tensor] = []
+    posed: list[torch.Tensor] = []
+    for c, p in enumerate(canonical_parent):  # parents first
+        if p < 0:
+            world.append(rotations[:, c].expand(len(heads), 3, 3))
+            posed.append(heads[:, c])
+        else:
+            world.append(world[p] @ rotations[:, c])
+            offset = (heads[:, c] - heads[:, p])[..., None]
+            posed.append(posed[p] + (world[p] @ offset)[..., 0])
+    world_rot = torch.stack(world, 1)
+    return world_rot, torch.stack(posed, 1) - (world_rot @ heads[..., None])[..., 0]
+
+
+def blend(weights: torch.Tensor, world_rot: torch.Tensor, shift: torch.Tensor,
+          points: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning: (P, C) weights of the (B, C, 3, 3) and (B, C, 3) transforms
+    applied to (B, P, 3) rest points. A dense weight matrix times the transforms is far cheaper
+    than gathering a matrix per influence."""
+    transforms = torch.cat([world_rot, shift[..., None]], -1).flatten(2)  # (B, C, 12)
+    blended = (weights @ transforms).unflatten(-1, (3, 4))  # (B, P, 3, 4)
+    return (blended[..., :3] @ points[..., None])[..., 0] + blended[..., 3]
 
 
 def place_on_ground(vertices: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from model.rig import CANONICAL_JOINTS, Rig
+from model.rotations import quat_to_matrix
 
 # (Unity HumanBodyBones, Mixamo, Anny bone). Spine's head coincides with Hips' (both at the
 # pelvis in the Anny rig: spine05 turns about the root's head); it has to be spine05, a
@@ -107,8 +108,8 @@ def truncate(dense: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray]:
 def _transforms(rig: Rig, heads: np.ndarray, quats: np.ndarray) -> np.ndarray:
     """(P, J, 3, 4) float64 skinning transforms of one body's rest heads in P poses."""
     with torch.no_grad():
-        t = rig.skinning_transforms(torch.as_tensor(heads, dtype=torch.float64)[None].expand(
-            len(quats), -1, -1), torch.as_tensor(quats, dtype=torch.float64))
+        t = rig.transforms(torch.as_tensor(heads, dtype=torch.float64)[None].expand(
+            len(quats), -1, -1), quat_to_matrix(torch.as_tensor(quats, dtype=torch.float64)))
     return t.numpy()
 
 

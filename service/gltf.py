@@ -24,10 +24,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import orjson
 import scipy.sparse
+import torch
 
 from model import bulk, kernels
 from model.geometry import vertex_normals as _vertex_normals
-from model.rig import CANONICAL_JOINTS
+from model.rig import CANONICAL_JOINTS, canonical_transforms, canonical_tree
+from model.rotations import quat_to_matrix
 from model.skinning import dense_weights, humanoid_map, humanoid_skeleton
 
 GENERATOR = "dspp-humans"
@@ -233,7 +235,8 @@ class GlbTemplate:
         self.skin4 = None if skin4 is None else dense_weights(
             _numpy(skin4[0]).astype(np.int64), _numpy(skin4[1]), self.bone_count)
         self.joints, self.weights = truncate_influences(skin_indices, skin_weights, self.bone_count)
-        self._kinematics()
+        self.canonical_parent, owner = canonical_tree(self.bone_names, self.parents)
+        self.owner = owner.numpy()  # (J,) each bone's canonical joint (model/rig.py)
         self.humanoid_bones = humanoid_map(self.bone_names)
         if uvs is not None and face_uvs is not None:
             self.order = split_seams(faces, _numpy(uvs), _numpy(face_uvs).astype(np.int64))
@@ -265,31 +268,6 @@ class GlbTemplate:
             raise ValueError("the skeleton must have exactly one root bone")
         if (self.parents >= np.arange(self.bone_count)).any():
             raise ValueError("bones must be ordered parents first")
-
-    def _kinematics(self):
-        """What posing needs when only the canonical joints rotate: each bone turns with its
-        nearest canonical ancestor-or-self (`turns_with`, C for none), the canonical joints'
-        own hierarchy level by level, and the (J, J) path matrix (bone j sums the offsets of
-        the bones from the root down to j)."""
-        canonical = {int(bone): c for c, bone in enumerate(self.canonical_bones)}
-        self.turns_with = np.full(self.bone_count, len(canonical))
-        self.path = np.zeros((self.bone_count, self.bone_count))
-        canonical_parent = np.full(len(canonical), -1)
-        for j, p in enumerate(self.parents):  # parents first
-            if p >= 0:
-                self.path[j] = self.path[p]
-                self.turns_with[j] = self.turns_with[p]
-            self.path[j, j] = 1.0
-            if j in canonical:
-                canonical_parent[canonical[j]] = -1 if p < 0 else self.turns_with[p]
-                self.turns_with[j] = canonical[j]
-        depth = np.zeros(len(canonical), dtype=int)
-        for c in np.argsort(self.canonical_bones):  # parents first
-            parent = canonical_parent[c]
-            depth[c] = 0 if parent in (-1, len(canonical)) else depth[parent] + 1
-        self.canonical_levels = [(np.flatnonzero(depth == d), canonical_parent[depth == d])
-                                 for d in range(1, depth.max() + 1)]
-        self.canonical_roots = np.flatnonzero(depth == 0)
 
     def skin(self, influences: int = 8, skeleton: str = "full") -> Skin:
         """The skin for these options, built on first use."""
@@ -421,13 +399,10 @@ def vertex_normals(vertices: np.ndarray, template: GlbTemplate) -> np.ndarray:
 
 
 def quat_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 4) unit quaternions (x, y, z, w) -> (N, 3, 3) rotation matrices."""
-    x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
+    """(N, 4) unit quaternions (x, y, z, w), float64 -> (N, 3, 3) rotation matrices
+    (`model.rotations.quat_to_matrix`)."""
+    wxyz = np.ascontiguousarray(np.asarray(q, dtype=np.float64)[..., [3, 0, 1, 2]])
+    return quat_to_matrix(torch.from_numpy(wxyz)).numpy()
 
 
 def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
@@ -458,25 +433,16 @@ def skin_vertices(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, affine
 
 def bone_transforms(template: GlbTemplate, heads: np.ndarray, rotations: np.ndarray
                     ) -> np.ndarray:
-    """Forward kinematics over the canonical joints only, for a batch: (B, J, 3) rest heads and
-    (B, C, 3, 3) local rotations -> every bone's (3, 4) transform x -> R_j x + (posed_j - R_j
-    head_j), row-major (B, J, 12)."""
-    batch = len(heads)
-    world = np.empty((batch, rotations.shape[1] + 1, 3, 3))
-    world[:, -1] = np.eye(3)
-    world[:, template.canonical_roots] = rotations[:, template.canonical_roots]
-    for joints, parents in template.canonical_levels:
-        world[:, joints] = world[:, parents] @ rotations[:, joints]
-    bone_world = world[:, template.turns_with]  # (B, J, 3, 3)
-    parents = np.maximum(template.parents, 0)
-    # matmuls, not einsums: 1.4-1.8 against 7.3-8.4 ms for 64 bodies, a body's bits alike alone
-    steps = (bone_world[:, parents] @ (heads - heads[:, parents])[..., None])[..., 0]
-    steps[:, template.root] = heads[:, template.root]
-    posed = template.path @ steps  # (B, J, 3)
-    affine = np.empty((batch, template.bone_count, 3, 4))
-    affine[..., :3] = bone_world
-    affine[..., 3] = posed - (bone_world @ heads[..., None])[..., 0]
-    return affine.reshape(batch, template.bone_count, 12)
+    """Forward kinematics of a batch in float64 (`model.rig.canonical_transforms`): (B, J, 3)
+    rest heads and (B, C, 3, 3) canonical-joint rotations -> every bone's (3, 4) transform
+    x -> R_j x + s_j, row-major (B, J, 12)."""
+    heads = torch.from_numpy(np.ascontiguousarray(heads, dtype=np.float64))
+    world_rot, shift = canonical_transforms(
+        heads[:, template.canonical_bones],
+        torch.from_numpy(np.ascontiguousarray(rotations, dtype=np.float64)),
+        template.canonical_parent)
+    affine = torch.cat([world_rot, shift[..., None]], -1)[:, template.owner]
+    return affine.reshape(len(heads), template.bone_count, 12).numpy()
 
 
 def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,

@@ -108,7 +108,7 @@ def posed_heads(template: dict, quats: torch.Tensor) -> dict[str, np.ndarray]:
     rig = Rig(names, torch.as_tensor(template["bone_parents"]).long(), torch.eye(len(names)))
     rest = torch.as_tensor(template["template_bone_heads"]).double()
     rest = rest.expand(len(quats), -1, -1)
-    _, heads = rig.forward_kinematics(rest, rig.bone_rotations(quats.double()))
+    heads = rig.posed_heads(rest, quats.double())
     return {name: heads[:, i].numpy() for i, name in enumerate(names)}
 
 

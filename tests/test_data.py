@@ -109,7 +109,7 @@ def test_mirror_of_left_arm_raise_is_right_arm_raise(tiny_shapes):
     names = list(tiny_shapes.template["bone_names"])
 
     def hand_height(q, side):
-        _, posed = rig.forward_kinematics(heads, rig.bone_rotations(q))
+        posed = rig.posed_heads(heads, q)
         return posed[0, names.index(f"wrist.{side}"), 2].item()
 
     raised, mirrored = hand_height(quats, "L"), hand_height(mirror_poses(quats), "R")
@@ -164,7 +164,7 @@ def test_deepmimic_rest_frame_hangs_the_arms_down(tiny_shapes):
                           template["bone_parents"], template["template_bone_heads"])
     quats = retarget(rest_quats)
     rig, heads = rig_of(template), torch.from_numpy(template["template_bone_heads"])[None]
-    _, posed = rig.forward_kinematics(heads, rig.bone_rotations(quats))
+    posed = rig.posed_heads(heads, quats)
     names = list(template["bone_names"])
     for side in "LR":
         arm = posed[0, names.index(f"lowerarm01.{side}")] - posed[0, names.index(f"upperarm01.{side}")]

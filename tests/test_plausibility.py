@@ -27,8 +27,7 @@ def test_check_agrees_with_full_skeleton_capsules_and_limits(tiny_shapes):
     poses = random_rotations(400, 0.6, seed=2)  # wild enough that both checks fire often
     capsules = realism.build_capsules(names, heads, vertices)
     quats = matrix_to_quat(poses)
-    full_heads = rig.forward_kinematics(heads[None].expand(len(poses), -1, -1),
-                                        rig.bone_rotations(quats))[1]
+    full_heads = rig.posed_heads(heads[None].expand(len(poses), -1, -1), quats)
     expected_penetration = capsules.penetrating(full_heads)
     assert 0.05 < expected_penetration.double().mean() < 0.95
     assert torch.equal(check.penetrating(poses), expected_penetration)

@@ -149,8 +149,7 @@ def test_capsules_pass_the_rest_pose_and_catch_limbs_through_the_body(tiny_shape
     assert torch.all(capsules.radii > 0.01) and torch.all(capsules.radii < 0.2)
 
     def posed(quats):
-        return rig.forward_kinematics(heads[None].expand(len(quats), -1, -1),
-                                      rig.bone_rotations(quats))[1]
+        return rig.posed_heads(heads[None].expand(len(quats), -1, -1), quats)
 
     rest = torch.zeros(1, len(CANONICAL_JOINTS), 4)
     rest[..., 0] = 1.0
