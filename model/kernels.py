@@ -265,7 +265,7 @@ def posed_footprints(vertices, indptr, indices, weights, affine, footprints, low
     whose sign numpy's reduction order would decide (a posed zero is +0: it ends with `+ blend`,
     which starts at +0, so never -0; marked all the same): the caller poses such a body with
     `skin_points` and reduces it with numpy. Unsigned indices spare the checks for negative ones
-    (0.248 against 0.266 ms a body at batch 64). Timings: `service.gltf.posed_footprints`."""
+    (0.248 against 0.266 ms a body at batch 64). Timings: `service.gltf.posing.posed_footprints`."""
     twelve = np.uint64(12)
     for b in range(vertices.shape[0]):
         a = affine[b].ravel()

@@ -9,12 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from fastapi.testclient import TestClient
 
 from model.humans import HumanModel
+from model.rig import Rig
 from model.rotations import geodesic_deg, quat_to_matrix
 from model.train import main as train_cli
+from service.gltf import GlbTemplate, bone_transforms, skin_vertices
+from service.gltf.container import _numpy
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BUNDLE = ROOT / "checkpoints" / "default"
@@ -171,3 +175,51 @@ def shape_error_mm(rest: np.ndarray, truth: np.ndarray) -> float:
 
 def pose_error_deg(result, quats) -> float:
     return float(geodesic_deg(quat_to_matrix(result.quats[0]), quat_to_matrix(quats)).mean())
+
+
+# ---- posing GLB bodies outside the encoders -------------------------------------------------
+
+def truncation_error_mm(template: GlbTemplate, rest_vertices, bone_heads, pose_quats,
+                        influences: int = 8) -> dict:
+    """The skinning error of the file's weights (`influences` 8 or 4) against anny's full ones.
+
+    Poses (B, V, 3) rest bodies with (B, J, 3) rest heads and (B, C, 4) poses (or one body
+    without the batch axis) through `model.rig.Rig` with the full and with the file's weights;
+    returns the max and mean vertex distance in mm.
+    """
+    full = template.rigs()[0]
+    skin = template.skin(influences, "full")
+    kept = Rig.from_sparse_weights(template.bone_names, template.parents, skin.bones[skin.joints],
+                                   skin.weights)
+    tensors = [torch.as_tensor(np.asarray(_numpy(a), dtype=np.float32))
+               for a in (rest_vertices, bone_heads, pose_quats)]
+    if tensors[0].dim() == 2:
+        tensors = [t[None] for t in tensors]
+    with torch.no_grad():
+        reference = full.skin(*tensors, on_ground=False)
+        posed = kept.skin(*tensors, on_ground=False)
+    distance_mm = (reference - posed).norm(dim=-1) * 1000.0
+    return {"max_mm": float(distance_mm.max()), "mean_mm": float(distance_mm.mean())}
+
+
+def posed_vertices(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
+                   rotations: np.ndarray, skin_matrix=None) -> np.ndarray:
+    """The skinned body (V, 3) float64, glTF axes, root left in place, with the file's weights
+    (`skin_matrix`, default the 8 largest). `rotations` are the (C, 3, 3) local rotations of the
+    canonical joints (every other bone keeps its rest orientation relative to its parent).
+    Leading batch axes (B, V, 3), (B, J, 3), (B, C, 3, 3) pose a batch at once."""
+    single = np.ndim(vertices) == 2
+    if single:
+        vertices, heads, rotations = vertices[None], heads[None], rotations[None]
+    affine = bone_transforms(template, np.asarray(heads, dtype=np.float64),
+                             np.asarray(rotations, dtype=np.float64))
+    out = np.empty(np.shape(vertices))
+    skin_vertices(template.skin_matrix if skin_matrix is None else skin_matrix, vertices, affine,
+                  out)
+    return out[0] if single else out
+
+
+def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarray,
+                   rotations: np.ndarray) -> float:
+    """The lowest y of the skinned body (glTF axes, root left in place), 8 largest weights."""
+    return float(posed_vertices(template, vertices, heads, rotations)[:, 1].min())

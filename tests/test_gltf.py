@@ -27,24 +27,23 @@ from service.gltf import (
     GlbOptions,
     GlbTemplate,
     HumanGeometry,
-    _footprint,
     bone_transforms,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
     layout_offsets,
     posed_footprints,
-    posed_lowest_y,
     quat_matrices,
     quats_to_gltf,
     skin_vertices,
     to_gltf_axes,
     truncate_influences,
-    truncation_error_mm,
     vertex_normals,
 )
+from service.gltf.posing import _footprint
 
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
+from helpers import posed_lowest_y, truncation_error_mm
 
 VERTICES, FACES, BONES = 13718, 27420, 104
 COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}

@@ -26,17 +26,11 @@ from model.humans import HumanModel
 from model.rig import Rig
 from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate
 from service.formats import human_geometries
-from service.gltf import (
-    COMPRESSIONS,
-    GlbOptions,
-    GlbTemplate,
-    _footprints,
-    _poses,
-    encode_humans,
-    layout_offsets,
-    posed_vertices,
-    quat_matrices,
-)
+from service.gltf import COMPRESSIONS, GlbOptions, GlbTemplate, encode_humans, layout_offsets
+from service.gltf.encoders import _poses
+from service.gltf.posing import _footprints, quat_matrices
+
+from helpers import posed_vertices  # from tests/, on sys.path above
 
 
 def bodies(humans: HumanModel, seed: int, count: int):
