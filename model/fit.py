@@ -15,9 +15,9 @@ poses x 8 headings, the two whose bodies lie nearest the mesh's samples refined 
 first stage before one is kept, with a search that swaps each limb for the candidates' (before
 and after that stage), and is measured on all vertices (bench/fit.py: docs/evaluation.md).
 
-Axes and units are found from the body before fitting: the up axis is its long one among Y and Z
-and the unit is the one that makes it between 0.4 and 2.6 m across; evidence that points nowhere
-is a FitError with a hint, as is a surface that no human fits (a sphere, a cube).
+Axes and units are found from the body before fitting (model/placement.py, re-exported here); a
+surface that no human fits (a sphere, a cube) is a FitError with a hint. The surface measurements
+and targets are model/surface.py's.
 """
 
 import copy
@@ -28,30 +28,44 @@ from functools import cached_property
 
 import numpy as np
 import torch
-import trimesh
 from scipy.spatial import cKDTree
 
 from model.errors import FitError
 from model.geometry import vertex_normals
 from model.humans import HumanModel
+from model.placement import Placement, detect_placement, to_anny_axes
 from model.rig import blend, canonical_transforms
 from model.rotations import (
     axis_angle_to_matrix,
+    heading_matrices,
     matrix_to_axis_angle,
     matrix_to_quat,
+    right_jacobian,
     sixd_to_matrix,
 )
+from model.surface import (
+    FaceRing,
+    KnownTarget,
+    Target,
+    _Pairs,
+    sample_surface,
+    spread_subset,
+    surface_distances,
+)
+
+__all__ = ["FitError", "FitResult", "Fitter", "Placement", "cpu_clock", "detect_placement",
+           "to_anny_axes"]
+
 
 # Limbs whose rotations are swapped for the candidate poses' after the starts (an arm stuck
 # across the chest is a local minimum no gradient leaves).
 LIMBS = (("upperarm01.L", "lowerarm01.L", "wrist.L"), ("upperarm01.R", "lowerarm01.R", "wrist.R"),
          ("upperleg01.L", "lowerleg01.L", "foot.L"), ("upperleg01.R", "lowerleg01.R", "foot.R"))
-UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-# (x, y, z) Y-up -> (x, -z, y) Z-up: the inverse of the service's glTF export, a proper rotation.
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-BODY_SIZE_M = (0.4, 2.6)  # the largest extent of a body (height or arm span), any age
-UP_RATIO = 1.4  # the up axis' extent over the other candidate's, at least
+
+
 NOT_HUMAN_MM = 25.0  # a fit whose mean surface distance is above this is no human: rest bodies
+
+
 # fit within 3 mm, posed ones (bench/fit.py) within 10 mm; boxes of 0.5 x 0.4 x 1.7, 0.6 x 0.3 x 1.8
 # and 0.4 x 0.4 x 1.5 m fit at 46, 42 and 37 mm, a 0.2 m x 1.7 m cylinder at 37
 NOT_HUMAN_CODE = 4.0  # nor one whose shape code is this many standard deviations out (RMS)
@@ -63,60 +77,6 @@ def cpu_clock() -> float:
     and left the fit at its coarse stages). It does not count torch's intra-op threads: the
     service runs one (DSPP_TORCH_THREADS=1)."""
     return time.thread_time()
-
-
-@dataclass
-class Placement:
-    up: str  # "y" or "z": the file's up axis
-    unit: str  # "m", "cm" or "mm"
-    up_detected: bool
-    unit_detected: bool
-
-
-def detect_placement(vertices: np.ndarray, up: str | None = None,
-                     unit: str | None = None) -> Placement:
-    """The file's up axis (Y or Z) and unit from the body's extents, unless given.
-
-    Up is the long axis among Y and Z (a standing body is several times taller than deep), and
-    it must be about as long as the longest extent (height against arm span); the unit is the
-    one in which the largest extent is a body's size. Anything else is ambiguous: FitError.
-    """
-    extent = np.ptp(np.asarray(vertices, dtype=np.float64), axis=0)
-    if not np.isfinite(extent).all() or extent.max() <= 0:
-        raise FitError("invalid_mesh", "The mesh has no extent.")
-    up_detected = up is None
-    if up is None:
-        ey, ez = extent[1], extent[2]
-        long, short = max(ey, ez), min(ey, ez)
-        if long < UP_RATIO * short or long < 0.7 * extent.max():
-            raise FitError("ambiguous_axes", (
-                f"Cannot tell the up axis: the body spans {extent[0]:.4g} x {ey:.4g} x "
-                f"{ez:.4g} (x, y, z), with no clear long axis among y and z. Pass ?up=y "
-                "or ?up=z."))
-        up = "y" if ey > ez else "z"
-    unit_detected = unit is None
-    if unit is None:
-        size = extent.max()
-        fits = [name for name, scale in UNITS.items()
-                if BODY_SIZE_M[0] <= size * scale <= BODY_SIZE_M[1]]
-        if len(fits) != 1:
-            raise FitError("ambiguous_units", (
-                f"Cannot tell the unit: the body is {size:.4g} units across, which is no "
-                f"human size ({BODY_SIZE_M[0]}-{BODY_SIZE_M[1]} m) in metres, centimetres or "
-                "millimetres. Pass ?unit=m, ?unit=cm or ?unit=mm."))
-        unit = fits[0]
-    size = extent.max() * UNITS[unit]
-    if not BODY_SIZE_M[0] <= size <= BODY_SIZE_M[1]:
-        raise FitError("implausible_size", (
-            f"In {unit} the body is {size:.3g} m across, which is no human size "
-            f"({BODY_SIZE_M[0]}-{BODY_SIZE_M[1]} m): is ?unit={unit} right?"))
-    return Placement(up, unit, up_detected, unit_detected)
-
-
-def to_anny_axes(vertices: np.ndarray, placement: Placement) -> np.ndarray:
-    """File coordinates -> Anny axes (Z-up) and metres, float64."""
-    vertices = np.asarray(vertices, dtype=np.float64) * UNITS[placement.unit]
-    return vertices @ Y_UP_TO_Z_UP.T if placement.up == "y" else vertices
 
 
 @dataclass
@@ -133,73 +93,6 @@ class FitResult:
     wall_seconds: float
     rounds: int  # correspondence rounds run
     timed_out: bool
-
-
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int,
-                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(count, 3) points spread over the surface by area, and their face normals."""
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    return np.asarray(points), np.asarray(mesh.face_normals[face_index])
-
-
-def spread_subset(points: np.ndarray, count: int) -> np.ndarray:
-    """Sorted indices of about `count` points spread evenly: one per cell of a cubic grid
-    whose cell size is searched for (vectorised; greedy farthest-point sampling of 2,500 of
-    the template's vertices took 1.9 s)."""
-    low, high = 1e-4, float(np.ptp(points, axis=0).max())
-    chosen = np.arange(len(points))
-    for _ in range(30):
-        size = math.sqrt(low * high)
-        cells = np.floor((points - points.min(0)) / size).astype(np.int64)
-        _, first = np.unique(cells, axis=0, return_index=True)
-        if len(first) > count:
-            low = size
-        else:
-            high = size
-        if abs(len(first) - count) <= 0.02 * count:
-            chosen = first
-            break
-        chosen = first
-    return np.sort(chosen)
-
-
-def heading_matrices(angle: torch.Tensor) -> torch.Tensor:
-    """(...,) angles about +Z -> (..., 3, 3) rotations."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    zero, one = torch.zeros_like(angle), torch.ones_like(angle)
-    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], -1).unflatten(-1, (3, 3))
-
-
-class FaceRing:
-    """The faces around each vertex of a mesh, padded with -1, for `surface_distances`."""
-
-    def __init__(self, faces: np.ndarray, vertex_count: int):
-        flat = faces.reshape(-1)
-        order = np.argsort(flat, kind="stable")
-        vertex_of = flat[order]
-        counts = np.bincount(vertex_of, minlength=vertex_count)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.arange(len(order)) - starts[vertex_of]
-        self.ring = np.full((vertex_count, max(int(counts.max()), 1)), -1, dtype=np.int64)
-        self.ring[vertex_of, slot] = order // 3
-        self.faces = faces
-        self.used = np.flatnonzero(counts)
-
-
-def surface_distances(points: np.ndarray, vertices: np.ndarray, ring: FaceRing,
-                      neighbours: int = 3) -> np.ndarray:
-    """Distance of each point to the triangle mesh, exact whenever the closest point lies on a
-    triangle around one of the point's `neighbours` nearest vertices."""
-    used = ring.used  # vertices no face refers to (a cut mesh keeps them) have no ring
-    _, nearest = cKDTree(vertices[used]).query(points, k=min(neighbours, len(used)))
-    candidates = ring.ring[used[nearest]].reshape(len(points), -1)  # (N, k * D)
-    rows, cols = np.nonzero(candidates >= 0)
-    triangles = vertices[ring.faces[candidates[rows, cols]]]
-    closest = trimesh.triangles.closest_point(triangles, points[rows])
-    distance = np.full(candidates.shape, np.inf)
-    distance[rows, cols] = np.linalg.norm(closest - points[rows], axis=1)
-    return distance.min(1)
 
 
 class Fitter:
@@ -435,14 +328,9 @@ class Fitter:
                          cpu_clock() - start, time.perf_counter() - wall, rounds, timed_out)
 
     # (level, rounds, trim distance in m, prior scale) per stage; the starts run START each.
-    # The prior loosens as the fit settles. On the 9 posed cases at a 6 s bound, 3, 3 and 4
-    # rounds with the prior at 1.0 to the end gave 8.5 mm and 4.2 degrees; these 5.8 and 2.4.
-    # The last stage: 10 rounds, not 5, where the bound leaves them (body 20000 noisy+cut, still
-    # converging: 10.2 -> 5.5 mm; mean of the tests' 9 posed cases 6.3 -> 5.4 mm). Its prior:
-    # 0.5 left body 30001 at 9.7-10.2 mm with its pose right (the shape slides along the surface
-    # towards the mean body), 0.4 at 9.0-9.4, 0.3 at 7.7-8.4 with body 20003 at 6.7-8.3 (10.6 in
-    # noisy+cut before the second limb search) (bench/fit.py --cases posed --pose-seeds 30000,
-    # and 20000, --variant "NAME:SCHEDULE=...").
+    # The prior loosens as the fit settles (9 posed cases at 6 s: 5.8 mm and 2.4 degrees
+    # against 8.5 and 4.2 with it at 1.0 throughout); how each value was chosen:
+    # docs/evaluation.md, "Tuning the schedule".
     START = (0, 2, 0.25, 4.0)
     SCHEDULE = ((1, 4, 0.12, 2.0), (2, 10, 0.06, 1.0), (3, 10, 0.03, 0.3))
     START_SHARE = 0.3  # of the time bound for the starts
@@ -653,7 +541,7 @@ class Fitter:
             code_axes = torch.einsum("cij,ckj,mck->mci", world, turns, eta)  # (M, C, 3)
             flat = skew.permute(0, 2, 1, 3).flatten(2).flatten(0, 1)  # (P * 3, C * 3)
             columns.append((code_axes.flatten(1) @ flat.T).unflatten(1, (-1, 3)))
-            turn_axes = world @ _right_jacobian(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
+            turn_axes = world @ right_jacobian(pose[m:].unflatten(0, (-1, 3)))  # (C, 3, 3)
             moved_by = torch.einsum("pcij,cjk->ckpi", skew, turn_axes)  # (C, 3, P, 3)
             columns.append(moved_by.flatten(0, 1))
             base = weighted.sum(1)  # (P, 3) skinned
@@ -813,116 +701,6 @@ class Fitter:
         centre = self._points(x, posed, self.subsets[1]).mean(0)
         x[-3:] = target.coarse.mean(0) - centre
         return {"x": x, "posed": posed, "damping": 1e-3}
-
-
-class _Pairs:
-    """One round's correspondences, gathered once, component-major ((3, Q) arrays): kept model
-    points' indices with their mesh samples and normals (model -> mesh), and kept mesh
-    samples' model points with the samples and the model's normals there (mesh -> model)."""
-
-    def __init__(self, there, keep_there, back, samples, target, model_normals):
-        self.keep_there = torch.nonzero(keep_there)[:, 0]
-        self.there_points = target.points[there].T.contiguous()
-        self.there_normals = target.normals[there].T.contiguous()
-        self.back = back
-        self.back_points = target.points[samples].T.contiguous()
-        self.back_normals = model_normals[back].T.contiguous()
-
-
-class Target:
-    """The mesh's surface samples, normals and k-d tree, and the symmetric loss against them."""
-
-    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse: int = 300):
-        self.points, self.normals = points, normals
-        self.tree = cKDTree(points.numpy())
-        self.coarse = points[:: max(1, len(points) // coarse)]
-        self.medium = points[:: max(1, len(points) // 1000)]
-
-    def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        """(B, P, 3) placed coarse model points -> (B,) chamfer distances to the mesh."""
-        return _chamfer(placed, self.coarse)
-
-    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
-        """(B, P, 3) bodies that differ only in the (P,) `moved` points -> (B,) chamfer
-        distances to a finer sample of the mesh, the points that stay measured once (5-9 ms a
-        limb for 65 candidates, 26-34 ms measuring every point of every body; the coarse sample
-        instead left body 40001 noisy+cut 14.8 degrees off at bench/fit.py --seconds 6)."""
-        stay = torch.cdist(placed[0, ~moved], self.medium)  # (P - M, Q)
-        near = torch.cdist(placed[:, moved], self.medium.expand(len(placed), -1, -1))
-        there = (stay.amin(1).sum() + near.amin(2).sum(1)) / placed.shape[1]
-        return there + torch.minimum(near.amin(1), stay.amin(0)).mean(1)
-
-    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        """(B, P, 3) -> (B,) mean distance from the finer sample to the nearest model point:
-        the direction a hole in the mesh does not pull (a cut elbow drew the other direction's
-        arm into the gap)."""
-        return torch.cdist(self.medium.expand(len(placed), -1, -1), placed).amin(2).mean(1)
-
-    def correspondences(self, model: torch.Tensor, trim: float, normals: torch.Tensor,
-                        index=None, back_count: int | None = None, agree: float = 0.3):
-        """Nearest mesh sample of each model point and nearest model point of each of about
-        `back_count` samples (every k-th), with masks that drop pairs farther than `trim`
-        (parts missing from the mesh, or from a coarse model, pull nothing) or facing apart
-        by the model's normals (an arm against the chest)."""
-        detached = model.detach().numpy()
-        distance, there = self.tree.query(detached)
-        there = torch.from_numpy(there)
-        keep_there = torch.from_numpy(distance < trim)
-        keep_there &= (normals * self.normals[there]).sum(-1) > agree
-        stride = max(1, len(self.points) // back_count) if back_count else 1
-        samples = torch.arange(0, len(self.points), stride)
-        distance, back = cKDTree(detached).query(self.points[samples].numpy())
-        back = torch.from_numpy(back)
-        keep_back = torch.from_numpy(distance < trim)
-        keep_back &= (normals[back] * self.normals[samples]).sum(-1) > agree
-        return there, keep_there, back[keep_back], samples[keep_back]
-
-
-class KnownTarget(Target):
-    """A posed mesh in the template's vertex order: model vertex i pairs with mesh vertex i,
-    with no search and nothing dropped (the back direction adds nothing)."""
-
-    def __init__(self, points: torch.Tensor, normals: torch.Tensor, coarse_index: torch.Tensor,
-                 medium_index: torch.Tensor, cover_index: torch.Tensor):
-        self.points, self.normals = points, normals
-        self.coarse = points[coarse_index]
-        self.medium = points[medium_index]
-        self.cover = points[cover_index]
-
-    def start_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        return (placed - self.coarse).norm(dim=-1).mean(1)
-
-    def limb_cost(self, placed: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
-        return (placed - self.medium).norm(dim=-1).mean(1)
-
-    def cover_cost(self, placed: torch.Tensor) -> torch.Tensor:
-        return (placed - self.cover).norm(dim=-1).mean(1)
-
-    def correspondences(self, model, trim, normals, index=None, back_count=None,
-                        agree: float = 0.3):
-        there = torch.arange(len(self.points)) if index is None else index
-        none = torch.zeros(0, dtype=torch.long)
-        return there, torch.ones(len(there), dtype=torch.bool), none, none
-
-
-def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(B, P, 3) against (Q, 3): mean nearest distances both ways, (B,)."""
-    distance = torch.cdist(a, b.expand(len(a), -1, -1))
-    return distance.amin(2).mean(1) + distance.amin(1).mean(1)
-
-
-def _right_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
-    """(..., 3) rotation vectors -> (..., 3, 3) right Jacobians of the exponential map:
-    exp(r + e) = exp(r) exp(J e) to first order."""
-    theta = rotvec.norm(dim=-1, keepdim=True)[..., None].clamp_min(1e-8)
-    zero = torch.zeros_like(rotvec[..., 0])
-    skew = torch.stack([zero, -rotvec[..., 2], rotvec[..., 1], rotvec[..., 2], zero,
-                        -rotvec[..., 0], -rotvec[..., 1], rotvec[..., 0], zero],
-                       -1).unflatten(-1, (3, 3))
-    small = theta < 1e-4
-    a = torch.where(small, 0.5, (1 - torch.cos(theta)) / theta ** 2)
-    b = torch.where(small, 1.0 / 6.0, (theta - torch.sin(theta)) / theta ** 3)
-    return torch.eye(3) - a * skew + b * skew @ skew
 
 
 def _cluster_medoids(points: np.ndarray, count: int, seed: int) -> np.ndarray:

@@ -8,10 +8,9 @@ on blocks of `BASIS_ROWS` (the last block padded with zeros), so a row's bits ne
 what else is in the batch. The CPU's BLAS (MKL) picks its kernel by the row count: a row came
 out different at batch 1 than at 2-10, and different again from 11 rows up, but a fixed block
 shape gives the same bits at every position (tests/test_batching.py checks every batch size
-1-64). Decoding one body, when every product ran in blocks of 2 rows, cost 3.1 ms of CPU at 1
-row, 3.5-3.8 at 2, 4.8-5.3 at 4, 6.8-8.3 at 8 (padding rows are computed for nothing); at batch
-64, 2.5 ms a body at 1 row, 1.9-2.0 at 2, 1.6-2.4 at 4, 1.6-1.9 at 8 (a loaded 2-core machine,
-one thread). The basis product alone is measured at `BASIS_ROWS`.
+1-64). Blocks of 2 rows keep one body's decode near its unblocked cost (padding rows are
+computed for nothing); the timings of each block size are in docs/evaluation.md ("Block
+sizes").
 """
 
 import contextlib
@@ -31,8 +30,7 @@ from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
 Timer = Callable[[str, str], contextlib.AbstractContextManager]
 ROWS = 2  # the fixed block shape of every batched product (see the module docstring)
 # The shape basis product (a 21 MB matrix) in blocks of 4: its cost is reading the basis, once
-# a block. One thread, this machine, ms a body alone / at batch 64: 2 rows 0.84 / 0.44,
-# 4 rows 0.96 / 0.29, 8 rows 1.29 / 0.18.
+# a block (0.96 ms a body alone, 0.29 at batch 64; docs/evaluation.md, "Block sizes").
 BASIS_ROWS = 4
 
 

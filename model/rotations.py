@@ -272,3 +272,24 @@ def remove_heading(q: torch.Tensor) -> torch.Tensor:
     identity[..., 0] = 1.0
     twist = torch.where(norm > 1e-6, twist / norm.clamp_min(1e-12), identity)
     return canonical_quat(quat_mul(quat_conj(twist), q))
+
+
+def heading_matrices(angle: torch.Tensor) -> torch.Tensor:
+    """(...,) angles about +Z -> (..., 3, 3) rotations."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    zero, one = torch.zeros_like(angle), torch.ones_like(angle)
+    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], -1).unflatten(-1, (3, 3))
+
+
+def right_jacobian(rotvec: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3) right Jacobians of the exponential map:
+    exp(r + e) = exp(r) exp(J e) to first order."""
+    theta = rotvec.norm(dim=-1, keepdim=True)[..., None].clamp_min(1e-8)
+    zero = torch.zeros_like(rotvec[..., 0])
+    skew = torch.stack([zero, -rotvec[..., 2], rotvec[..., 1], rotvec[..., 2], zero,
+                        -rotvec[..., 0], -rotvec[..., 1], rotvec[..., 0], zero],
+                       -1).unflatten(-1, (3, 3))
+    small = theta < 1e-4
+    a = torch.where(small, 0.5, (1 - torch.cos(theta)) / theta ** 2)
+    b = torch.where(small, 1.0 / 6.0, (theta - torch.sin(theta)) / theta ** 3)
+    return torch.eye(3) - a * skew + b * skew @ skew

@@ -16,8 +16,9 @@ import orjson
 import torch
 
 from model.errors import DomainError, FitError
-from model.fit import FitResult, Fitter, Placement, detect_placement, to_anny_axes
+from model.fit import FitResult, Fitter
 from model.humans import HumanModel, Poses
+from model.placement import Placement, detect_placement, to_anny_axes
 from service.checks import require_finite
 from service.encode import JSON_OPTIONS, pose_dicts
 from service.formats import FORMATS, JSON, Output, Reconstruction

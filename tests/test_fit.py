@@ -16,8 +16,10 @@ import torch
 import trimesh
 
 from model.bundle import load_bundle
-from model.fit import FitError, Fitter, detect_placement, to_anny_axes
+from model.errors import FitError
+from model.fit import Fitter
 from model.humans import HumanModel
+from model.placement import detect_placement, to_anny_axes
 
 from helpers import (
     body,

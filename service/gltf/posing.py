@@ -85,10 +85,9 @@ def posed_footprints(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, aff
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The footprints (B, 4) and lowest y (B,) of the bodies `skin_vertices` poses (same
     arguments), with its bits and those of `_footprint`, without writing the posed vertices
-    (`model.kernels.posed_footprints`; alternated medians, one run: 0.36 against 0.59 ms a body
-    at batch 64, 0.39 against 0.67 alone; a whole human GLB encode 2.90 against 3.13 ms, count=64
-    110 against 128 ms). A body the kernel marks (a zero bound or a NaN coordinate) is posed and
-    reduced as before."""
+    (`model.kernels.posed_footprints`: 0.36 against 0.59 ms a body at batch 64; the runs in
+    docs/evaluation.md, "Block sizes"). A body the kernel marks (a zero bound or a NaN
+    coordinate) is posed and reduced as before."""
     vertices = np.ascontiguousarray(vertices, dtype=np.float32)
     affine = np.ascontiguousarray(affine, dtype=np.float64)
     footprints, lowest = np.empty((len(vertices), 4)), np.empty(len(vertices))
