@@ -12,7 +12,7 @@ training codes themselves (the real-vs-real ceiling).
 
 Columns: spread (generated over real standard deviation) and shift (mean offset in real standard
 deviations) along the training codes' principal directions, worst cases (the ceiling row: the
-test codes'); for shapes, the decoded bodies in the evaluation's spaces (model/evaluate.py):
+test codes'); for shapes, the decoded bodies in the evaluation's spaces (model/scores.py):
 precision, recall, density and coverage (k = 5) against the test bodies in their whitened first
 16 principal directions, and the KS statistics of height, waist and mass, each the mean over
 three sample sets (the real row: the evaluation's three disjoint sets of training bodies); for
@@ -28,7 +28,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from model import evaluate, realism
+from model import realism
+from model import scores as evaluation
 from model.bundle import load_bundle
 from model.networks import DSPP
 from model.rotations import quat_to_matrix
@@ -119,13 +120,13 @@ def code_scores(fake: torch.Tensor, train: torch.Tensor, real: torch.Tensor, k: 
                                                        "coverage")}}
 
 
-def body_scores(bodies: list[torch.Tensor], ref: evaluate.Reference,
-                settings: evaluate.Settings) -> dict:
+def body_scores(bodies: list[torch.Tensor], ref: evaluation.Reference,
+                settings: evaluation.Settings) -> dict:
     """The evaluation's whitened-16 metrics and measurement KS of decoded bodies, averaged over
-    the sets (model.evaluate.average_draws)."""
-    spaces = [evaluate.shape_spaces(v, ref.measure(v), ref, settings) for v in bodies]
+    the sets (model.scores.average_draws)."""
+    spaces = [evaluation.shape_spaces(v, ref.measure(v), ref, settings) for v in bodies]
     result = spaces[0]
-    evaluate.average_draws(result, spaces[1:])
+    evaluation.average_draws(result, spaces[1:])
     w, s = result["shapes_whitened16"], result["shapes"]
     return {**{f"{key}16": w[key] for key in ("precision", "recall", "density", "coverage")},
             **{key: s[key] for key in ("ks_height", "ks_waist", "ks_mass")}}
@@ -160,8 +161,8 @@ def main(argv=None) -> None:
     train_codes = codes_of(bundle, data, "train", args.domain)
     test_codes = codes_of(bundle, data, "test", args.domain)
     shapes = args.domain == "shape"
-    settings = evaluate.Settings(samples=args.samples, k=args.k, draws=DRAWS)
-    ref = evaluate.Reference(data, settings) if shapes else None
+    settings = evaluation.Settings(samples=args.samples, k=args.k, draws=DRAWS)
+    ref = evaluation.Reference(data, settings) if shapes else None
     print(f"{args.domain} codes: {len(train_codes)} training, {len(test_codes)} test; "
           f"{args.steps} steps of batch {config.batch_size}, {DRAWS} x {args.samples} samples, "
           f"k = {args.k}", flush=True)
@@ -177,7 +178,7 @@ def main(argv=None) -> None:
     pick = torch.randperm(len(train_codes), generator=torch.Generator().manual_seed(1))
     real_bodies = None
     if shapes:  # the evaluation's real row: its pick of training bodies and disjoint sets
-        real_bodies = [ref.train_vertices, *evaluate.training_draws(ref, DRAWS - 1)]
+        real_bodies = [ref.train_vertices, *evaluation.training_draws(ref, DRAWS - 1)]
     ceiling = scores([train_codes[pick[:args.samples]]], real_bodies)
     ceiling.update(realism.spread_summary(realism.spread_along_directions(train_codes,
                                                                           test_codes, 32)))

@@ -7,8 +7,8 @@ import torch
 from safetensors.torch import load_file
 
 from model.baselines import LinearGaussian, kl_divergence
-from model.evaluate import average_draws
 from model.evaluate import main as evaluate_cli
+from model.scores import average_draws
 
 METHODS = {"codes gaussian", "training data", "dspp", "pca", "geometry", "vae"}
 

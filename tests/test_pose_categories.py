@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from model import realism
-from model.evaluate import coverage_recall, knn_radii_chunked
+from model.scores import coverage_recall, knn_radii_chunked
 
 from helpers import ready_client
 
