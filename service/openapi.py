@@ -1,5 +1,5 @@
-"""The service's OpenAPI document, shaped for client generators, and `python -m service.openapi`,
-which writes it to openapi/openapi.json.
+"""The service's OpenAPI document, shaped for client generators (`python -m service.write_openapi`
+writes it to openapi/openapi.json).
 
 FastAPI's own document made a poor client (`openapi-python-client` gave `sync()` returning None
 and models named `ReadyzReadyzGetResponseReadyzReadyzGet`): operationIds were generated from the
@@ -14,9 +14,7 @@ and `info.version` was not the package's. Here, centrally for every route:
 - `info.version`: the installed package's version.
 """
 
-import json
 import re
-import sys
 import tomllib
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as package_version
@@ -171,16 +169,3 @@ def install(app: FastAPI) -> None:
 
     app.openapi = openapi
 
-
-def main() -> int:
-    from service.app import create_app
-
-    document = create_app(load=False).openapi()
-    OUT.parent.mkdir(exist_ok=True)
-    OUT.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
-    print(f"wrote {OUT}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -349,7 +349,7 @@ def test_metrics_after_requests(client):
 def test_openapi_document_matches_the_app(client):
     committed = json.loads(OPENAPI.read_text())
     assert client.app.openapi() == committed, (
-        "openapi/openapi.json is stale: regenerate it with `python -m service.openapi`")
+        "openapi/openapi.json is stale: regenerate it with `python -m service.write_openapi`")
 
 
 @pytest.mark.slow
