@@ -1,4 +1,5 @@
-"""Benchmark: fitting the bundle to meshes of other topologies (model/fit.py), against known answers.
+"""Benchmark: fitting the bundle to meshes of other topologies (model/fit.py), against known
+answers.
 
     .venv/bin/python bench/fit.py [--bundle checkpoints/default] [--seconds 2]
         [--baseline GIT_REV] [--variant NAME:ATTR=VALUE;ATTR=VALUE ...] [--cases posed|rest|all]

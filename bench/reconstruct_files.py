@@ -71,7 +71,8 @@ def post(client: TestClient, filename: str, data: bytes) -> tuple[dict, float, i
 def row(name: str, result: dict, seconds: float, status: int, truth: np.ndarray | None) -> str:
     if status != 200:
         error = result["error"]
-        return f"| {name} | {status} `{error['code']}`: {error['message']} | | | | | {seconds:.2f} |"
+        return (f"| {name} | {status} `{error['code']}`: {error['message']} | | | | | "
+                f"{seconds:.2f} |")
     placement = "/".join(value + ("*" if result["detected"][key] else "")
                          for key, value in (("up", result["up"]), ("unit", result["unit"])))
     error = "" if truth is None else f"{shape_error_mm(np.array(result['vertices']), truth):.1f}"

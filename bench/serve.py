@@ -3,14 +3,14 @@
     .venv/bin/python bench/serve.py [--bundle checkpoints/default] [--duration 5] \
         [--workers 1,2] [--compare /work/main]
 
-Needs wrk (Debian: `apt-get install wrk`). For each number of workers it starts the real
-service of every checkout (this one, and `--compare`'s, e.g. the code before a change) side by
-side, runs the scenarios below on them in turn, scenario by scenario, then on each a burst of 16
-concurrent count=64 requests while it samples every worker's memory and times /healthz. Taking
-turns keeps each comparison within a minute: this shared host's speed drifts (a GLB human
-in-process took 4.5 ms, then 8.3 ms ten minutes later, with nothing else running here). The same uvicorn serving prebuilt bytes of
-the same sizes gives the HTTP ceiling, and anny building bodies in-process at batch 1 and 64 the
-baseline a user would reach for instead. It ends with the targets of issue 16, (a)-(f), as
+Needs wrk (Debian: `apt-get install wrk`). For each number of workers it starts the real service of
+every checkout (this one, and `--compare`'s, e.g. the code before a change) side by side, runs the
+scenarios below on them in turn, scenario by scenario, then on each a burst of 16 concurrent
+count=64 requests while it samples every worker's memory and times /healthz. Taking turns keeps each
+comparison within a minute: this shared host's speed drifts (a GLB human in-process took 4.5 ms,
+then 8.3 ms ten minutes later, with nothing else running here). The same uvicorn serving prebuilt
+bytes of the same sizes gives the HTTP ceiling, and anny building bodies in-process at batch 1 and
+64 the baseline a user would reach for instead. It ends with the targets of issue 16, (a)-(f), as
 ratios measured in this run.
 """
 

@@ -1,12 +1,12 @@
 """The checkpoint bundle: a directory with manifest.json, weights.safetensors, assets.safetensors.
 
-Written atomically (`model.io.atomic_directory`): into a temporary sibling, fsynced, then
-renamed into place or exchanged with the old directory in one step (renameat2 RENAME_EXCHANGE),
-so that a reader or a killed writer always finds one whole bundle at the path. Loading needs only torch, numpy and safetensors. It checks every file's
-sha256 against the manifest (and the bundle id against the files), every tensor's name, shape and
-dtype, and the assets the code indexes with (face, skin and regressor indices in range, finite
-floats, bones ordered parents first); any problem is a BundleError whose one-line message names
-the file and the problem.
+Written atomically (`model.io.atomic_directory`): into a temporary sibling, fsynced, then renamed
+into place or exchanged with the old directory in one step (renameat2 RENAME_EXCHANGE), so that a
+reader or a killed writer always finds one whole bundle at the path. Loading needs only torch, numpy
+and safetensors. It checks every file's sha256 against the manifest (and the bundle id against the
+files), every tensor's name, shape and dtype, and the assets the code indexes with (face, skin and
+regressor indices in range, finite floats, bones ordered parents first); any problem is a
+BundleError whose one-line message names the file and the problem.
 """
 
 import hashlib
@@ -289,7 +289,8 @@ def _check_assets(path: Path, assets: dict[str, torch.Tensor], manifest: dict) -
             raise BundleError(path, f"tensor {name!r} is missing (the service needs it)")
         tensor = assets[name]
         if tensor.dtype != dtype or tensor.dim() != len(shape) or any(
-                want is not None and got != want for got, want in zip(tensor.shape, shape)):
+                want is not None and got != want
+                for got, want in zip(tensor.shape, shape, strict=True)):
             raise BundleError(path, f"tensor {name!r} is {str(tensor.dtype)[6:]} "
                               f"{list(tensor.shape)}, the code needs {str(dtype)[6:]} "
                               f"{['*' if s is None else s for s in shape]}")

@@ -3,14 +3,14 @@
     python -m model.evaluate --bundle checkpoints/default --out reports/default \
         [--baselines pca,geometry,vae] [--geometry DIR] [--vae DIR] [--quick]
 
-Baselines not given as a directory are trained first, on the bundle's training split with its
-latent sizes and budget (steps, batch size), into --work. Every method is then scored on the
-test split, which none of them saw: reconstruction errors, and, from --samples samples per
-domain, precision / recall / density / coverage and MMD in a fixed feature space plus
-plausibility checks (see model/realism.py). The shape-distribution metrics are means over
---draws independent sample sets (the real row: disjoint sets of training bodies), with their
-standard deviations: one set's real-vs-real ceiling moves by several hundredths with the pick. The report directory gets report.md, metrics.json,
-contact sheets, histograms and the shape feature space (shape_features.safetensors).
+Baselines not given as a directory are trained first, on the bundle's training split with its latent
+sizes and budget (steps, batch size), into --work. Every method is then scored on the test split,
+which none of them saw: reconstruction errors, and, from --samples samples per domain, precision /
+recall / density / coverage and MMD in a fixed feature space plus plausibility checks (see
+model/realism.py). The shape-distribution metrics are means over --draws independent sample sets
+(the real row: disjoint sets of training bodies), with their standard deviations: one set's
+real-vs-real ceiling moves by several hundredths with the pick. The report directory gets report.md,
+metrics.json, contact sheets, histograms and the shape feature space (shape_features.safetensors).
 
 This module holds the command and the run; the scores are model/scores.py's, the pictures and
 tables model/report.py's.

@@ -1,8 +1,8 @@
 """The DSPP networks: an auto-encoder, a generator and a discriminator per domain.
 
 Auto-encoders and generators use PReLU; discriminators leaky ReLU (see `mlp`) with spectral
-normalisation on every linear layer, and return logits (psi = sigmoid(logit)). Shapes are (B, V, 3) vertices in metres,
-poses (B, J, 3, 3) rotation matrices; codes and noise are (B, size).
+normalisation on every linear layer, and return logits (psi = sigmoid(logit)). Shapes are
+(B, V, 3) vertices in metres, poses (B, J, 3, 3) rotation matrices; codes and noise are (B, size).
 """
 
 import itertools

@@ -111,10 +111,10 @@ def redraw_implausible(draw: Callable[[torch.Tensor, int], Samples],
                        redraws: int = REDRAWS) -> Samples:
     """`count` samples, each the first of its draws that passes the check.
 
-    `draw(rows, attempt)` returns the samples of those rows at that attempt (0 first, then 1, 2, ...;
-    each row's attempts must not depend on the other rows, so that a sample is the same whatever
-    it is drawn with): a tensor, or a tuple of tensors whose rows go together (a code and what
-    it decodes to); `implausible(samples)` flags the ones to redraw. After `redraws` redraws
+    `draw(rows, attempt)` returns the samples of those rows at that attempt (0 first, then 1, 2,
+    ...; each row's attempts must not depend on the other rows, so that a sample is the same
+    whatever it is drawn with): a tensor, or a tuple of tensors whose rows go together (a code and
+    what it decodes to); `implausible(samples)` flags the ones to redraw. After `redraws` redraws
     the last draw is kept."""
     samples = draw(torch.arange(count), 0)
     failing = implausible(samples).nonzero()[:, 0]

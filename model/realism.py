@@ -85,9 +85,10 @@ def tail_fractions(measures: dict[str, torch.Tensor],
     real_bmi, values = bmi(real), bmi(measures)
     q = torch.quantile(real_bmi.double(), torch.tensor([0.05, 0.90, 0.95], dtype=torch.float64))
     short = torch.quantile(real["height_m"].double(), 0.10)
+    short_heavy = (measures["height_m"] < short) & (values > q[1])
     return {"bmi_above_p95": (values > q[2]).double().mean().item(),
             "bmi_below_p5": (values < q[0]).double().mean().item(),
-            "short_heavy": ((measures["height_m"] < short) & (values > q[1])).double().mean().item()}
+            "short_heavy": short_heavy.double().mean().item()}
 
 
 def nearest_distances(points: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -174,7 +175,8 @@ def asymmetry_mm(vertices: torch.Tensor, mirror: torch.Tensor) -> torch.Tensor:
 
 def inside_ranges(values: dict[str, torch.Tensor], ranges: dict[str, tuple[float, float]]):
     """(B,) True where every named value lies inside its [low, high] range."""
-    inside = [(values[name] >= low) & (values[name] <= high) for name, (low, high) in ranges.items()]
+    inside = [(values[name] >= low) & (values[name] <= high)
+              for name, (low, high) in ranges.items()]
     return torch.stack(inside).all(0)
 
 

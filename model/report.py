@@ -135,7 +135,8 @@ def spread_plot(results: dict, out: Path) -> Path:
 
 
 def write_report(out: Path, results: dict, info: dict) -> Path:
-    shape_rows = {name: {**r.get("reconstruction", {}), **r["shapes"]} for name, r in results.items()}
+    shape_rows = {name: {**r.get("reconstruction", {}), **r["shapes"]}
+                  for name, r in results.items()}
     whitened_rows = {name: r["shapes_whitened16"] for name, r in results.items()}
     measure_rows = {name: r["shapes_measures"] for name, r in results.items()}
     pose_rows = {name: {**r.get("reconstruction", {}), **r["poses"]} for name, r in results.items()}
@@ -191,8 +192,8 @@ kinematics on the mean training skeleton. APD: mean distance between two samples
 Beyond limits: the fraction with a joint's rotation vector outside the training range by more
 than {np.rad2deg(LIMIT_MARGIN_RAD):.0f} degrees on an axis. Penetration: the fraction whose
 mean-body capsules ({len(info['capsules'])} parts: {', '.join(info['capsules'])}; radius the
-median distance of the part's vertices to its segment) overlap by more than 40% of their radii for a pair of
-parts that do not meet at a joint.
+median distance of the part's vertices to its segment) overlap by more than 40% of their radii
+for a pair of parts that do not meet at a joint.
 
 The test poses are whole clips held out ({info['test_clips']}): motions unlike any training clip,
 so even real training poses score a precision near zero against them, and these columns measure
@@ -221,7 +222,8 @@ POSE_CATEGORY_COLUMNS = [
     ("test_clips", "test clips", 0), ("test_poses", "test poses", 0),
     ("rec_deg", "rec. (deg)", 1), ("rec_mm", "rec. (mm)", 1),
     ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
-    ("coverage_train", "coverage (training data)", 3), ("recall_train", "recall (training data)", 3),
+    ("coverage_train", "coverage (training data)", 3),
+    ("recall_train", "recall (training data)", 3),
     ("coverage_own", "coverage (category)", 3), ("recall_own", "recall (category)", 3),
     ("nearest_own", "nearest is own", 3), ("train_share", "training share", 3),
     ("beyond_own_limits", "beyond own limits", 3), ("beyond_limits", "beyond limits", 3),
@@ -274,5 +276,6 @@ def category_contact_sheet(bundle_dir: Path, out: Path, per_row: int = 8, seed: 
         bodies.append(humans.pose_vertices(humans.mean_shape, poses))
         titles += [f"{name}, seed {s}" for s in seeds]
     contact_sheet(torch.cat(bodies).numpy(), humans.faces.numpy(), titles, out, columns=per_row,
-                  title=f"samples per pose category on the mean body, bundle {humans.bundle.bundle_id}")
+                  title="samples per pose category on the mean body, bundle "
+                        f"{humans.bundle.bundle_id}")
     return out

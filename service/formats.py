@@ -99,8 +99,9 @@ def human_geometries(shapes: Shapes, poses: Poses | None, seeds) -> list[HumanGe
     rest = shapes.rest_vertices.expand(count, -1, -1).cpu().numpy()
     heads = shapes.bone_heads.expand(count, -1, -1).cpu().numpy()
     quats = None if poses is None else poses.quats.cpu().numpy()
+    last = len(measurements) - 1
     return [HumanGeometry(rest[i], heads[i], None if quats is None else quats[i],
-                          {"seed": seed, "measurements": measurements[min(i, len(measurements) - 1)]})
+                          {"seed": seed, "measurements": measurements[min(i, last)]})
             for i, seed in enumerate(seeds)]
 
 

@@ -158,6 +158,7 @@ def reconstruct_pose(humans: HumanModel, quats: np.ndarray) -> Output:
             "error": {"mean_deg": round(float(degrees.mean()), 4),
                       "max_deg": round(float(degrees.max()), 4),
                       "per_joint_deg": dict(zip(humans.joints, degrees.round(4).tolist(),
-                                                strict=True))}}, option=JSON_OPTIONS), "reconstruction")
+                                                strict=True))}}, option=JSON_OPTIONS),
+            "reconstruction")
 
 

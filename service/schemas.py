@@ -105,7 +105,8 @@ class PoseInput(Strict):
         description="unit quaternion (w, x, y, z) per canonical joint; absent joints: identity")
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
-        "examples": [{"what": "pose", "rotations": {"lowerarm01.L": [0.92388, 0.0, 0.38268, 0.0]}}]})
+        "examples": [{"what": "pose",
+                      "rotations": {"lowerarm01.L": [0.92388, 0.0, 0.38268, 0.0]}}]})
 
 
 ReconstructJson = Annotated[ShapeInput | PoseInput, Field(discriminator="what")]

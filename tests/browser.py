@@ -3,9 +3,9 @@ tools/glb_viewer.html and read back what three.js made of them (its title: the s
 box and counts), or a screenshot.
 
 Needs Debian's `chromium` and npm (three@0.170 is installed once into `.cache/three` of the
-repository root, gitignored); `./dev.sh test-tools` installs all three. Chromium is driven over the DevTools
-protocol with `websockets` (from uvicorn[standard]): `--dump-dom` with a virtual time budget
-returns before three's Draco worker answers. When something is missing, tests are skipped, or
+repository root, gitignored); `./dev.sh test-tools` installs all three. Chromium is driven over the
+DevTools protocol with `websockets` (from uvicorn[standard]): `--dump-dom` with a virtual time
+budget returns before three's Draco worker answers. When something is missing, tests are skipped, or
 fail when the `CI` environment variable is set.
 """
 

@@ -475,7 +475,7 @@ def test_randomly_rotated_joint_frames_import_to_the_same_poses(tmp_path, fake_t
     mapping's reference frame, gives the canonical poses of the world-aligned file within 0.1
     degree (measured: at most 2e-4 over ten seeds of 40 frames)."""
     local = random_motion(40, seed=1)
-    frames_of = dict(zip(NAMES, random_rotations(len(NAMES), seed=2)))
+    frames_of = dict(zip(NAMES, random_rotations(len(NAMES), seed=2), strict=True))
     rotated, spec = rotated_frames(local, frames_of)
     offsets = {name: offset for name, _, offset, _ in CMU_JOINTS}
     np.testing.assert_allclose(world_positions(rotated, {n: spec[n][0] for n in NAMES}),

@@ -56,7 +56,7 @@ def test_local_changes_are_symmetric_by_default(tiny_shapes):
     pairs = [(labels.index(n), labels.index("r-" + n[2:])) for n in labels if n.startswith("l-")
              and "r-" + n[2:] in labels]
     assert len(pairs) > 50
-    left, right = zip(*pairs)
+    left, right = zip(*pairs, strict=True)
     np.testing.assert_array_equal(local[:, left], local[:, right])
     assert np.abs(local).max() > 0.05  # the changes are really there
 
@@ -160,14 +160,16 @@ def test_deepmimic_rest_frame_hangs_the_arms_down(tiny_shapes):
 
     template = tiny_shapes.template
     retarget = Retargeter(deepmimic_skeleton(), DEEPMIMIC_MAPPING,
-                          axes_matrix(DEEPMIMIC_UP, DEEPMIMIC_FORWARD), list(template["bone_names"]),
+                          axes_matrix(DEEPMIMIC_UP, DEEPMIMIC_FORWARD),
+                          list(template["bone_names"]),
                           template["bone_parents"], template["template_bone_heads"])
     quats = retarget(rest_quats)
     rig, heads = rig_of(template), torch.from_numpy(template["template_bone_heads"])[None]
     posed = rig.posed_heads(heads, quats)
     names = list(template["bone_names"])
     for side in "LR":
-        arm = posed[0, names.index(f"lowerarm01.{side}")] - posed[0, names.index(f"upperarm01.{side}")]
+        arm = (posed[0, names.index(f"lowerarm01.{side}")]
+               - posed[0, names.index(f"upperarm01.{side}")])
         assert (arm / arm.norm())[2] < -0.99  # straight down
     # The anny template itself holds its arms out at about 45 degrees.
     arm = heads[0, names.index("lowerarm01.L")] - heads[0, names.index("upperarm01.L")]

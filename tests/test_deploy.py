@@ -15,10 +15,11 @@ import kubernetes_validate
 import pytest
 import yaml
 from dockerfile_parse import DockerfileParser
-from servers import prometheus_binary  # from tests/; fails under CI without the Debian package
 
 from service.__main__ import MULTIPROC_DIR, multiprocess_dir
 from service.settings import Settings
+
+from servers import prometheus_binary  # from tests/; fails under CI without the Debian package
 
 ROOT = Path(__file__).resolve().parents[1]
 # The schemas of an older minor that clusters still run and of the newest that the package ships.
@@ -217,7 +218,8 @@ def test_the_deployment_probes_the_service_and_the_hpa_scales_it():
     assert container["readinessProbe"]["httpGet"] == {"path": "/readyz", "port": port["name"]}
     assert container["livenessProbe"]["httpGet"] == {"path": "/healthz", "port": port["name"]}
     assert pod["spec"]["securityContext"]["runAsNonRoot"] is True
-    assert deployment["spec"]["selector"]["matchLabels"].items() <= pod["metadata"]["labels"].items()
+    labels = pod["metadata"]["labels"].items()
+    assert deployment["spec"]["selector"]["matchLabels"].items() <= labels
     assert service["spec"]["selector"].items() <= pod["metadata"]["labels"].items()
     assert service["spec"]["ports"][0]["targetPort"] == port["name"]
     target = hpa["spec"]["scaleTargetRef"]

@@ -297,4 +297,5 @@ def test_a_glb_requiring_an_unknown_extension_is_refused_by_name(client):
     response = client.post("/v1/reconstruct", files={"file": ("body.glb", body)})
     assert response.status_code == 422
     error = response.json()["error"]
-    assert error["code"] == "unsupported_extension" and "EXT_mesh_gpu_instancing" in error["message"]
+    assert error["code"] == "unsupported_extension"
+    assert "EXT_mesh_gpu_instancing" in error["message"]

@@ -133,7 +133,7 @@ def engine_skinning(gltf: dict, binary: bytes, mesh_node: int,
     matrices = global_matrices(gltf) if matrices is None else matrices
     inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
     joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
-                               for joint, ibm in zip(skin["joints"], inverse_bind)])
+                               for joint, ibm in zip(skin["joints"], inverse_bind, strict=True)])
     positions = attribute_values(gltf, binary, attributes["POSITION"])
     points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
     blended = np.zeros((len(positions), 16))  # the weighted sum of the joint matrices
@@ -179,7 +179,7 @@ def bodies(tiny_shapes, tiny_poses):
     return [HumanGeometry(np.array(tiny_shapes.vertices[i]), tiny_shapes.bone_heads[i],
                           tiny_poses.quats[p],
                           {"height_m": tiny_shapes.params["height_m"][i], "index": np.int64(i)})
-            for i, p in zip(range(3), picks)]
+            for i, p in zip(range(3), picks, strict=True)]
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +223,8 @@ def test_container_layout(template, bodies):
     for skin in gltf["skins"]:
         targets[skin["inverseBindMatrices"]] = None
     for accessor, target in targets.items():
-        assert gltf["bufferViews"][gltf["accessors"][accessor]["bufferView"]].get("target") == target
+        view = gltf["bufferViews"][gltf["accessors"][accessor]["bufferView"]]
+        assert view.get("target") == target
     # The template-constant arrays are stored once for both humans.
     first, second = (m["primitives"][0] for m in gltf["meshes"])
     assert first["indices"] == second["indices"]
@@ -309,7 +310,7 @@ def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
     mesh_nodes = human_mesh_nodes(gltf)
     assert len(mesh_nodes) == 3
     x_offsets = []
-    for body, mesh_node in zip(bodies, mesh_nodes):
+    for body, mesh_node in zip(bodies, mesh_nodes, strict=True):
         node = gltf["nodes"][mesh_node]
         assert not {"translation", "rotation", "scale", "matrix"} & set(node)
         engine = engine_skinning(gltf, binary, mesh_node)
@@ -397,7 +398,7 @@ def test_posed_footprints_are_those_of_the_skinned_bodies(template, bodies, infl
     expected = skinned_footprints(weights, rest, affine)
     alone = [posed_footprints(weights, rest[i:i + 1], affine[i:i + 1]) for i in range(len(rest))]
     for footprints, lowest in [posed_footprints(weights, rest, affine),
-                               [np.concatenate(arrays) for arrays in zip(*alone)]]:
+                               [np.concatenate(arrays) for arrays in zip(*alone, strict=True)]]:
         assert same_bits(footprints, expected[0]) and same_bits(lowest, expected[1])
 
 
@@ -497,7 +498,7 @@ def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
     assert "skins" not in gltf and len(gltf["meshes"]) == 3
     matrices = global_matrices(gltf)
     right = -np.inf
-    for index, body in zip(range(3), bodies):
+    for index, body in enumerate(bodies):
         node = gltf["nodes"][index]
         assert node["extras"]["index"] == int(body.extras["index"])
         primitive = gltf["meshes"][node["mesh"]]["primitives"][0]
@@ -646,7 +647,8 @@ def test_every_variant_keeps_the_template_order(template, bodies):
         if compress == "draco":
             draco = primitive["extensions"]["KHR_draco_mesh_compression"]
             view = gltf["bufferViews"][draco["bufferView"]]
-            mesh = DracoPy.decode(binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+            start = view["byteOffset"]
+            mesh = DracoPy.decode(binary[start:start + view["byteLength"]])
             index = mesh.get_attribute_by_unique_id(draco["attributes"][TEMPLATE_INDEX])["data"]
             index = np.rint(index[:, 0]).astype(np.int64)
             positions, faces = np.asarray(mesh.points, np.float64), np.asarray(mesh.faces)

@@ -19,10 +19,11 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi.testclient import TestClient
-from servers import free_port, wait_until
 
 from service.app import create_app
 from service.settings import Settings
+
+from servers import free_port, wait_until
 
 pytestmark = pytest.mark.slow
 

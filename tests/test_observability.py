@@ -11,6 +11,7 @@ import httpx
 import pytest
 from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.parser import text_string_to_metric_families
+
 from servers import ROOT, prometheus, query, service, wait_until  # from tests/, on sys.path
 
 BUNDLE = ROOT / "checkpoints" / "default"

@@ -105,7 +105,8 @@ def test_bad_euler_conventions_are_refused():
 def test_gradients_are_finite_at_the_identity_and_match_roma():
     """The fit starts from the rest pose: zero rotation vectors."""
     for rotvec in (torch.zeros(4, 3, dtype=torch.float64),
-                   torch.randn(4, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))):
+                   torch.randn(4, 3, dtype=torch.float64,
+                               generator=torch.Generator().manual_seed(4))):
         mine = rotvec.clone().requires_grad_()
         theirs = rotvec.clone().requires_grad_()
         weights = torch.arange(36, dtype=torch.float64).reshape(4, 3, 3)

@@ -59,7 +59,7 @@ def crowd_distance(template: GlbTemplate, crowd, layout: str | None) -> tuple[fl
                             np.zeros(len(crowd))], 1)
     else:
         offsets = layout_offsets(np.array([footprint(p) for p in posed]), layout)
-    placed = [p + [dx, 0.0, dz] for p, (dx, dz) in zip(posed, offsets)]
+    placed = [p + [dx, 0.0, dz] for p, (dx, dz) in zip(posed, offsets, strict=True)]
     trees = [cKDTree(p) for p in placed]
     boxes = np.array([footprint(p) for p in placed])
     closest, close_pairs = np.inf, 0

@@ -277,13 +277,13 @@ def mocap_clips(motions, mapping_path: Path | str, template: dict,
 
     mapping = read_mapping(mapping_path)
     if frame_rate is not None:
-        for name, _, motion in motions:
+        for _, _, motion in motions:
             motion.local_quats = resample(motion.local_quats, motion.frame_time, frame_rate)
             motion.root_positions = motion.root_positions[:0]  # not resampled; not used
             motion.frame_time = 1.0 / frame_rate
     retargeted = retarget_motions(motions, mapping, mapping_path, template)
     return [Clip(name, quats, labels.get(name, UNLABELLED), f"{source}:{file}")
-            for (name, quats, _), (_, file, _) in zip(retargeted, motions)]
+            for (name, quats, _), (_, file, _) in zip(retargeted, motions, strict=True)]
 
 
 def default_clips(template: dict, frame_rate: float = FRAME_RATE,

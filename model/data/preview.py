@@ -44,7 +44,7 @@ def contact_sheet(bodies: np.ndarray, faces: np.ndarray, titles: list[str], out:
     half_width = float(np.abs(bodies[..., 0]).max()) + 0.05
     top = float(bodies[..., 2].max()) + 0.05
     fig, axes = plt.subplots(rows, columns, figsize=(columns * 1.6, rows * 2.6), squeeze=False)
-    for ax, body, label in zip(axes.flat, bodies, titles):
+    for ax, body, label in zip(axes.flat, bodies, titles, strict=False):  # spare cells
         draw_body(ax, body, faces)
         ax.axhline(0.0, color="0.5", linewidth=0.8)
         ax.set_xlim(-half_width, half_width)

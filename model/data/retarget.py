@@ -251,8 +251,8 @@ class Retargeter:
             pose = torch.eye(3, dtype=torch.float64)
             anny = self._anny_direction(targets, bone_names, rest_heads)
             if targets[0] in directions and anny is not None:
-                pose = rotation_between(torch.as_tensor(anny),
-                                        torch.as_tensor(directions[targets[0]], dtype=torch.float64))
+                target = torch.as_tensor(directions[targets[0]], dtype=torch.float64)
+                pose = rotation_between(torch.as_tensor(anny), target)
             j = self.skeleton.names.index(source)
             corrections[source] = world[j].T @ heading @ pose
         return corrections

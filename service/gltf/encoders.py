@@ -163,9 +163,9 @@ def _skeleton_nodes(skin: Skin, rig: _BodyRig, translations: list, rotations: li
                     ) -> list[dict]:
     """One body's bone nodes; `rotations` are the canonical joints' (None: the rest pose)."""
     nodes = [{"name": name, "translation": translation}
-             for name, translation in zip(rig.names, translations)]
+             for name, translation in zip(rig.names, translations, strict=True)]
     if rotations is not None:
-        for j, rotation in zip(skin.canonical.tolist(), rotations):
+        for j, rotation in zip(skin.canonical.tolist(), rotations, strict=True):
             nodes[j]["rotation"] = rotation
     for j, children in rig.children:
         nodes[j]["children"] = children
@@ -189,14 +189,14 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     _check_count(bodies)
     order = template.vertex_order(options.compress)
     rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
-    footprints, lowest = zip(*map(_footprint, rests))
+    footprints, lowest = zip(*map(_footprint, rests), strict=True)
     offsets = layout_offsets(np.stack(footprints), options.layout)
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
     normals = vertex_normals(rests, template)
     for body, rest, normal, low, (x_offset, z_offset) in zip(bodies, rests, normals, lowest,
-                                                              offsets):
+                                                              offsets, strict=True):
         primitive, dequantize = primitives.add(rest, normal)
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})

@@ -108,7 +108,8 @@ class VertexOrder:
 
     def gather(self, values: np.ndarray) -> np.ndarray:
         """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
-        run in template order is copied whole (indexing every row took 0.18 ms a body, this 0.012)."""
+        run in template order is copied whole (indexing every row took 0.18 ms a body, this
+        0.012)."""
         moved = np.take(values, self.vertex[self.kept:], axis=0)
         return np.concatenate([values[:self.kept], moved]) if self.kept else moved
 
