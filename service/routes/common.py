@@ -10,13 +10,23 @@ from fastapi import Request, Response
 
 from service.encode import JSON_TYPE
 from service.errors import ClientDisconnected
-from service.formats import Output
+from service.formats import FORMATS, Output
+from service.schemas import error_responses
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
 # Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
 # level 6: 192 kB for 49 ms.
 GZIP_LEVEL = 1
 T = TypeVar("T")
+
+
+def responses(model, description: str, *errors: int) -> dict:
+    """OpenAPI `responses` of a route that answers in any format: 200 as `model` (JSON) or any
+    download format's media type (the registry's), and the error statuses."""
+    binary = {"schema": {"type": "string", "format": "binary"}}
+    downloads = {fmt.media_type: binary for fmt in FORMATS.values() if fmt.extension is not None}
+    return {200: {"model": model, "content": downloads, "description": description},
+            **error_responses(*errors)}
 
 
 def accepts_gzip(request: Request) -> bool:

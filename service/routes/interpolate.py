@@ -5,30 +5,23 @@ import asyncio
 from fastapi import APIRouter, Depends, Request, Response
 
 from service.checks import check_categories
-from service.encode import GLB_TYPE
 from service.errors import ApiError
 from service.formats import Output
 from service.generate import InterpolateJob, run_interpolate
-from service.routes.common import output_response, unless_disconnected
+from service.routes.common import output_response, responses, unless_disconnected
 from service.schemas import (
     POST_ERRORS,
     Endpoint,
     InterpolateRequest,
     InterpolateResponse,
     category_list,
-    error_responses,
     require_json,
 )
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
-RESPONSES = {
-    200: {"model": InterpolateResponse,
-          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
-          "description": "JSON frames, or one GLB whose morph targets and animation play the "
-                         "sequence"},
-    **error_responses(*POST_ERRORS),
-}
+RESPONSES = responses(InterpolateResponse, "JSON frames, or one GLB whose morph targets and "
+                      "animation play the sequence", *POST_ERRORS)
 
 
 def endpoint(end: Endpoint) -> tuple:

@@ -8,7 +8,6 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
-from service.encode import GLB_TYPE
 from service.errors import ApiError, validation_api_error
 from service.meshes import MeshLimits, mesh_format, read_mesh
 from service.reconstruct import (  # noqa: F401 (pose_quaternions: tests/test_hardening.py)
@@ -18,7 +17,7 @@ from service.reconstruct import (  # noqa: F401 (pose_quaternions: tests/test_ha
     reconstruct_pose,
     reconstruct_shape,
 )
-from service.routes.common import output_response
+from service.routes.common import output_response, responses
 from service.schemas import (
     POST_ERRORS,
     Format,
@@ -27,7 +26,6 @@ from service.schemas import (
     ReconstructJson,
     ShapeInput,
     ShapeReconstruction,
-    error_responses,
 )
 from service.state import ReadyState, ServiceState
 
@@ -44,16 +42,12 @@ REQUEST_BODY = {"requestBody": {"required": True, "content": {
                  "description": "GLB, embedded glTF, OBJ, PLY or STL: any human mesh (the "
                                 "template topology is encoded, any other is fitted)"}}}},
 }}}
-RESPONSES = {
-    200: {"model": ShapeReconstruction | PoseReconstruction,
-          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
-          "description": "code, reconstruction (rest, and posed when fitted) and error "
-                         "statistics (JSON, or GLB with format=glb for shapes). 422 codes of "
-                         "uploads: invalid_mesh, unsupported_extension, ambiguous_axes, "
-                         "ambiguous_units, implausible_size, not_a_human, or fit=never on "
-                         "another topology"},
-    **error_responses(*POST_ERRORS),
-}
+RESPONSES = responses(
+    ShapeReconstruction | PoseReconstruction,
+    "code, reconstruction (rest, and posed when fitted) and error statistics (JSON, or GLB with "
+    "format=glb for shapes). 422 codes of uploads: invalid_mesh, unsupported_extension, "
+    "ambiguous_axes, ambiguous_units, implausible_size, not_a_human, or fit=never on another "
+    "topology", *POST_ERRORS)
 
 
 async def read_input(request: Request, state: ServiceState):

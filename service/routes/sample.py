@@ -5,30 +5,24 @@ the work itself is service/generate.py."""
 from fastapi import APIRouter, Depends, Request, Response
 
 from service.checks import check_categories
-from service.encode import GLB_TYPE
 from service.errors import ApiError
 from service.formats import Output, choose_format, media_types
 from service.generate import SampleJob
 from service.gltf import GlbOptions
-from service.routes.common import output_response, unless_disconnected
+from service.routes.common import output_response, responses, unless_disconnected
 from service.schemas import (
     POST_ERRORS,
     SampleRequest,
     SampleResponse,
     category_list,
-    error_responses,
     require_json,
 )
 from service.state import ReadyState, ServiceState
 
 router = APIRouter(tags=["generate"])
 
-RESPONSES = {
-    200: {"model": SampleResponse,
-          "content": {GLB_TYPE: {"schema": {"type": "string", "format": "binary"}}},
-          "description": "GLB (one scene, humans side by side) or JSON samples"},
-    **error_responses(406, *POST_ERRORS),
-}
+RESPONSES = responses(SampleResponse, "GLB (one scene, humans side by side) or JSON samples", 406,
+                      *POST_ERRORS)
 
 
 def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
