@@ -26,14 +26,17 @@ def test_check_agrees_with_full_skeleton_capsules_and_limits(tiny_shapes):
 
     poses = random_rotations(400, 0.6, seed=2)  # wild enough that both checks fire often
     capsules = realism.build_capsules(names, heads, vertices)
-    quats = matrix_to_quat(poses)
-    full_heads = rig.posed_heads(heads[None].expand(len(poses), -1, -1), quats)
+    # The references in float64, as the kernel computes: in float32 a pose within a rounding
+    # of a threshold (a joint 1e-7 rad from its limit) could go either way, depending on the
+    # order of operations and the CPU's vector path, not on the check.
+    quats = matrix_to_quat(poses.double())
+    full_heads = rig.posed_heads(heads.double()[None].expand(len(poses), -1, -1), quats)
     expected_penetration = capsules.penetrating(full_heads)
     assert 0.05 < expected_penetration.double().mean() < 0.95
     assert torch.equal(check.penetrating(poses), expected_penetration)
 
     low, high = realism.rotation_limits(rotvecs(train), margin_rad=float(np.deg2rad(5.0)))
-    expected_beyond = realism.beyond_limits(rotvecs(poses), low, high)
+    expected_beyond = realism.beyond_limits(rotvecs(poses.double()), low.double(), high.double())
     assert 0.05 < expected_beyond.double().mean() < 1.0
     assert torch.equal(check.beyond_limits(poses), expected_beyond)
     assert not check.beyond_limits(train).any()
