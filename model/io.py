@@ -27,6 +27,7 @@ import logging
 import os
 import shutil
 import tempfile
+import tomllib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -149,3 +150,23 @@ def fingerprint(*arrays: np.ndarray) -> str:
     for array in arrays:
         digest.update(np.ascontiguousarray(array).tobytes())
     return digest.hexdigest()[:16]
+
+
+def read_text(path: Path, error: Callable[[str], Exception]) -> str:
+    """A text file, UTF-8 with undecodable bytes replaced; `error("PATH: cannot read (why)")`
+    raised when it cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8", errors="replace")
+    except OSError as failure:
+        raise error(f"{path}: cannot read ({failure.strerror})") from None
+
+
+def read_toml(path: Path, what: str, kind: str = "TOML file") -> dict:
+    """A TOML file; a ValueError naming the file, `what` it holds and why, when it cannot be read
+    or is not a valid `kind`."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as failure:
+        raise ValueError(f"{path}: cannot read {what} ({failure.strerror})") from None
+    except tomllib.TOMLDecodeError as failure:
+        raise ValueError(f"{path}: not a valid {kind} ({failure})") from None

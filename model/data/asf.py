@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from model.data.retarget import Motion, SourceSkeleton
+from model.io import read_text
 from model.rotations import euler_to_quat, quat_conj, quat_mul
 
 ROTATIONS = ("rx", "ry", "rz")
@@ -85,10 +86,7 @@ def _numbers(path: Path, number: int, tokens: list[str], count: int, what: str) 
 def read_asf(path: Path | str) -> AsfSkeleton:
     """Parse an ASF skeleton; raise AsfError naming the file (and line) if it is malformed."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError as error:
-        raise AsfError(f"{path}: cannot read ({error.strerror})") from None
+    lines = read_text(path, AsfError).splitlines()
     section, bones, bone, links = None, [], None, []
     units = {"length": 1.0, "angle": "deg"}
     root = {"order": ["tx", "ty", "tz", "rx", "ry", "rz"], "axis": "XYZ",
@@ -224,10 +222,7 @@ def read_amc(path: Path | str, skeleton: AsfSkeleton) -> dict[str, np.ndarray]:
     CMU files list every bone in the same order in every frame; such a file is read as one array
     (about 20 times faster than line by line); other files, line by line."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as error:
-        raise AsfError(f"{path}: cannot read ({error.strerror})") from None
+    text = read_text(path, AsfError)
     lines = text.splitlines()
     degrees = skeleton.degrees
     start = 0

@@ -11,7 +11,6 @@ without one. A mapping file (TOML, see docs/bvh.md and mappings/cmu.toml) names 
 and sends source joints to canonical Anny joints.
 """
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from model.data.retarget import (
     axes_matrix,
     check_rest,
 )
+from model.io import read_text, read_toml
 from model.rotations import euler_to_quat
 
 CHANNELS = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
@@ -109,10 +109,7 @@ class _Tokens:
 def read_bvh(path: Path | str) -> BvhMotion:
     """Parse a BVH file; raise BvhError naming the file (and line) if it is malformed."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError as error:
-        raise BvhError(f"{path}: cannot read ({error.strerror})") from None
+    lines = read_text(path, BvhError).splitlines()
     starts = {line.strip().upper(): number for number, line in reversed(list(enumerate(lines)))}
     if "HIERARCHY" not in starts:
         raise BvhError(f"{path}: not a BVH file (no HIERARCHY line)")
@@ -323,12 +320,7 @@ def _tips(joints: list[_Joint]) -> dict[str, np.ndarray]:
 def read_mapping(path: Path | str) -> Mapping:
     """Read a TOML joint-name mapping; raise ValueError naming the file if it is malformed."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as error:
-        raise ValueError(f"{path}: cannot read the mapping file ({error.strerror})") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path}: not a valid TOML mapping file ({error})") from None
+    data = read_toml(path, "the mapping file", "TOML mapping file")
     axes, joints = data.get("axes"), data.get("joints")
     if not isinstance(axes, dict) or not all(isinstance(axes.get(k), str)
                                              for k in ("up", "forward")):

@@ -10,7 +10,6 @@ stratified by category. BVH and ASF/AMC files come in through `model.data.bvh` a
 
 import json
 import time
-import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 
 from model.data.retarget import Retargeter, SourceSkeleton, axes_matrix, resample
-from model.io import atomic_directory, fingerprint, write_json
+from model.io import atomic_directory, fingerprint, read_toml, write_json
 from model.rig import CANONICAL_JOINTS, mirror_poses
 from model.rotations import axis_angle_to_quat
 
@@ -43,12 +42,7 @@ def read_categories(path: Path | str = CATEGORIES) -> tuple[dict[str, str], list
     """({clip: category}, the upright everyday categories) from a TOML file with a [clips] table
     and an optional `everyday` list; raise ValueError naming the file if it is malformed."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as error:
-        raise ValueError(f"{path}: cannot read the categories ({error.strerror})") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"{path}: not a valid TOML file ({error})") from None
+    data = read_toml(path, "the categories")
     clips = data.get("clips")
     if not isinstance(clips, dict) or not all(isinstance(v, str) and v for v in clips.values()):
         raise ValueError(f'{path}: needs a [clips] table of clip = "category", e.g. walk = "walk"')
