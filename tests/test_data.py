@@ -117,12 +117,17 @@ def test_mirror_of_left_arm_raise_is_right_arm_raise(tiny_shapes):
     assert mirrored == pytest.approx(raised, abs=1e-5)
 
 
-def test_skinning_with_identity_returns_rest(tiny_shapes):
-    rig = rig_of(tiny_shapes.template)
-    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:3]))
-    heads = torch.from_numpy(tiny_shapes.bone_heads[:3])
-    identity = torch.zeros(3, len(CANONICAL_JOINTS), 4)
+def rest_bodies(tiny_shapes, count: int):
+    """The data set's rig, its first `count` rest bodies and heads, and identity poses."""
+    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:count]))
+    heads = torch.from_numpy(tiny_shapes.bone_heads[:count])
+    identity = torch.zeros(count, len(CANONICAL_JOINTS), 4)
     identity[..., 0] = 1.0
+    return rig_of(tiny_shapes.template), rest, heads, identity
+
+
+def test_skinning_with_identity_returns_rest(tiny_shapes):
+    rig, rest, heads, identity = rest_bodies(tiny_shapes, 3)
     posed = rig.skin(rest, heads, identity, on_ground=False)
     torch.testing.assert_close(posed, rest, atol=1e-5, rtol=0)
     grounded = rig.skin(rest, heads, identity)
@@ -130,11 +135,7 @@ def test_skinning_with_identity_returns_rest(tiny_shapes):
 
 
 def test_root_tilt_moves_the_body_rigidly(tiny_shapes):
-    rig = rig_of(tiny_shapes.template)
-    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:1]))
-    heads = torch.from_numpy(tiny_shapes.bone_heads[:1])
-    quats = torch.zeros(1, len(CANONICAL_JOINTS), 4)
-    quats[..., 0] = 1.0
+    rig, rest, heads, quats = rest_bodies(tiny_shapes, 1)
     quats[0, 0] = torch.tensor([0.7071068, 0.7071068, 0.0, 0.0])  # lie down: 90 deg about X
     posed = rig.skin(rest, heads, quats, on_ground=False)
     rotation = quat_to_matrix(quats[0, 0])

@@ -213,23 +213,19 @@ def copy_bundle(src, dst):
     return dst
 
 
-def test_missing_tensor_is_named(trained, tmp_path):
+@pytest.mark.parametrize("file, edit, message", [
+    (WEIGHTS, lambda tensors: tensors.pop("pose_gen.net.0.weight"),
+     r"weights.safetensors: missing tensor 'pose_gen.net.0.weight'"),
+    (ASSETS, lambda tensors: tensors.update(faces=tensors["faces"][:-1].contiguous()),
+     r"assets.safetensors: tensor 'faces' has shape \[27419, 3\], the manifest says "
+     r"\[27420, 3\]"),
+])
+def test_a_missing_or_misshapen_tensor_is_named(trained, tmp_path, file, edit, message):
     bundle = copy_bundle(trained[2], tmp_path / "b")
-    tensors = load_file(bundle / WEIGHTS)
-    tensors.pop("pose_gen.net.0.weight")
-    save_file(tensors, bundle / WEIGHTS)
-    with pytest.raises(BundleError, match=r"weights.safetensors: missing tensor "
-                                          r"'pose_gen.net.0.weight'"):
-        load_bundle(bundle)
-
-
-def test_wrong_shape_is_named(trained, tmp_path):
-    bundle = copy_bundle(trained[2], tmp_path / "b")
-    tensors = load_file(bundle / ASSETS)
-    tensors["faces"] = tensors["faces"][:-1].contiguous()
-    save_file(tensors, bundle / ASSETS)
-    with pytest.raises(BundleError, match=r"assets.safetensors: tensor 'faces' has shape "
-                                          r"\[27419, 3\], the manifest says \[27420, 3\]"):
+    tensors = load_file(bundle / file)
+    edit(tensors)
+    save_file(tensors, bundle / file)
+    with pytest.raises(BundleError, match=message):
         load_bundle(bundle)
 
 
