@@ -262,7 +262,10 @@ def test_a_full_collection_after_the_load_walks_only_what_requests_left(busy_cli
     client, _ = busy_client
     for seed in range(20):
         assert client.post("/v1/sample", json={"what": "pose", "seed": seed}).status_code == 200
-    assert gc.get_freeze_count() > 100_000
-    started = time.perf_counter()
+    frozen = gc.get_freeze_count()
+    assert frozen > 100_000
     gc.collect()
-    assert time.perf_counter() - started < 0.05
+    # What a full collection walks, counted rather than timed (its milliseconds are the
+    # shared host's): the objects still tracked, a small part of the frozen ones.
+    walked = len(gc.get_objects())
+    assert walked < frozen / 4, (walked, frozen)
