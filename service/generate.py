@@ -2,10 +2,10 @@
 the web framework (the routes parse, choose a format and hand a job over; `bench/inprocess.py`
 calls this module directly).
 
-A sample job is drawn in two steps: `draw` runs the networks for a whole batch of jobs of one
-kind at once (cross-request batching, service/batching.py), `encode` turns one job's share into
-GLB or JSON bytes. The model is batch-invariant (model/humans.py), so a job's bytes are the same
-whatever other jobs shared its batch.
+A sample job is drawn in two steps: `draw` runs the networks for a whole batch of jobs of one kind
+at once (cross-request batching, service/batching.py), `encode` turns one job's share into bytes by
+its format's encoder (service/formats.py). The model is batch-invariant (model/humans.py), so a
+job's bytes are the same whatever other jobs shared its batch.
 """
 
 import secrets
@@ -74,7 +74,7 @@ def _rows(value, start: int, stop: int):
 @torch.inference_mode()
 def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
     """One batched forward pass for jobs of one kind (each job's seeds, truncation and pose
-    categories row by row); raises model.humans.CategoryError for a category the bundle lacks."""
+    categories row by row); raises model.errors.CategoryError for a category the bundle lacks."""
     what = {job.what for job in jobs}
     if len(what) != 1:
         raise ValueError(f"one kind per batch, got {sorted(what)}")
