@@ -7,7 +7,8 @@ answers.
 The cases are the slow tier's of tests/test_fit.py (the same seeds and remeshing): decoded bodies
 and poses, remeshed, shuffled, noisy or cut, posted Y-up in centimetres. Every fitter in one run
 sees the same cases, one after the other, so their times compare (this machine's load changes
-between runs, not within a case): `--baseline REV` adds model/fit.py as it was at a git revision,
+between runs, not within a case): `--baseline REV` adds model/fit.py as it was at a git revision
+(from issue 27 on, it imports model/placement.py and model/surface.py from this checkout),
 `--variant` the current Fitter with class attributes overridden (values are Python literals).
 
 Columns per fitter: shape error (mm, mean per template vertex after removing the mean offset, as
