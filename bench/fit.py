@@ -1,4 +1,5 @@
-"""Benchmark: fitting the bundle to meshes of other topologies (model/fit.py), against known answers.
+"""Benchmark: fitting the bundle to meshes of other topologies (model/fit.py), against known
+answers.
 
     .venv/bin/python bench/fit.py [--bundle checkpoints/default] [--seconds 2]
         [--baseline GIT_REV] [--variant NAME:ATTR=VALUE;ATTR=VALUE ...] [--cases posed|rest|all]
@@ -6,7 +7,8 @@
 The cases are the slow tier's of tests/test_fit.py (the same seeds and remeshing): decoded bodies
 and poses, remeshed, shuffled, noisy or cut, posted Y-up in centimetres. Every fitter in one run
 sees the same cases, one after the other, so their times compare (this machine's load changes
-between runs, not within a case): `--baseline REV` adds model/fit.py as it was at a git revision,
+between runs, not within a case): `--baseline REV` adds model/fit.py as it was at a git revision
+(from issue 27 on, it imports model/placement.py and model/surface.py from this checkout),
 `--variant` the current Fitter with class attributes overridden (values are Python literals).
 
 Columns per fitter: shape error (mm, mean per template vertex after removing the mean offset, as
@@ -27,9 +29,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
-from test_fit import (
+from model import fit as current_fit
+from model.bundle import load_bundle
+from model.humans import HumanModel
+from tests.helpers import (
     body,
     pose_error_deg,
     remesh,
@@ -37,10 +41,6 @@ from test_fit import (
     to_file,
     upright_seeds,
 )
-
-from model import fit as current_fit
-from model.bundle import load_bundle
-from model.humans import HumanModel
 
 POSED_KINDS = ["shuffled", "decimated", "noisy+cut"]
 REST_KINDS = ["decimated", "retriangulated+shuffled", "decimated+noisy+cut"]

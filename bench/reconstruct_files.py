@@ -24,12 +24,10 @@ from fastapi.testclient import TestClient
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-from test_fit import body, remesh, shape_error_mm, to_file, upright_seeds
 
 from service.app import create_app
 from service.settings import Settings
+from tests.helpers import body, remesh, shape_error_mm, to_file, upright_seeds
 
 
 def shape_files(client: TestClient, seed: int, faces: np.ndarray):
@@ -73,7 +71,8 @@ def post(client: TestClient, filename: str, data: bytes) -> tuple[dict, float, i
 def row(name: str, result: dict, seconds: float, status: int, truth: np.ndarray | None) -> str:
     if status != 200:
         error = result["error"]
-        return f"| {name} | {status} `{error['code']}`: {error['message']} | | | | | {seconds:.2f} |"
+        return (f"| {name} | {status} `{error['code']}`: {error['message']} | | | | | "
+                f"{seconds:.2f} |")
     placement = "/".join(value + ("*" if result["detected"][key] else "")
                          for key, value in (("up", result["up"]), ("unit", result["unit"])))
     error = "" if truth is None else f"{shape_error_mm(np.array(result['vertices']), truth):.1f}"

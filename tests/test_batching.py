@@ -15,8 +15,8 @@ from fastapi.testclient import TestClient
 from prometheus_client import REGISTRY
 
 from model.bundle import load_bundle
+from model.errors import OutOfRange
 from model.humans import ROWS, HumanModel
-from service import generate
 from service.app import create_app
 from service.batching import Batcher
 from service.generate import SampleJob, draw, encode, run_sample
@@ -110,11 +110,11 @@ def test_a_failing_batch_fails_its_requests_and_the_batcher_goes_on(model, monke
     batcher = Batcher(humans, glb)
 
     def broken(humans, batch):
-        raise generate.OutOfRange("shape")
+        raise OutOfRange("shape")
 
     async def scenario():
         monkeypatch.setattr("service.batching.draw", broken)
-        with pytest.raises(generate.OutOfRange):
+        with pytest.raises(OutOfRange):
             await batcher.run(SampleJob(what="shape", seed=1))
         monkeypatch.setattr("service.batching.draw", draw)
         return await batcher.run(SampleJob(what="shape", fmt="json", seed=1))
@@ -262,7 +262,10 @@ def test_a_full_collection_after_the_load_walks_only_what_requests_left(busy_cli
     client, _ = busy_client
     for seed in range(20):
         assert client.post("/v1/sample", json={"what": "pose", "seed": seed}).status_code == 200
-    assert gc.get_freeze_count() > 100_000
-    started = time.perf_counter()
+    frozen = gc.get_freeze_count()
+    assert frozen > 100_000
     gc.collect()
-    assert time.perf_counter() - started < 0.05
+    # What a full collection walks, counted rather than timed (its milliseconds are the
+    # shared host's): the objects still tracked, a small part of the frozen ones.
+    walked = len(gc.get_objects())
+    assert walked < frozen / 4, (walked, frozen)

@@ -56,7 +56,7 @@ def test_local_changes_are_symmetric_by_default(tiny_shapes):
     pairs = [(labels.index(n), labels.index("r-" + n[2:])) for n in labels if n.startswith("l-")
              and "r-" + n[2:] in labels]
     assert len(pairs) > 50
-    left, right = zip(*pairs)
+    left, right = zip(*pairs, strict=True)
     np.testing.assert_array_equal(local[:, left], local[:, right])
     assert np.abs(local).max() > 0.05  # the changes are really there
 
@@ -109,7 +109,7 @@ def test_mirror_of_left_arm_raise_is_right_arm_raise(tiny_shapes):
     names = list(tiny_shapes.template["bone_names"])
 
     def hand_height(q, side):
-        _, posed = rig.forward_kinematics(heads, rig.bone_rotations(q))
+        posed = rig.posed_heads(heads, q)
         return posed[0, names.index(f"wrist.{side}"), 2].item()
 
     raised, mirrored = hand_height(quats, "L"), hand_height(mirror_poses(quats), "R")
@@ -117,12 +117,17 @@ def test_mirror_of_left_arm_raise_is_right_arm_raise(tiny_shapes):
     assert mirrored == pytest.approx(raised, abs=1e-5)
 
 
-def test_skinning_with_identity_returns_rest(tiny_shapes):
-    rig = rig_of(tiny_shapes.template)
-    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:3]))
-    heads = torch.from_numpy(tiny_shapes.bone_heads[:3])
-    identity = torch.zeros(3, len(CANONICAL_JOINTS), 4)
+def rest_bodies(tiny_shapes, count: int):
+    """The data set's rig, its first `count` rest bodies and heads, and identity poses."""
+    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:count]))
+    heads = torch.from_numpy(tiny_shapes.bone_heads[:count])
+    identity = torch.zeros(count, len(CANONICAL_JOINTS), 4)
     identity[..., 0] = 1.0
+    return rig_of(tiny_shapes.template), rest, heads, identity
+
+
+def test_skinning_with_identity_returns_rest(tiny_shapes):
+    rig, rest, heads, identity = rest_bodies(tiny_shapes, 3)
     posed = rig.skin(rest, heads, identity, on_ground=False)
     torch.testing.assert_close(posed, rest, atol=1e-5, rtol=0)
     grounded = rig.skin(rest, heads, identity)
@@ -130,11 +135,7 @@ def test_skinning_with_identity_returns_rest(tiny_shapes):
 
 
 def test_root_tilt_moves_the_body_rigidly(tiny_shapes):
-    rig = rig_of(tiny_shapes.template)
-    rest = torch.from_numpy(np.array(tiny_shapes.vertices[:1]))
-    heads = torch.from_numpy(tiny_shapes.bone_heads[:1])
-    quats = torch.zeros(1, len(CANONICAL_JOINTS), 4)
-    quats[..., 0] = 1.0
+    rig, rest, heads, quats = rest_bodies(tiny_shapes, 1)
     quats[0, 0] = torch.tensor([0.7071068, 0.7071068, 0.0, 0.0])  # lie down: 90 deg about X
     posed = rig.skin(rest, heads, quats, on_ground=False)
     rotation = quat_to_matrix(quats[0, 0])
@@ -160,14 +161,16 @@ def test_deepmimic_rest_frame_hangs_the_arms_down(tiny_shapes):
 
     template = tiny_shapes.template
     retarget = Retargeter(deepmimic_skeleton(), DEEPMIMIC_MAPPING,
-                          axes_matrix(DEEPMIMIC_UP, DEEPMIMIC_FORWARD), list(template["bone_names"]),
+                          axes_matrix(DEEPMIMIC_UP, DEEPMIMIC_FORWARD),
+                          list(template["bone_names"]),
                           template["bone_parents"], template["template_bone_heads"])
     quats = retarget(rest_quats)
     rig, heads = rig_of(template), torch.from_numpy(template["template_bone_heads"])[None]
-    _, posed = rig.forward_kinematics(heads, rig.bone_rotations(quats))
+    posed = rig.posed_heads(heads, quats)
     names = list(template["bone_names"])
     for side in "LR":
-        arm = posed[0, names.index(f"lowerarm01.{side}")] - posed[0, names.index(f"upperarm01.{side}")]
+        arm = (posed[0, names.index(f"lowerarm01.{side}")]
+               - posed[0, names.index(f"upperarm01.{side}")])
         assert (arm / arm.norm())[2] < -0.99  # straight down
     # The anny template itself holds its arms out at about 45 degrees.
     arm = heads[0, names.index("lowerarm01.L")] - heads[0, names.index("upperarm01.L")]

@@ -4,15 +4,12 @@ Khronos glTF validator."""
 
 import json
 import struct
-import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import scipy.sparse
 import torch
-from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 
 from model import kernels
 from model.rig import CANONICAL_JOINTS, Rig
@@ -30,22 +27,23 @@ from service.gltf import (
     GlbOptions,
     GlbTemplate,
     HumanGeometry,
-    _footprint,
     bone_transforms,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
     layout_offsets,
     posed_footprints,
-    posed_lowest_y,
     quat_matrices,
     quats_to_gltf,
     skin_vertices,
     to_gltf_axes,
     truncate_influences,
-    truncation_error_mm,
     vertex_normals,
 )
+from service.gltf.posing import _footprint
+
+from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
+from helpers import posed_lowest_y, truncation_error_mm
 
 VERTICES, FACES, BONES = 13718, 27420, 104
 COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
@@ -135,7 +133,7 @@ def engine_skinning(gltf: dict, binary: bytes, mesh_node: int,
     matrices = global_matrices(gltf) if matrices is None else matrices
     inverse_bind = accessor_array(gltf, binary, skin["inverseBindMatrices"])
     joint_matrices = np.stack([matrices[joint] @ ibm.reshape(4, 4).T
-                               for joint, ibm in zip(skin["joints"], inverse_bind)])
+                               for joint, ibm in zip(skin["joints"], inverse_bind, strict=True)])
     positions = attribute_values(gltf, binary, attributes["POSITION"])
     points = np.concatenate([positions, np.ones((len(positions), 1))], axis=1)
     blended = np.zeros((len(positions), 16))  # the weighted sum of the joint matrices
@@ -181,7 +179,7 @@ def bodies(tiny_shapes, tiny_poses):
     return [HumanGeometry(np.array(tiny_shapes.vertices[i]), tiny_shapes.bone_heads[i],
                           tiny_poses.quats[p],
                           {"height_m": tiny_shapes.params["height_m"][i], "index": np.int64(i)})
-            for i, p in zip(range(3), picks)]
+            for i, p in zip(range(3), picks, strict=True)]
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +223,8 @@ def test_container_layout(template, bodies):
     for skin in gltf["skins"]:
         targets[skin["inverseBindMatrices"]] = None
     for accessor, target in targets.items():
-        assert gltf["bufferViews"][gltf["accessors"][accessor]["bufferView"]].get("target") == target
+        view = gltf["bufferViews"][gltf["accessors"][accessor]["bufferView"]]
+        assert view.get("target") == target
     # The template-constant arrays are stored once for both humans.
     first, second = (m["primitives"][0] for m in gltf["meshes"])
     assert first["indices"] == second["indices"]
@@ -311,7 +310,7 @@ def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
     mesh_nodes = human_mesh_nodes(gltf)
     assert len(mesh_nodes) == 3
     x_offsets = []
-    for body, mesh_node in zip(bodies, mesh_nodes):
+    for body, mesh_node in zip(bodies, mesh_nodes, strict=True):
         node = gltf["nodes"][mesh_node]
         assert not {"translation", "rotation", "scale", "matrix"} & set(node)
         engine = engine_skinning(gltf, binary, mesh_node)
@@ -399,7 +398,7 @@ def test_posed_footprints_are_those_of_the_skinned_bodies(template, bodies, infl
     expected = skinned_footprints(weights, rest, affine)
     alone = [posed_footprints(weights, rest[i:i + 1], affine[i:i + 1]) for i in range(len(rest))]
     for footprints, lowest in [posed_footprints(weights, rest, affine),
-                               [np.concatenate(arrays) for arrays in zip(*alone)]]:
+                               [np.concatenate(arrays) for arrays in zip(*alone, strict=True)]]:
         assert same_bits(footprints, expected[0]) and same_bits(lowest, expected[1])
 
 
@@ -499,7 +498,7 @@ def test_shapes_stand_side_by_side_on_the_ground(template, bodies):
     assert "skins" not in gltf and len(gltf["meshes"]) == 3
     matrices = global_matrices(gltf)
     right = -np.inf
-    for index, body in zip(range(3), bodies):
+    for index, body in enumerate(bodies):
         node = gltf["nodes"][index]
         assert node["extras"]["index"] == int(body.extras["index"])
         primitive = gltf["meshes"][node["mesh"]]["primitives"][0]
@@ -648,7 +647,8 @@ def test_every_variant_keeps_the_template_order(template, bodies):
         if compress == "draco":
             draco = primitive["extensions"]["KHR_draco_mesh_compression"]
             view = gltf["bufferViews"][draco["bufferView"]]
-            mesh = DracoPy.decode(binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]])
+            start = view["byteOffset"]
+            mesh = DracoPy.decode(binary[start:start + view["byteLength"]])
             index = mesh.get_attribute_by_unique_id(draco["attributes"][TEMPLATE_INDEX])["data"]
             index = np.rint(index[:, 0]).astype(np.int64)
             positions, faces = np.asarray(mesh.points, np.float64), np.asarray(mesh.faces)
@@ -909,22 +909,6 @@ def test_three_js_loads_every_variant(template, bodies, encodings):
 
 
 # ---- through the service ------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def client():
-    from fastapi.testclient import TestClient
-
-    from service.app import create_app
-    from service.settings import Settings
-
-    bundle = Path(__file__).parent.parent / "checkpoints" / "default"
-    with TestClient(create_app(Settings(bundle=bundle, device="cpu"))) as client:
-        deadline = time.time() + 120
-        while client.get("/readyz").status_code != 200:
-            assert time.time() < deadline, client.get("/readyz").json()
-            time.sleep(0.2)
-        yield client
-
 
 def test_sample_options_reach_the_file(client):
     body = {"seed": 3, "count": 2, "influences": 4, "skeleton": "humanoid", "layout": "grid",

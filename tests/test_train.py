@@ -14,39 +14,7 @@ import model.bundle as bundle_module
 from model.bundle import ASSETS, WEIGHTS, BundleError, load_bundle
 from model.train import main as train_cli
 
-TINY_CONFIG = """
-seed = 1
-[data]
-shapes = "{shapes}"
-poses = "{poses}"
-[model]
-shape_basis = 16
-shape_latent = 8
-shape_noise = 8
-pose_latent = 6
-pose_noise = 6
-hidden = 32
-geometry_points = 256
-[train]
-"""
-TINY_TRAIN = {"batch_size": 16, "save_every": 20, "log_every": 5, "pca_bodies": 32,
-              "eval_shapes": 8}
-
-
-def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml", **train):
-    """A tiny config over the tiny data sets; `train` overrides TINY_TRAIN's [train] values."""
-    path = tmp_path / name
-    values = {"steps": steps, **TINY_TRAIN, **train}
-    path.write_text(TINY_CONFIG.format(shapes=tiny_data / "shapes", poses=tiny_data / "poses")
-                    + "".join(f"{key} = {value}\n" for key, value in values.items()))
-    return path
-
-
-def run(tmp_path, config, name, *extra):
-    out, run_dir = tmp_path / name, tmp_path / "runs" / name
-    assert train_cli(["--config", str(config), "--out", str(out), "--run-dir", str(run_dir),
-                      "--device", "cpu", *extra]) == 0
-    return out, run_dir
+from helpers import run, write_config
 
 
 def log_rows(run_dir):
@@ -245,23 +213,19 @@ def copy_bundle(src, dst):
     return dst
 
 
-def test_missing_tensor_is_named(trained, tmp_path):
+@pytest.mark.parametrize("file, edit, message", [
+    (WEIGHTS, lambda tensors: tensors.pop("pose_gen.net.0.weight"),
+     r"weights.safetensors: missing tensor 'pose_gen.net.0.weight'"),
+    (ASSETS, lambda tensors: tensors.update(faces=tensors["faces"][:-1].contiguous()),
+     r"assets.safetensors: tensor 'faces' has shape \[27419, 3\], the manifest says "
+     r"\[27420, 3\]"),
+])
+def test_a_missing_or_misshapen_tensor_is_named(trained, tmp_path, file, edit, message):
     bundle = copy_bundle(trained[2], tmp_path / "b")
-    tensors = load_file(bundle / WEIGHTS)
-    tensors.pop("pose_gen.net.0.weight")
-    save_file(tensors, bundle / WEIGHTS)
-    with pytest.raises(BundleError, match=r"weights.safetensors: missing tensor "
-                                          r"'pose_gen.net.0.weight'"):
-        load_bundle(bundle)
-
-
-def test_wrong_shape_is_named(trained, tmp_path):
-    bundle = copy_bundle(trained[2], tmp_path / "b")
-    tensors = load_file(bundle / ASSETS)
-    tensors["faces"] = tensors["faces"][:-1].contiguous()
-    save_file(tensors, bundle / ASSETS)
-    with pytest.raises(BundleError, match=r"assets.safetensors: tensor 'faces' has shape "
-                                          r"\[27419, 3\], the manifest says \[27420, 3\]"):
+    tensors = load_file(bundle / file)
+    edit(tensors)
+    save_file(tensors, bundle / file)
+    with pytest.raises(BundleError, match=message):
         load_bundle(bundle)
 
 

@@ -25,18 +25,12 @@ from model.bundle import load_bundle
 from model.humans import HumanModel
 from model.rig import Rig
 from model.skinning import dense_weights, refit_influences, skinning_error_mm, truncate
-from service.generate import human_geometries
-from service.gltf import (
-    COMPRESSIONS,
-    GlbOptions,
-    GlbTemplate,
-    _footprints,
-    _poses,
-    encode_humans,
-    layout_offsets,
-    posed_vertices,
-    quat_matrices,
-)
+from service.formats import human_geometries
+from service.gltf import COMPRESSIONS, GlbOptions, GlbTemplate, encode_humans, layout_offsets
+from service.gltf.encoders import _poses
+from service.gltf.posing import _footprints, quat_matrices
+
+from helpers import posed_vertices  # from tests/, on sys.path above
 
 
 def bodies(humans: HumanModel, seed: int, count: int):
@@ -65,7 +59,7 @@ def crowd_distance(template: GlbTemplate, crowd, layout: str | None) -> tuple[fl
                             np.zeros(len(crowd))], 1)
     else:
         offsets = layout_offsets(np.array([footprint(p) for p in posed]), layout)
-    placed = [p + [dx, 0.0, dz] for p, (dx, dz) in zip(posed, offsets)]
+    placed = [p + [dx, 0.0, dz] for p, (dx, dz) in zip(posed, offsets, strict=True)]
     trees = [cKDTree(p) for p in placed]
     boxes = np.array([footprint(p) for p in placed])
     closest, close_pairs = np.inf, 0

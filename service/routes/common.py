@@ -1,24 +1,32 @@
-"""What the routes share: turning `service.generate` outputs and errors into HTTP."""
+"""What the routes share: turning `service.generate` outputs into HTTP responses, and
+cancelling work whose client hung up (errors: service/errors.py's handlers)."""
 
 import asyncio
 import gzip
-from collections.abc import Coroutine, Iterator
-from contextlib import contextmanager
+from collections.abc import Coroutine
 from typing import Any, TypeVar
 
 from fastapi import Request, Response
 
-from model.humans import CategoryError
-from service.encode import GLB_TYPE, JSON_TYPE
-from service.errors import ApiError, ClientDisconnected
-from service.generate import InvalidLatent, OutOfRange, Output
-from service.limits import Overloaded
+from service.encode import JSON_TYPE
+from service.errors import ClientDisconnected
+from service.formats import FORMATS, Output
+from service.schemas import error_responses
 
 GZIP_MIN_BYTES = 1024  # below, the header costs more than it saves
 # Level 1: a human as JSON (495 kB) to 211 kB in 10 ms of CPU on this loaded 2-core machine;
 # level 6: 192 kB for 49 ms.
 GZIP_LEVEL = 1
 T = TypeVar("T")
+
+
+def responses(model, description: str, *errors: int) -> dict:
+    """OpenAPI `responses` of a route that answers in any format: 200 as `model` (JSON) or any
+    download format's media type (the registry's), and the error statuses."""
+    binary = {"schema": {"type": "string", "format": "binary"}}
+    downloads = {fmt.media_type: binary for fmt in FORMATS.values() if fmt.extension is not None}
+    return {200: {"model": model, "content": downloads, "description": description},
+            **error_responses(*errors)}
 
 
 def accepts_gzip(request: Request) -> bool:
@@ -42,31 +50,13 @@ def json_response(body: bytes, request: Request | None = None, headers: dict | N
     return Response(body, media_type=JSON_TYPE, headers=headers)
 
 
-def glb_response(body: bytes, name: str) -> Response:
-    return Response(body, media_type=GLB_TYPE,
-                    headers={"Content-Disposition": f'attachment; filename="{name}.glb"'})
-
-
-def output_response(output: Output, request: Request) -> Response:
-    if output.media_type == JSON_TYPE:
+def output_response(output: Output, request: Request | None = None) -> Response:
+    """The work's bytes: a download (Content-Disposition) or inline JSON, gzipped when
+    `request` accepts it."""
+    if output.filename is None:
         return json_response(output.body, request)
-    return glb_response(output.body, output.filename)
-
-
-@contextmanager
-def api_errors() -> Iterator[None]:
-    """The domain errors of generation as their HTTP answers."""
-    try:
-        yield
-    except CategoryError as error:
-        raise ApiError(422, "unknown_pose_category", f"{error}.") from None
-    except OutOfRange as error:
-        raise ApiError(422, "out_of_range", str(error)) from None
-    except InvalidLatent as error:
-        raise ApiError(422, "invalid_latent", str(error)) from None
-    except Overloaded as error:
-        raise ApiError(503, "overloaded", str(error),
-                       headers={"Retry-After": str(error.retry_after_s)}) from None
+    return Response(output.body, media_type=output.media_type, headers={
+        "Content-Disposition": f'attachment; filename="{output.filename}"'})
 
 
 async def _disconnected(request: Request) -> None:
