@@ -14,7 +14,6 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.errors import DomainError
-from service import checks
 from service.limits import Overloaded
 from service.meshes import MeshError
 
@@ -95,15 +94,6 @@ def domain_api_error(error: DomainError | MeshError | Overloaded) -> ApiError:
         return ApiError(503, "overloaded", str(error),
                         headers={"Retry-After": str(error.retry_after_s)})
     return ApiError(DOMAIN_STATUS.get(error.code, 422), error.code, error.message)
-
-
-def require_finite(what: str, *arrays) -> None:
-    """`service.checks.require_finite` raising its HTTP answer (ApiError 422 `out_of_range`;
-    tests/test_hardening.py checks the fast path through it)."""
-    try:
-        checks.require_finite(what, *arrays)
-    except DomainError as error:
-        raise domain_api_error(error) from None
 
 
 STATUS_CODES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed",

@@ -82,7 +82,8 @@ def reconstruct_mesh(humans: HumanModel, glb: GlbTemplate, mesh: MeshFile, up: s
     fitter = fitter_for(humans)
     if ordered is not None and not mesh.posed:
         vertices = fitter.to_rest_frame(to_anny_axes(ordered, placement))
-        return reconstruct_shape(humans, glb, vertices, fmt, placement, start)
+        return reconstruct_shape(humans, glb, vertices, fmt, placement, start,
+                                 {"flipped_diagonals": mesh.flipped_diagonals})
     try:
         if ordered is not None:  # the template, posed by the file's skeleton
             result = fitter.fit(to_anny_axes(ordered, placement), faces, pose=True,
@@ -106,16 +107,18 @@ def placement_fields(placement: Placement | None) -> dict:
 
 @torch.inference_mode()
 def reconstruct_shape(humans: HumanModel, glb: GlbTemplate, vertices: np.ndarray, fmt: str,
-                      placement: Placement | None = None,
-                      start: float | None = None) -> Output:
-    """The template path: the shape encoder, then the decoder."""
+                      placement: Placement | None = None, start: float | None = None,
+                      topology: dict | None = None) -> Output:
+    """The template path: the shape encoder, then the decoder. `topology`: how an uploaded
+    mesh matched the template (its quads split along the other diagonal)."""
     start = time.perf_counter() if start is None else start
     shapes, errors = humans.reconstruct_shapes(torch.from_numpy(vertices)[None])
     check_outputs(shapes, None)
     require_finite("reconstruction error", *errors.values())
     error = {k: round(float(v[0]), 4) for k, v in errors.items()}
     return reconstruction_output(humans, glb, fmt, Reconstruction(
-        "template", shapes, error, placement_fields(placement), start))
+        "template", shapes, error, {**placement_fields(placement), **(topology or {})},
+        start))
 
 
 @torch.inference_mode()

@@ -73,3 +73,25 @@ def embedded_gltf(data: bytes) -> dict:
     document["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
                                      + base64.b64encode(binary).decode())
     return document
+
+
+def flip_diagonals(faces: np.ndarray, count: int) -> np.ndarray:
+    """The faces with `count` disjoint pairs of edge-sharing triangles re-split along their
+    quad's other diagonal, as another tool's triangulation of the same quads would be."""
+    faces, used = faces.copy(), set()
+    flipped = 0
+    for i in range(len(faces)):
+        if flipped == count:
+            break
+        for j in range(i + 1, len(faces)):
+            shared = set(faces[i]) & set(faces[j])
+            if len(shared) == 2 and not {i, j} & used:
+                a = next(v for v in faces[i] if v not in shared)
+                d = next(v for v in faces[j] if v not in shared)
+                at = list(faces[i]).index(a)
+                b, c = faces[i][(at + 1) % 3], faces[i][(at + 2) % 3]  # a, b, c as stored
+                faces[i], faces[j] = [a, b, d], [a, d, c]
+                used |= {i, j}
+                flipped += 1
+                break
+    return faces

@@ -231,6 +231,20 @@ def test_the_services_own_glb_takes_the_template_path(client):
 
 
 @pytest.mark.slow
+def test_a_template_body_triangulated_otherwise_takes_the_template_path(client):
+    from mesh_files import flip_diagonals
+
+    _, truth, faces = shape_sample(client, 33)
+    other_split = np.concatenate([flip_diagonals(faces[:3000], 6), faces[3000:]])
+    data = trimesh.Trimesh(truth, other_split, process=False).export(file_type="obj")
+    response = client.post("/v1/reconstruct", files={"file": ("anny.obj", data)})
+    assert response.status_code == 200, response.text
+    result = response.json()
+    assert result["method"] == "template" and result["flipped_diagonals"] == 6
+    assert result["seconds"] < 0.5 and result["error"]["mean_mm"] < 5.0
+
+
+@pytest.mark.slow
 def test_a_reordered_mesh_is_fitted_and_reported(client):
     _, truth, faces = shape_sample(client, 32)
     order = np.random.default_rng(0).permutation(len(truth))

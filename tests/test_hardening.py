@@ -115,12 +115,13 @@ def test_quaternion_norms_cannot_overflow(client):
 def test_require_finite_sees_nan_and_inf_through_the_fast_path():
     import torch
 
-    from service.errors import ApiError, require_finite
+    from model.errors import OutOfRange
+    from service.checks import require_finite
 
     require_finite("x", torch.ones(3), np.ones(2), None, torch.empty(0))
     for bad in (torch.tensor([1.0, float("nan")]), torch.tensor([float("-inf"), 0.0]),
                 np.array([1e39])):
-        with pytest.raises(ApiError):
+        with pytest.raises(OutOfRange):
             require_finite("x", bad)
 
 
@@ -339,8 +340,9 @@ def test_a_body_that_does_not_arrive_in_time_is_408(impatient_app, path):
 def test_a_client_that_hangs_up_is_499_in_metrics_and_nothing_is_sent(impatient_app, path,
                                                                       content_type, caplog):
     before = status_count(path, "499"), status_count(path, "500")
-    sent = asgi_call(impatient_app, path, [{"type": "http.request", "body": b"--b\r\n", "more_body": True},
-                                 {"type": "http.disconnect"}],
+    sent = asgi_call(impatient_app, path,
+                     [{"type": "http.request", "body": b"--b\r\n", "more_body": True},
+                      {"type": "http.disconnect"}],
                      [(b"content-type", content_type), (b"content-length", b"1000")])
     assert sent == []
     assert status_count(path, "499") == before[0] + 1 and status_count(path, "500") == before[1]
@@ -445,7 +447,8 @@ def malformed_corpus(vertices: list, faces: np.ndarray) -> list[tuple[str, str, 
         corpus += [
             ("POST", "/v1/sample", {"json": {"truncation": value}}),
             ("POST", "/v1/sample", {"json": {"seed": value}}),
-            ("POST", "/v1/interpolate", {"json": {"what": "shape", "start": {"latent": [value] * 32},
+            ("POST", "/v1/interpolate", {"json": {"what": "shape",
+                                                  "start": {"latent": [value] * 32},
                                                   "end": {"seed": 0}, "format": "glb"}}),
             ("POST", "/v1/interpolate", {"json": {"what": "pose", "method": "slerp",
                                                   "start": {"latent": [value] * 24},

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 import trimesh
-from mesh_files import FACES, VERTICES, Builder, embedded_gltf, glb, plain_glb
+from mesh_files import FACES, VERTICES, Builder, embedded_gltf, flip_diagonals, glb, plain_glb
 
 from service.meshes import TEMPLATE_INDEX, MeshError, read_mesh, same_faces
 
@@ -255,28 +255,6 @@ def test_a_posed_skin_reads_its_bind_pose_or_as_shown_when_quantised():
     right = VERTICES[:, 0] >= 0
     expected[right] = VERTICES[right] @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]]).T
     np.testing.assert_allclose(mesh.vertices, expected, atol=1e-4)
-
-
-def flip_diagonals(faces: np.ndarray, count: int) -> np.ndarray:
-    """The faces with `count` disjoint pairs of edge-sharing triangles re-split along their
-    quad's other diagonal, as another tool's triangulation of the same quads would be."""
-    faces, used = faces.copy(), set()
-    flipped = 0
-    for i in range(len(faces)):
-        if flipped == count:
-            break
-        for j in range(i + 1, len(faces)):
-            shared = set(faces[i]) & set(faces[j])
-            if len(shared) == 2 and not {i, j} & used:
-                a = next(v for v in faces[i] if v not in shared)
-                d = next(v for v in faces[j] if v not in shared)
-                at = list(faces[i]).index(a)
-                b, c = faces[i][(at + 1) % 3], faces[i][(at + 2) % 3]  # a, b, c as stored
-                faces[i], faces[j] = [a, b, d], [a, d, c]
-                used |= {i, j}
-                flipped += 1
-                break
-    return faces
 
 
 def test_the_template_is_recognised_whatever_diagonal_splits_its_quads():
