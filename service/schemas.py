@@ -76,8 +76,9 @@ class SampleRequest(Strict):
                             "sampled pose")
     pose_category: PoseCategory = None
     # GLB options (#13); JSON ignores them.
-    influences: Literal[4, 8] = Field(8, description="GLB skin influences per vertex: 8 (two "
-                                      "sets) or 4, re-fitted over the training poses")
+    influences: Literal[4, 8] = Field(4, description="GLB skin influences per vertex: 4 (the "
+                                      "default, what three.js and most engines read; re-fitted "
+                                      "over the training poses) or 8 (two sets)")
     skeleton: Literal["full", "humanoid"] = Field(
         "full", description="GLB skeleton: the full rig, or only the humanoid bones (Unity "
         "HumanBodyBones names) with the other bones' weights merged into them")

@@ -209,7 +209,7 @@ def test_axes_matrix_is_a_proper_rotation():
 
 
 def test_container_layout(template, bodies):
-    gltf, binary = read_glb(encode_humans(template, bodies[:2]))
+    gltf, binary = read_glb(encode_humans(template, bodies[:2], GlbOptions(influences=8)))
     assert gltf["asset"] == {"version": "2.0", "generator": "dspp-humans"}
     assert gltf["buffers"] == [{"byteLength": len(binary)}]
     for view in gltf["bufferViews"]:
@@ -235,7 +235,7 @@ def test_container_layout(template, bodies):
 
 def test_human_accessors_and_skin(template, bodies):
     body = bodies[0]
-    gltf, binary = read_glb(encode_humans(template, [body]))
+    gltf, binary = read_glb(encode_humans(template, [body], GlbOptions(influences=8)))
     (mesh_node,) = human_mesh_nodes(gltf)
     primitive = gltf["meshes"][gltf["nodes"][mesh_node]["mesh"]]["primitives"][0]
     attributes = primitive["attributes"]
@@ -306,7 +306,7 @@ def test_positions_round_trip_in_gltf_axes(template, bodies):
 def test_engine_skinning_matches_the_rig(template, bodies, rig_truncated):
     """Skinning the GLB as the glTF spec says gives model.rig's posed bodies, each moved side by
     side along +X and up so that its lowest point is on y = 0."""
-    gltf, binary = read_glb(encode_humans(template, bodies))
+    gltf, binary = read_glb(encode_humans(template, bodies, GlbOptions(influences=8)))
     mesh_nodes = human_mesh_nodes(gltf)
     assert len(mesh_nodes) == 3
     x_offsets = []

@@ -156,8 +156,9 @@ def test_glb_humans_are_skinned_and_side_by_side(client):
     assert len(document["skins"]) == 3
     assert all(len(skin["joints"]) == 104 for skin in document["skins"])
     attributes = document["meshes"][0]["primitives"][0]["attributes"]
-    assert {"POSITION", "NORMAL", "TEXCOORD_0", "_TEMPLATE_INDEX", "JOINTS_0", "WEIGHTS_0",
-            "JOINTS_1", "WEIGHTS_1"} <= set(attributes)
+    # 4 influences by default, what three.js and most engines read (8 on request)
+    assert {"POSITION", "NORMAL", "TEXCOORD_0", "_TEMPLATE_INDEX", "JOINTS_0",
+            "WEIGHTS_0"} == set(attributes)
     # UV seams are split: more vertices than the template, mapped back by _TEMPLATE_INDEX
     assert document["accessors"][attributes["POSITION"]]["count"] > VERTICES
 

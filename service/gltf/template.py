@@ -41,7 +41,7 @@ class GlbOptions:
     KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
     KHR_draco_mesh_compression)."""
 
-    influences: int = 8
+    influences: int = 4  # what three.js and most engines read; 8 on request
     skeleton: str = "full"
     layout: str = "row"
     compress: str = "none"
