@@ -82,9 +82,10 @@ class SampleRequest(Strict):
     skeleton: Literal["full", "humanoid"] = Field(
         "full", description="GLB skeleton: the full rig, or only the humanoid bones (Unity "
         "HumanBodyBones names) with the other bones' weights merged into them")
-    layout: Literal["row", "grid"] = Field(
+    layout: Literal["row", "grid", "scatter"] = Field(
         "row", description="GLB placement of several bodies by their posed footprints, at "
-        "least 5 cm apart: one row along +X, or a grid of rows")
+        "least 5 cm apart: one row along +X facing +Z, a grid of rows, or scattered at random "
+        "places and headings drawn from the seed (the same seed, the same crowd)")
     compress: Literal["none", "quantize", "meshopt", "draco"] = Field(
         "none", description="GLB compression: KHR_mesh_quantization, EXT_meshopt_compression "
         "(quantized), or KHR_draco_mesh_compression")

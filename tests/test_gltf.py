@@ -32,6 +32,7 @@ from service.gltf import (
     encode_morph_sequence,
     encode_shapes,
     layout_offsets,
+    place_bodies,
     posed_footprints,
     quat_matrices,
     quats_to_gltf,
@@ -817,8 +818,43 @@ def test_layout_keeps_boxes_apart():
             assert (offsets[:, 1] == 0).all()
 
 
+def test_a_scattered_crowd_keeps_its_discs_apart_and_is_the_same_for_the_same_seeds():
+    rng = np.random.default_rng(2)
+    low = rng.uniform(-0.9, -0.1, (30, 2))
+    boxes = np.stack([low[:, 0], low[:, 0] + rng.uniform(0.2, 1.8, 30),
+                      low[:, 1], low[:, 1] + rng.uniform(0.2, 1.5, 30)], axis=1)
+    seeds = list(range(100, 130))
+    offsets, headings = place_bodies(boxes, "scatter", seeds, clearance=0.05)
+    radii = np.hypot(np.abs(boxes[:, :2]).max(1), np.abs(boxes[:, 2:]).max(1))
+    centres = np.linalg.norm(offsets[:, None] - offsets[None], axis=-1)
+    gaps = centres - radii[:, None] - radii[None]
+    assert (gaps[~np.eye(30, dtype=bool)] >= 0.05 - 1e-9).all()
+    assert np.allclose(offsets.mean(0), 0.0)
+    assert headings.std() > 1.0  # spread over the circle, not all to +Z
+    again = place_bodies(boxes, "scatter", seeds, clearance=0.05)
+    assert np.array_equal(again[0], offsets) and np.array_equal(again[1], headings)
+    other = place_bodies(boxes, "scatter", [s + 1 for s in seeds], clearance=0.05)
+    assert not np.array_equal(other[1], headings)
+    row_offsets, row_headings = place_bodies(boxes, "row", seeds)
+    assert (row_headings == 0).all() and np.array_equal(row_offsets, layout_offsets(boxes, "row"))
+
+
+def test_scattered_humans_turn_on_their_rig_nodes(template, bodies):
+    seeded = [HumanGeometry(b.rest_vertices, b.bone_heads, b.pose_quats, {"seed": 40 + i})
+              for i, b in enumerate(bodies)]
+    options = GlbOptions(layout="scatter")
+    data = encode_humans(template, seeded, options)
+    assert encode_humans(template, seeded, options) == data
+    gltf, _ = read_glb(data)
+    holders = [n for n in gltf["nodes"] if n["name"].endswith("_rig")]
+    turns = [n["rotation"] for n in holders]
+    assert len(turns) == 3 and all(abs(np.linalg.norm(q) - 1) < 1e-9 and q[0] == q[2] == 0
+                                   for q in turns)
+    assert len({tuple(q) for q in turns}) == 3
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("layout", ["row", "grid"])
+@pytest.mark.parametrize("layout", ["row", "grid", "scatter"])
 def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout):
     """64 bodies in 64 poses spread over the clips (the wide ones included): no two meshes
     closer than 5 cm, unique node names, one skeleton under its own rig node per body."""
@@ -849,7 +885,7 @@ def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout)
         for j in range(i):
             gap = max(boxes[i, 0] - boxes[j, 1], boxes[j, 0] - boxes[i, 1],
                       boxes[i, 2] - boxes[j, 3], boxes[j, 2] - boxes[i, 3])
-            assert gap >= 0.05, (i, j, gap)
+            assert gap >= 0.05 or layout == "scatter", (i, j, gap)  # turned: boxes may meet
             if gap < 0.3:  # near neighbours: the vertices' own distance
                 closest = min(closest, float(trees[i].query(meshes[j])[0].min()))
     print(f"{layout}: closest vertices of neighbours {closest * 100:.1f} cm")
@@ -949,3 +985,14 @@ def test_template_index_round_trip_through_reconstruct(client, what):
     decoded = np.array(result["vertices"])
     offset = (decoded - rest).mean(0)
     assert np.linalg.norm(decoded - offset - rest, axis=1).mean() * 1000 < 5.0
+
+
+def test_scattered_shapes_stand_where_they_stand_whatever_the_compression(template, bodies):
+    """A turned shape's quantization shift turns with it (T R S): the quantized file's world
+    positions are the plain file's, to the quantization step."""
+    from service.meshes import read_mesh
+
+    seeded = [HumanGeometry(b.rest_vertices, extras={"seed": 7 + i}) for i, b in enumerate(bodies)]
+    plain, quantized = (read_mesh(encode_shapes(template, seeded, GlbOptions(
+        layout="scatter", compress=compress)), "glb") for compress in ("none", "quantize"))
+    assert np.abs(quantized.vertices - plain.vertices).max() < 1e-3

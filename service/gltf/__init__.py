@@ -28,6 +28,7 @@ from service.gltf.encoders import encode_humans, encode_morph_sequence, encode_s
 from service.gltf.posing import (
     bone_transforms,
     layout_offsets,
+    place_bodies,
     posed_footprints,
     quat_matrices,
     skin_vertices,
@@ -49,6 +50,6 @@ from service.gltf.template import (
 __all__ = [
     "ANNY_TO_GLTF", "COMPRESSIONS", "DEFAULT_OPTIONS", "TEMPLATE_INDEX", "GlbOptions",
     "GlbTemplate", "HumanGeometry", "bone_transforms", "encode_humans", "encode_morph_sequence",
-    "encode_shapes", "layout_offsets", "posed_footprints", "quat_matrices", "quats_to_gltf",
-    "skin_vertices", "to_gltf_axes", "truncate_influences", "vertex_normals",
+    "encode_shapes", "layout_offsets", "place_bodies", "posed_footprints", "quat_matrices",
+    "quats_to_gltf", "skin_vertices", "to_gltf_axes", "truncate_influences", "vertex_normals",
 ]

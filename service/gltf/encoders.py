@@ -18,7 +18,8 @@ from service.gltf.container import (
 from service.gltf.posing import (
     _footprint,
     bone_transforms,
-    layout_offsets,
+    heading_quaternion,
+    place_bodies,
     posed_footprints,
     quat_matrices,
     vertex_normals,
@@ -91,7 +92,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     skin = template.skin(options.influences, options.skeleton)
     order = template.vertex_order(options.compress)
     rest, heads, quats, footprints, lowest = _poses(template, skin, bodies)
-    offsets = layout_offsets(footprints, options.layout)
+    offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
     # the skeletons' numbers for the whole batch at once, one conversion to lists each
     bone_heads = heads[:, skin.bones]
@@ -105,8 +106,11 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     for i, body in enumerate(bodies):
         primitive, dequantize = primitives.add(rest[i], normals[i])
         rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
-        nodes.append({"name": f"human_{i}_rig", "translation": placements[i],
-                      "children": rig.holder_children})
+        holder = {"name": f"human_{i}_rig", "translation": placements[i],
+                  "children": rig.holder_children}
+        if headings[i]:
+            holder["rotation"] = heading_quaternion(headings[i])
+        nodes.append(holder)
         nodes += _skeleton_nodes(skin, rig, translations[i],
                                  None if body.pose_quats is None else rotations[i])
         skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
@@ -118,6 +122,17 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
         scene += [rig.holder, len(nodes) - 1]
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
                         "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
+
+
+def _seeds(bodies: list[HumanGeometry]) -> list[int]:
+    """The bodies' seeds (their extras), the stream a scattered crowd is drawn from."""
+    return [int(body.extras.get("seed", 0)) for body in bodies]
+
+
+def _turn_about_y(heading: float) -> np.ndarray:
+    """The (3, 3) turn of `heading_quaternion`."""
+    c, s = np.cos(heading), np.sin(heading)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def _tuples(array: np.ndarray) -> list:
@@ -190,20 +205,23 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     order = template.vertex_order(options.compress)
     rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
     footprints, lowest = zip(*map(_footprint, rests), strict=True)
-    offsets = layout_offsets(np.stack(footprints), options.layout)
+    offsets, headings = place_bodies(np.stack(footprints), options.layout, _seeds(bodies))
     builder = _Builder(meshopt=options.compress == "meshopt")
     primitives = _Primitives(template, builder, order, options.compress, None)
     nodes, meshes = [], []
     normals = vertex_normals(rests, template)
-    for body, rest, normal, low, (x_offset, z_offset) in zip(bodies, rests, normals, lowest,
-                                                              offsets, strict=True):
+    for body, rest, normal, low, (x_offset, z_offset), heading in zip(
+            bodies, rests, normals, lowest, offsets, headings, strict=True):
         primitive, dequantize = primitives.add(rest, normal)
         name = f"shape_{len(meshes)}"
         meshes.append({"name": name, "primitives": [primitive]})
         node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
                 "translation": [float(x_offset), -float(low), float(z_offset)]}
-        if dequantize is not None:
-            node["translation"] = (np.array(node["translation"]) + dequantize[:3, 3]).tolist()
+        if heading:
+            node["rotation"] = heading_quaternion(heading)
+        if dequantize is not None:  # T R S: the dequantizing shift turns with the body
+            node["translation"] = (np.array(node["translation"])
+                                   + _turn_about_y(heading) @ dequantize[:3, 3]).tolist()
             node["scale"] = [float(dequantize[0, 0])] * 3
         nodes.append(node)
     return builder.glb({"scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}],

@@ -81,6 +81,42 @@ def layout_offsets(bounds: np.ndarray, layout: str = "row",
     return offsets
 
 
+SCATTER_TRIES = 256  # candidate places for a body before the area grows by a tenth
+SCATTER_DENSITY = 0.3  # share of the area the bodies' discs take at the start
+
+
+def place_bodies(bounds: np.ndarray, layout: str, seeds: list[int],
+                 clearance: float = CLEARANCE_M) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) X and Z offsets and (n,) headings (radians about +Y) of bodies with (n, 4)
+    footprints about their own origin. `row` and `grid` face every body to +Z
+    (`layout_offsets`); `scatter` turns each to a heading and places it at random, both drawn
+    from the request's seeds (the same request, the same crowd), no two bodies' discs closer
+    than `clearance`: a disc about a body's origin covers its footprint whatever its heading."""
+    if layout != "scatter":
+        return layout_offsets(bounds, layout, clearance), np.zeros(len(bounds))
+    rng = np.random.default_rng([seed % 2**63 for seed in seeds] or [0])
+    radii = np.hypot(np.abs(bounds[:, :2]).max(1), np.abs(bounds[:, 2:]).max(1))
+    headings = rng.uniform(0.0, 2 * np.pi, len(bounds))
+    side = np.sqrt(np.pi * ((radii + clearance) ** 2).sum() / SCATTER_DENSITY)
+    offsets = np.zeros((len(bounds), 2))
+    for i, radius in enumerate(radii):  # bodies in turn; each looks at those placed before it
+        while True:
+            candidates = rng.uniform(-side / 2, side / 2, (SCATTER_TRIES, 2))
+            gaps = np.linalg.norm(candidates[:, None] - offsets[None, :i], axis=-1) \
+                - radii[None, :i] - radius
+            free = np.flatnonzero((gaps >= clearance).all(1))
+            if len(free):
+                offsets[i] = candidates[free[0]]
+                break
+            side *= 1.1
+    return offsets - offsets.mean(0), headings
+
+
+def heading_quaternion(heading: float) -> tuple[float, float, float, float]:
+    """A turn about glTF's up axis (+Y) as a glTF (x, y, z, w) quaternion."""
+    return (0.0, float(np.sin(heading / 2)), 0.0, float(np.cos(heading / 2)))
+
+
 def posed_footprints(weights: scipy.sparse.csr_matrix, vertices: np.ndarray, affine: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The footprints (B, 4) and lowest y (B,) of the bodies `skin_vertices` poses (same

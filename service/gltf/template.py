@@ -24,7 +24,7 @@ INFLUENCES = (4, 8)
 SKELETONS = ("full", "humanoid")
 
 
-LAYOUTS = ("row", "grid")
+LAYOUTS = ("row", "grid", "scatter")
 
 
 COMPRESSIONS = ("none", "quantize", "meshopt", "draco")
@@ -37,7 +37,8 @@ ANNY_TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float32)
 class GlbOptions:
     """How to write a file: skin influences (4 or 8), skeleton (`full`: the 104-bone rig;
     `humanoid`: only the humanoid bones, the others' weights merged into them), layout of several
-    bodies (`row` along +X, `grid` of rows), compression (`none`, `quantize`:
+    bodies (`row` along +X, `grid` of rows, `scatter`: random places and headings from the
+    bodies' seeds), compression (`none`, `quantize`:
     KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
     KHR_draco_mesh_compression)."""
 
