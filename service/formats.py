@@ -125,8 +125,7 @@ def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction
     else:
         extras = {"fit_error": job.error, "method": "fit", "fit": job.fit}
     geometry[0].extras.update({**extras, **job.placement})
-    encode = encode_shapes if job.poses is None else encode_humans
-    return encode(glb, geometry)
+    return encode_humans(glb, geometry)  # rigged as a sampled human; at rest when unposed
 
 
 # ---- JSON ---------------------------------------------------------------------------------

@@ -185,6 +185,23 @@ def test_an_exported_glb_posted_back_reconstructs(client, what):
     assert response.json()["error"]["mean_mm"] < 5.0
 
 
+def test_a_reconstruction_as_glb_is_a_rigged_human_at_rest(client):
+    """The same skinned, rigged human that sample returns (issue 26), at rest when no pose
+    was fitted; posted back, it reconstructs the same body."""
+    shape = sample_json(client, what="shape", seed=12)["samples"][0]
+    data = client.post("/v1/reconstruct?format=glb", json={
+        "what": "shape", "vertices": shape["vertices"]}).content
+    document = glb_json(data)
+    assert len(document["skins"]) == 1 and len(document["skins"][0]["joints"]) == 104
+    human = glb_json(sample(client, what="human", seed=12, format="glb").content)
+    assert [n["name"] for n in document["nodes"]] == [n["name"] for n in human["nodes"]]
+    bones = [document["nodes"][j] for j in document["skins"][0]["joints"]]
+    assert not any("rotation" in bone for bone in bones)  # the rest pose
+    again = client.post("/v1/reconstruct", files={"file": ("rigged.glb", data)})
+    assert again.status_code == 200, again.text
+    assert np.abs(np.array(again.json()["vertices"]) - np.array(shape["vertices"])).max() < 0.01
+
+
 @pytest.mark.parametrize("fmt", ["obj", "ply", "stl"])
 def test_other_mesh_formats_reconstruct(client, fmt):
     shape = sample_json(client, what="shape", seed=10)["samples"][0]

@@ -126,7 +126,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
 
 def _seeds(bodies: list[HumanGeometry]) -> list[int]:
     """The bodies' seeds (their extras), the stream a scattered crowd is drawn from."""
-    return [int(body.extras.get("seed", 0)) for body in bodies]
+    return [int(body.extras.get("seed") or 0) for body in bodies]
 
 
 def _turn_about_y(heading: float) -> np.ndarray:
