@@ -425,7 +425,7 @@ def retarget_motions(motions: list[tuple[str, Path, Motion]], mapping: Mapping,
             retarget = Retargeter(motion.skeleton, mapping.joints, axes,
                                   list(template["bone_names"]), template["bone_parents"],
                                   template["template_bone_heads"],
-                                  reference=None if reference is None else reference.pose,
+                                  reference=reference,
                                   reference_quats=reference_quats)
             if reference is None:
                 check_rest(motion.skeleton, mapping.joints, up)

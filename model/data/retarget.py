@@ -60,6 +60,12 @@ REFERENCE_POSES = {
     "a-pose": {**{f"{b}.{s}": (x, 0.0, -1.0) for b in _ARMS for s, x in (("L", 1.0), ("R", -1.0))},
                **{f"{b}.{s}": (0.0, 0.0, -1.0) for b in _LEGS for s in "LR"}},
 }
+# The limb bones a reference frame is checked on, and how far (degrees) each may point from the
+# named pose. A true T-pose frame imports within 0.07 degrees; the defect of issue 24 was a frame
+# 65-75 degrees off (arms down) taken on trust, which put 30-80 degree errors on every arm pose.
+# Captured T-poses hold the limbs within about 10 degrees (CMU's hands point 17 degrees forward).
+REFERENCE_BONES = tuple(REFERENCE_POSES["t-pose"])
+REFERENCE_BOUND_DEG = 25.0
 REFERENCE_HINT = ('add a [reference] table to the mapping naming a frame and the pose it shows, '
                   'e.g. [reference] frame = 0, pose = "t-pose" (or "a-pose", "anny"; '
                   'clip = "NAME" takes the frame from one clip for all); see docs/bvh.md')
@@ -180,7 +186,7 @@ class Retargeter:
 
     def __init__(self, skeleton: SourceSkeleton, mapping: dict[str, list[str]],
                  axes: np.ndarray, anny_bone_names: list[str], anny_parents: np.ndarray,
-                 anny_rest_heads: np.ndarray, reference: str | None = None,
+                 anny_rest_heads: np.ndarray, reference: "str | Reference | None" = None,
                  reference_quats: torch.Tensor | None = None):
         self.skeleton = skeleton
         self.axes = torch.as_tensor(axes, dtype=torch.float64)
@@ -194,7 +200,9 @@ class Retargeter:
             if reference_quats is None:
                 raise ValueError("a reference pose needs the reference frame's rotations")
             self.corrections = self._reference_corrections(
-                anny_bone_names, rest_heads, Reference(reference), reference_quats)
+                anny_bone_names, rest_heads,
+                reference if isinstance(reference, Reference) else Reference(reference),
+                reference_quats)
 
     def _check_mapping(self, mapping):
         sources = set(self.skeleton.names)
@@ -246,6 +254,7 @@ class Retargeter:
         world = (self.axes @ world @ self.axes.T)[0]
         heading = self._heading(positions)
         directions = REFERENCE_POSES[reference.pose]
+        self._check_reference(positions, world, heading, reference, bone_names, rest_heads)
         corrections = {}
         for source, targets in self.mapping.items():
             pose = torch.eye(3, dtype=torch.float64)
@@ -256,6 +265,58 @@ class Retargeter:
             j = self.skeleton.names.index(source)
             corrections[source] = world[j].T @ heading @ pose
         return corrections
+
+    def _check_reference(self, positions: torch.Tensor, world: torch.Tensor,
+                         heading: torch.Tensor, reference: Reference, bone_names,
+                         rest_heads) -> None:
+        """Refuse a reference frame whose limbs point further than REFERENCE_BOUND_DEG from the
+        named pose (heading removed), naming the worst bones and their angles."""
+        directions = REFERENCE_POSES[reference.pose]
+        off = []
+        for source, targets in self.mapping.items():
+            if targets[0] not in REFERENCE_BONES:
+                continue
+            j = self.skeleton.names.index(source)
+            direction = self._posed_direction(j, positions, world)
+            expected = (directions.get(targets[0]) if reference.pose != "anny"
+                        else self._anny_direction(targets, bone_names, rest_heads))
+            if direction is None or expected is None:
+                continue
+            found = (heading.T @ direction).numpy()
+            expected = np.asarray(expected, dtype=np.float64)
+            cosine = found @ expected / (np.linalg.norm(found) * np.linalg.norm(expected))
+            angle = float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+            if angle > REFERENCE_BOUND_DEG:
+                off.append((angle, f"{targets[0]} ({source})"))
+        if off:
+            worst = ", ".join(f"{name} {angle:.0f}" for angle, name in sorted(off, reverse=True)[:4])
+            where = f"frame {reference.frame}" + (f" of clip {reference.clip!r}"
+                                                  if reference.clip else "")
+            raise RetargetError(
+                f"the [reference] {where} does not show the {reference.pose}: {len(off)} limb "
+                f"bones point more than {REFERENCE_BOUND_DEG:g} degrees from it (worst, in "
+                f"degrees: {worst}); name a frame that shows the pose, or make one (docs/bvh.md, "
+                f"'Making a reference frame')")
+
+    def _posed_direction(self, j: int, positions: torch.Tensor,
+                         world: torch.Tensor) -> torch.Tensor | None:
+        """Where source bone j points in a posed frame (Anny axes): towards its first mapped
+        child, else any child, else the nearest descendant away from it; a leaf along its End
+        Site. From posed positions, so that it holds whatever the joints' rest frames are."""
+        parents = self.skeleton.parents
+        children = [c for c, p in enumerate(parents) if p == j]
+        mapped = [c for c in children if self.skeleton.names[c] in self.mapping]
+        frontier = mapped + children
+        while frontier:
+            for c in frontier:
+                step = positions[c] - positions[j]
+                if float(step.norm()) > 1e-6 * (1.0 + float(positions[c].norm())):
+                    return step
+            frontier = [d for c in frontier for d, p in enumerate(parents) if p == c]
+        tip = self.skeleton.tips.get(self.skeleton.names[j])
+        if children or tip is None or np.linalg.norm(tip) < 1e-6:
+            return None
+        return world[j] @ (self.axes @ torch.as_tensor(tip, dtype=torch.float64))
 
     def _heading(self, positions: torch.Tensor) -> torch.Tensor:
         """The rotation about Z that turns Anny's left (+X) onto the character's left at the
