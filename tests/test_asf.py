@@ -273,7 +273,7 @@ def test_compact_set_is_small_labelled_and_acknowledged():
     assert size < 12e6
     labels, everyday = read_categories(CATEGORIES)
     assert set(index["clips"]) <= set(labels)
-    assert everyday == ["stand", "walk", "run"]
+    assert everyday == ["stand", "walk", "run", "gesture"]
     readme = (CMU_COMPACT.parent / "README.md").read_text()
     assert ("The data used in this project was obtained from mocap.cs.cmu.edu. The database was "
             "created with funding from NSF EIA-0196217.") in " ".join(readme.split())

@@ -46,6 +46,14 @@ def main(argv=None) -> int:
     mocap.add_argument("--source-fps", type=float, default=120.0)
     mocap.add_argument("--fps", type=float, default=30.0)
 
+    packs = commands.add_parser("packs", help="import the motion capture packs of ../shared/mocap "
+                                "into the compact retargeted form (model/data/mocap/PACK)")
+    packs.add_argument("--shared", type=Path, default=Path("../shared/mocap"))
+    packs.add_argument("--out", type=Path, default=Path("model/data/mocap"))
+    packs.add_argument("--shapes", type=Path, default=DEFAULT_ROOT / "shapes",
+                       help="shape data set whose template gives the Anny rest skeleton")
+    packs.add_argument("--pack", action="append", help="only this pack (repeatable)")
+
     preview = commands.add_parser("preview", help="contact sheets of shapes and poses")
     preview.add_argument("--shapes", type=Path, default=DEFAULT_ROOT / "shapes")
     preview.add_argument("--poses", type=Path, default=DEFAULT_ROOT / "poses")
@@ -80,6 +88,14 @@ def run(args) -> int:
                               provenance=f"written by python -m model.data mocap from {args.asf}")
         frames = sum(clip["frames"] for clip in index["clips"].values())
         print(f"{len(index['clips'])} clips, {frames} frames at {args.fps:g} fps in {args.out}")
+    elif args.command == "packs":
+        from model.data.packs import import_packs
+
+        for name, index in import_packs(args.shared, _template(args.shapes), args.out,
+                                        args.pack).items():
+            frames = sum(clip["frames"] for clip in index["clips"].values())
+            print(f"{name}: {len(index['clips'])} clips, {frames} frames at 30 fps, "
+                  f"{len(index['duplicates'])} copies of earlier CMU trials dropped")
     elif args.command == "preview":
         from model.data.preview import preview, preview_bundle
 
@@ -92,7 +108,6 @@ def run(args) -> int:
 
 def run_poses(args) -> int:
     from model.data import poses
-    from model.data.shapes import ShapeData, load_anny, template_assets
 
     if (args.bvh is not None or args.asf is not None) and args.mapping is None:
         raise ValueError("--bvh and --asf need --mapping (see model/data/mappings/cmu.toml and "
@@ -102,8 +117,7 @@ def run_poses(args) -> int:
     if args.fps < 0:
         raise ValueError(f"--fps must be positive (or 0 to keep each clip's rate), got {args.fps}")
     frame_rate = args.fps or None
-    template = (ShapeData(args.shapes).template if (args.shapes / "meta.json").exists()
-                else template_assets(load_anny()))
+    template = _template(args.shapes)
     if args.bvh is None and args.asf is None:
         clips, everyday = poses.default_clips(template, frame_rate or poses.FRAME_RATE,
                                               args.categories or poses.CATEGORIES)
@@ -128,6 +142,14 @@ def run_poses(args) -> int:
     print(f"{meta['count']} poses in {args.out}, splits {meta['splits']}")
     print(category_lines(meta))
     return 0
+
+
+def _template(shapes: Path) -> dict:
+    """The Anny rest skeleton: from a shape data set where there is one, else from anny."""
+    from model.data.shapes import ShapeData, load_anny, template_assets
+
+    return (ShapeData(shapes).template if (shapes / "meta.json").exists()
+            else template_assets(load_anny()))
 
 
 def category_lines(meta: dict) -> str:

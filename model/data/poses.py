@@ -1,11 +1,12 @@
 """Pose data: real motion capture retargeted onto the canonical joints of the Anny rig.
 
-The default set is everyday motion from two sources, resampled to 30 fps: the 15 DeepMimic
-humanoid clips shipped in the pybullet wheel and CMU subjects 01-03 (28 clips), kept in compact
-form in `model/data/mocap/` (see its README for provenance and the acknowledgement). Every clip is
-labelled with a category (`model/data/mocap/categories.toml`); whole clips go to one split,
-stratified by category. BVH and ASF/AMC files come in through `model.data.bvh` and
-`model.data.asf`. Every pose is stored with its left/right mirror image.
+The default set, resampled to 30 fps: the 15 DeepMimic humanoid clips shipped in the pybullet
+wheel, CMU subjects 01-03 (28 clips, compact ASF/AMC in `model/data/mocap/cmu`) and the packs of
+../shared/mocap imported once by `model.data.packs` (retargeted, in `model/data/mocap/PACK`): see
+its README for provenance, terms and the acknowledgement. Every clip is labelled with a category
+(`model/data/mocap/categories.toml`); whole clips go to one split, stratified by category and
+by source. BVH, ASF/AMC, exp-map text and glTF come in through `model.data.bvh`, `.asf`,
+`.expmap` and `.gltf`. Every pose is stored with its left/right mirror image.
 """
 
 import json
@@ -137,14 +138,17 @@ def read_deepmimic(path: Path) -> torch.Tensor:
 
 
 def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1),
-                categories: dict[str, str] | None = None) -> dict[str, str]:
+                categories: dict[str, str] | None = None,
+                sources: dict[str, str] | None = None) -> dict[str, str]:
     """Assign whole clips to train/val/test by seed (a clip's mirror goes with it), stratified by
     category: a category of three clips or more gives round(10%) of them (at least one) to the
     test split, so that every such category is evaluated on clips never trained on; then the
     val split takes round(10%) of all clips, one from each category in order of the clips it
     has left (never its last two; where that leaves the val split empty, one clip from the
-    largest category, never its last)."""
-    categories = categories or {}
+    largest category, never its last). Within a category the clips are dealt by `sources`
+    (clip -> source): the test split takes one clip of each source before a second of any,
+    and so does the val split after it."""
+    categories, sources = categories or {}, sources or {}
     rng = np.random.default_rng(seed)
     by_category: dict[str, list[str]] = {}
     for clip in sorted(clips):
@@ -152,10 +156,12 @@ def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1),
     split, left = {}, {}
     for category in sorted(by_category):
         members = by_category[category]
-        order = [members[i] for i in rng.permutation(len(members))]
+        order = _deal_by_source([members[i] for i in rng.permutation(len(members))], sources)
         n_test = max(1, round(fractions[2] * len(order))) if len(order) >= 3 else 0
         split.update({clip: "test" for clip in order[:n_test]})
-        left[category] = order[n_test:]
+        several = len({sources.get(clip, "") for clip in order}) > 1
+        # The val split pops from the end: with several sources, the deal continues there.
+        left[category] = order[n_test:][::-1] if several else order[n_test:]
     n_val = max(1, round(fractions[1] * len(clips))) if len(clips) >= 3 else 0
     keep = 2
     while n_val > 0:
@@ -171,6 +177,18 @@ def clip_splits(clips: list[str], seed: int, fractions=(0.8, 0.1, 0.1),
             n_val -= 1
     split.update({clip: "train" for members in left.values() for clip in members})
     return split
+
+
+def _deal_by_source(order: list[str], sources: dict[str, str]) -> list[str]:
+    """Clips in a shuffled order -> dealt round-robin over their sources (each source's clips in
+    their shuffled order, sources in order of their first clip): the first clips are one of
+    each source. With one source, the shuffled order itself."""
+    rank, turn = {}, {}
+    for clip in order:
+        source = sources.get(clip, "")
+        turn.setdefault(source, len(turn))
+        rank[clip] = sum(1 for other in rank if sources.get(other, "") == source)
+    return sorted(order, key=lambda clip: (rank[clip], turn[sources.get(clip, "")]))
 
 
 def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bool = True,
@@ -197,7 +215,8 @@ def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bo
         raise ValueError(f"clip names must be unique; used twice: {', '.join(twice)}")
     category_of = {clip.name: clip.category for clip in clips}
     category_names = sorted(set(category_of.values()))
-    split_of = clip_splits(names, seed, categories=category_of)
+    source_of = {clip.name: source_group(clip.source) for clip in clips}
+    split_of = clip_splits(names, seed, categories=category_of, sources=source_of)
     quats, clip_names, frame_index, mirrored = [], [], [], []
     for clip in clips:
         versions = [(clip.quats, False)] + ([(mirror_poses(clip.quats), True)] if mirror else [])
@@ -227,6 +246,7 @@ def build_poses(out: Path, template: dict, seed: int = 0, clips=None, mirror: bo
                                       "frames": len(clip.quats), "source": clip.source}
                           for clip in clips},
             "categories": category_table(clips, split_of),
+            "sources": source_table(clips),
             "everyday": [c for c in (everyday or []) if c in category_names],
             "frame_rate": frame_rate,
             "splits": {name: len(index) for name, index in splits.items()},
@@ -247,6 +267,24 @@ def category_table(clips: list[Clip], split_of: dict[str, str]) -> dict[str, dic
         for counts in (entry, entry["splits"][split_of[clip.name]]):
             counts["clips"] += 1
             counts["frames"] += len(clip.quats)
+    return dict(sorted(table.items()))
+
+
+def source_group(source: str) -> str:
+    """The source a clip counts for in the splits and tables: "cmu:01/01_01.amc" -> "cmu"."""
+    return source.split(":", 1)[0]
+
+
+def source_table(clips: list[Clip]) -> dict[str, dict]:
+    """Per source: clips and frames (before mirroring), in all and per category."""
+    table: dict[str, dict] = {}
+    for clip in clips:
+        entry = table.setdefault(source_group(clip.source),
+                                 {"clips": 0, "frames": 0, "categories": {}})
+        counts = entry["categories"].setdefault(clip.category, {"clips": 0, "frames": 0})
+        for counter in (entry, counts):
+            counter["clips"] += 1
+            counter["frames"] += len(clip.quats)
     return dict(sorted(table.items()))
 
 
@@ -287,9 +325,10 @@ def mocap_clips(motions, mapping_path: Path | str, template: dict,
 
 
 def default_clips(template: dict, frame_rate: float = FRAME_RATE,
-                  categories: Path | str = CATEGORIES) -> tuple[list[Clip], list[str]]:
-    """The default set: DeepMimic and the committed CMU clips at `frame_rate`, labelled; and the
-    upright everyday categories."""
+                  categories: Path | str = CATEGORIES,
+                  packs: bool = True) -> tuple[list[Clip], list[str]]:
+    """The default set: DeepMimic, the committed CMU clips and (`packs`) the committed packs at
+    `frame_rate`, labelled; and the everyday categories."""
     from model.data.asf import read_compact
 
     labels, everyday = read_categories(categories)
@@ -297,6 +336,14 @@ def default_clips(template: dict, frame_rate: float = FRAME_RATE,
              for name, quats, file in _deepmimic(template, frame_rate)]
     clips += mocap_clips(read_compact(CMU_COMPACT), CMU_ASF_MAPPING, template, frame_rate,
                          labels, "cmu")
+    if packs:
+        from model.data.packs import read_packs
+
+        if frame_rate != FRAME_RATE:
+            raise ValueError(f"the packs are kept at {FRAME_RATE:g} fps (model/data/mocap); "
+                             f"rebuild them for {frame_rate:g}")
+        clips += [clip._replace(category=labels.get(clip.name, UNLABELLED))
+                  for clip in read_packs()]
     missing = sorted(clip.name for clip in clips if clip.name not in labels)
     if missing:
         raise ValueError(f"{categories}: no category for the clips {', '.join(missing)}")

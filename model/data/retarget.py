@@ -305,18 +305,23 @@ class Retargeter:
         Site. From posed positions, so that it holds whatever the joints' rest frames are."""
         parents = self.skeleton.parents
         children = [c for c, p in enumerate(parents) if p == j]
-        mapped = [c for c in children if self.skeleton.names[c] in self.mapping]
-        frontier = mapped + children
+        frontier = [c for c in children if self.skeleton.names[c] in self.mapping]
+        frontier = frontier if self._moving(frontier, j, positions) else children
         while frontier:
-            for c in frontier:
-                step = positions[c] - positions[j]
-                if float(step.norm()) > 1e-6 * (1.0 + float(positions[c].norm())):
-                    return step
+            steps = self._moving(frontier, j, positions)
+            if steps:  # the first mapped child; else the mean of the children (fingers)
+                return steps[0] if frontier is not children else torch.stack(steps).mean(0)
             frontier = [d for c in frontier for d, p in enumerate(parents) if p == c]
         tip = self.skeleton.tips.get(self.skeleton.names[j])
         if children or tip is None or np.linalg.norm(tip) < 1e-6:
             return None
         return world[j] @ (self.axes @ torch.as_tensor(tip, dtype=torch.float64))
+
+    @staticmethod
+    def _moving(joints: list[int], j: int, positions: torch.Tensor) -> list[torch.Tensor]:
+        """The steps from joint j to those of `joints` that do not sit on it."""
+        steps = [positions[c] - positions[j] for c in joints]
+        return [step for step in steps if float(step.norm()) > 1e-6]
 
     def _heading(self, positions: torch.Tensor) -> torch.Tensor:
         """The rotation about Z that turns Anny's left (+X) onto the character's left at the
@@ -371,10 +376,12 @@ def source_direction(skeleton: SourceSkeleton, index: int,
     """Rest direction of a source bone: towards its first mapped child, or any child, with a
     non-zero offset; else its tip; None for a bone of zero length."""
     children = [j for j, p in enumerate(skeleton.parents) if p == index]
-    first = [j for j in children if skeleton.names[j] in mapped]
-    for j in first + children:
-        if np.linalg.norm(skeleton.offsets[j]) > 1e-6:
+    for j in children:
+        if skeleton.names[j] in mapped and np.linalg.norm(skeleton.offsets[j]) > 1e-6:
             return skeleton.offsets[j]
+    moving = [skeleton.offsets[j] for j in children if np.linalg.norm(skeleton.offsets[j]) > 1e-6]
+    if moving:  # a hand's fingers: their mean (the first, a thumb, points 70 degrees off)
+        return np.mean(moving, axis=0)
     tip = skeleton.tips.get(skeleton.names[index])
     return None if tip is None or np.linalg.norm(tip) < 1e-6 else tip
 
