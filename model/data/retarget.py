@@ -63,7 +63,7 @@ REFERENCE_POSES = {
 # The limb bones a reference frame is checked on, and how far (degrees) each may point from the
 # named pose. A true T-pose frame imports within 0.07 degrees; the defect of issue 24 was a frame
 # 65-75 degrees off (arms down) taken on trust, which put 30-80 degree errors on every arm pose.
-# Captured T-poses hold the limbs within about 10 degrees (CMU's hands point 17 degrees forward).
+# The T-pose rest frame of the CMU BVH files of pack cmu-daz-bvh: forearms 18, hands 22 degrees.
 REFERENCE_BONES = tuple(REFERENCE_POSES["t-pose"])
 REFERENCE_BOUND_DEG = 25.0
 REFERENCE_HINT = ('add a [reference] table to the mapping naming a frame and the pose it shows, '
