@@ -205,3 +205,30 @@ def test_the_exp_map_walk_is_cmu_02_01(tmp_path):
     cmu = {name: motion for name, _, motion in read_compact(CMU_COMPACT)}
     assert height_distance(walk, root_heights(cmu["02_01"], 0.056444)) < 1e-4
     assert height_distance(walk, root_heights(cmu["02_02"], 0.056444)) > 1e-3
+
+
+@pytest.mark.slow  # anny's template and a BVH file of 2,000 frames: 20 s
+@pytest.mark.skipif(not (SHARED / "cmu-daz-bvh").is_dir(), reason=f"{SHARED} is absent")
+def test_the_committed_packs_are_the_shared_clips_retargeted(tmp_path, anny_model):
+    """Two clips re-read from the shared packs give the committed poses: the compact form is
+    what `python -m model.data packs` writes."""
+    import tarfile
+
+    from model.data.packs import Pack, read_pack
+    from model.data.shapes import template_assets
+
+    template = template_assets(anny_model)
+    for pack, key, name in [
+            ("cmu-expmap", "data/cmu_mocap/train/running/running_2.txt",
+             "cmu-expmap/train/running_2"),
+            ("cmu-daz-bvh", "train_data_bvh/martial/04.bvh", "cmu-daz-bvh/martial/04")]:
+        folder = tmp_path / pack
+        (folder / "files").mkdir(parents=True)
+        with tarfile.open(SHARED / pack / "data.tar.xz", "r:xz") as archive:
+            archive.extract(key, folder / "files", filter="data")
+        (folder / "categories.toml").write_text(f'[clips]\n"{key}" = "x"\n')
+        kind = next(p.kind for p in PACKS if p.name == pack)
+        [(clip, _)] = read_pack(Pack(pack, kind, cmu=True), folder, folder / "files", template)
+        assert clip.name == name
+        stored = np.load(MOCAP / pack / "poses.npz")[name]
+        np.testing.assert_allclose(clip.quats.numpy(), stored, atol=1e-5)
