@@ -190,6 +190,7 @@ def test_splits_deal_a_category_over_its_sources():
                                sources={clip: "one" for clip in categories})
 
 
+@pytest.mark.slow  # one file out of a 23 MB tar.xz: 9 s
 @pytest.mark.skipif(not (SHARED / "cmu-expmap").is_dir(), reason=f"{SHARED} is absent")
 def test_the_exp_map_walk_is_cmu_02_01(tmp_path):
     """The shared pack's walking_1 and the committed 02_01 are one trial: one root height curve."""
