@@ -98,7 +98,7 @@ def gltf_file(path: Path) -> Path:
 def node_world(rotations: list[np.ndarray], offsets: list) -> np.ndarray:
     """World positions of a chain: each node's offset in its parent's turned frame."""
     turn, position, out = np.eye(3), np.zeros(3), []
-    for rotation, offset in zip(rotations, offsets):
+    for rotation, offset in zip(rotations, offsets, strict=True):
         position = position + turn @ np.array(offset, dtype=float)
         turn = turn @ rotation
         out.append(position)

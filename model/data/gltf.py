@@ -150,7 +150,7 @@ class GltfAnimations:
                            quat_conj(rest_world).expand_as(local))
         turn = quat_to_matrix(parent_world).numpy()
         joints = []
-        for j, (joint_name, p) in enumerate(zip(self.names, self.parents)):
+        for j, (joint_name, p) in enumerate(zip(self.names, self.parents, strict=True)):
             joints.append(_Joint(joint_name, p, turn[j] @ self.rest_offsets[j]))
         rest = quat_to_matrix(rest_world).numpy()
         for j, joint in enumerate(joints):

@@ -289,7 +289,8 @@ class Retargeter:
             if angle > REFERENCE_BOUND_DEG:
                 off.append((angle, f"{targets[0]} ({source})"))
         if off:
-            worst = ", ".join(f"{name} {angle:.0f}" for angle, name in sorted(off, reverse=True)[:4])
+            worst = ", ".join(f"{name} {angle:.0f}"
+                              for angle, name in sorted(off, reverse=True)[:4])
             where = f"frame {reference.frame}" + (f" of clip {reference.clip!r}"
                                                   if reference.clip else "")
             raise RetargetError(
