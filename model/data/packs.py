@@ -5,8 +5,9 @@ the default pose set reads offline (`model/data/mocap/<pack>/`).
 temporary folder, reads its clips (BVH, exp-map text, glTF animations) through a mapping file,
 resamples them to 30 fps, retargets them onto the canonical joints and keeps one copy of every
 CMU trial (`duplicates`: against the committed CMU clips and the packs before). Written per
-pack: `poses.npz` (clip name -> (F, 20, 4) float32 canonical quaternions, not mirrored) and `clips.json` (per clip its source file, group, frames
-before and after, and the trials dropped as copies). Categories are in `mocap/categories.toml`.
+pack: `poses.npz` (clip name -> (F, 20, 4) float32 canonical quaternions, not mirrored) and
+`clips.json` (per clip its source file, group, frames before and after, and the trials dropped
+as copies). Categories are in `mocap/categories.toml`.
 """
 
 import json
@@ -154,8 +155,8 @@ def duplicates(heights: dict[str, np.ndarray], earlier: dict[str, np.ndarray]
     """{clip: (the clip it copies, RMS height difference in mm)} for each clip of `heights` that
     is a copy of a trial in `earlier` or of an earlier clip of `heights`. Two conversions of one
     trial keep its root height curve to within DUPLICATE_MM (0.0 measured: exp-map walking_1
-    and CMU 02_01) once a constant offset (another skeleton fit) is removed; poses do not tell (two walks of one walker retarget within 2-3
-    degrees of each other at the best shift). Clips of lengths within 10% are compared."""
+    and CMU 02_01) once a constant offset (another skeleton fit) is removed; poses do not tell
+    (two walks of one walker retarget within 2-3 degrees of each other at the best shift). Clips of lengths within 10% are compared."""
     kept = dict(earlier)
     found = {}
     for name, curve in heights.items():
