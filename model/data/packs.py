@@ -156,7 +156,8 @@ def duplicates(heights: dict[str, np.ndarray], earlier: dict[str, np.ndarray]
     is a copy of a trial in `earlier` or of an earlier clip of `heights`. Two conversions of one
     trial keep its root height curve to within DUPLICATE_MM (0.0 measured: exp-map walking_1
     and CMU 02_01) once a constant offset (another skeleton fit) is removed; poses do not tell
-    (two walks of one walker retarget within 2-3 degrees of each other at the best shift). Clips of lengths within 10% are compared."""
+    (two walks of one walker retarget within 2-3 degrees of each other at the best shift).
+    Clips of lengths within 10% are compared."""
     kept = dict(earlier)
     found = {}
     for name, curve in heights.items():
