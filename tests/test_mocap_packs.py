@@ -233,3 +233,9 @@ def test_the_committed_packs_are_the_shared_clips_retargeted(tmp_path, anny_mode
         assert clip.name == name
         stored = np.load(MOCAP / pack / "poses.npz")[name]
         np.testing.assert_allclose(clip.quats.numpy(), stored, atol=1e-5)
+
+
+def test_the_packs_read_are_the_packs_imported():
+    from model.data.poses import PACK_FOLDERS
+
+    assert tuple(pack.name for pack in PACKS) == PACK_FOLDERS

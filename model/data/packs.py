@@ -10,7 +10,6 @@ pack: `poses.npz` (clip name -> (F, 20, 4) float32 canonical quaternions, not mi
 as copies). Categories are in `mocap/categories.toml`.
 """
 
-import json
 import tarfile
 import tempfile
 import tomllib
@@ -18,14 +17,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from model.data.poses import FRAME_RATE, MOCAP, Clip, mocap_clips
+from model.data.poses import (
+    COMPACT_INDEX,
+    COMPACT_POSES,
+    FRAME_RATE,
+    MOCAP,
+    Clip,
+    mocap_clips,
+)
 from model.data.retarget import Motion
 
 MAPPINGS = Path(__file__).parent / "mappings"
-COMPACT_INDEX = "clips.json"
-COMPACT_POSES = "poses.npz"
 
 
 @dataclass(frozen=True)
@@ -228,19 +231,3 @@ def import_packs(shared: Path, template: dict, out: Path = MOCAP,
         indexes[pack.name] = write_pack(Path(out) / pack.name, clips, info, dropped,
                                         f"python -m model.data packs from {folder}")
     return indexes
-
-
-def read_packs(root: Path = MOCAP) -> list[Clip]:
-    """The committed packs' clips (uncategorised: `default_clips` labels them)."""
-    clips = []
-    for pack in PACKS:
-        folder = Path(root) / pack.name
-        try:
-            index = json.loads((folder / COMPACT_INDEX).read_text())
-            arrays = np.load(folder / COMPACT_POSES)
-        except (OSError, ValueError) as error:
-            raise FileNotFoundError(f"{folder}: not a compact pose pack ({error}); rebuild it "
-                                    "with python -m model.data packs") from None
-        for name, entry in index["clips"].items():
-            clips.append(Clip(name, torch.from_numpy(arrays[name]), "", entry["source"]))
-    return clips

@@ -27,6 +27,10 @@ CMU_COMPACT = MOCAP / "cmu"
 CATEGORIES = MOCAP / "categories.toml"
 CMU_ASF_MAPPING = Path(__file__).parent / "mappings" / "cmu-asf.toml"
 FRAME_RATE = 30.0  # frames per second of the default set
+# The packs imported once by model.data.packs, in model/data/mocap/NAME: an index and the poses
+PACK_FOLDERS = ("cmu-expmap", "cmu-daz-bvh", "mesh2motion")
+COMPACT_INDEX = "clips.json"
+COMPACT_POSES = "poses.npz"
 UNLABELLED = "other"
 
 
@@ -318,6 +322,22 @@ def mocap_clips(motions, mapping_path: Path | str, template: dict,
             for (name, quats, _), (_, file, _) in zip(retargeted, motions, strict=True)]
 
 
+def read_packs(root: Path = MOCAP) -> list[Clip]:
+    """The committed packs' clips (uncategorised: `default_clips` labels them)."""
+    clips = []
+    for name in PACK_FOLDERS:
+        folder = Path(root) / name
+        try:
+            index = json.loads((folder / COMPACT_INDEX).read_text())
+            arrays = np.load(folder / COMPACT_POSES)
+        except (OSError, ValueError) as error:
+            raise FileNotFoundError(f"{folder}: not a compact pose pack ({error}); rebuild it "
+                                    "with python -m model.data packs") from None
+        for name, entry in index["clips"].items():
+            clips.append(Clip(name, torch.from_numpy(arrays[name]), "", entry["source"]))
+    return clips
+
+
 def default_clips(template: dict, frame_rate: float = FRAME_RATE,
                   categories: Path | str = CATEGORIES,
                   packs: bool = True) -> tuple[list[Clip], list[str]]:
@@ -331,8 +351,6 @@ def default_clips(template: dict, frame_rate: float = FRAME_RATE,
     clips += mocap_clips(read_compact(CMU_COMPACT), CMU_ASF_MAPPING, template, frame_rate,
                          labels, "cmu")
     if packs:
-        from model.data.packs import read_packs
-
         if frame_rate != FRAME_RATE:
             raise ValueError(f"the packs are kept at {FRAME_RATE:g} fps (model/data/mocap); "
                              f"rebuild them for {frame_rate:g}")
