@@ -40,8 +40,10 @@ FIT_SECONDS = 2.0  # the default bound, in CPU seconds of the fitting thread
 MEASURING_S = 0.5
 # The quality tests give the fit room for its whole schedule, so that its choices are tested,
 # not the host's load: at the 2 s bound the same CI run, at half speed, left a posed shuffled
-# body at 13.8 mm. The 2 s bound's accuracy is bench/fit.py's to measure.
-SCHEDULE_SECONDS = 6.0
+# body at 13.8 mm. The 2 s bound's accuracy is bench/fit.py's to measure. 6 s was too tight
+# once the fit's rounds grew (posed bodies timed out at 5.2-5.5 s of CPU in a whole slow-tier
+# run, 4.9 s being 82% of 6): the fit stops when its schedule is done, so room costs nothing.
+SCHEDULE_SECONDS = 12.0
 
 
 @pytest.fixture(scope="module")
