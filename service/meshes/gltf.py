@@ -11,7 +11,9 @@ make a large allocation.
 
 import base64
 import binascii
+import importlib
 import struct
+from functools import cache
 
 import numpy as np
 import orjson
@@ -61,12 +63,7 @@ def parse_document(text: bytes, fmt: str) -> gd.Document:
                       f"({error.msg}).") from None
     if not isinstance(raw, dict):
         raise invalid(f"Not a readable {fmt.upper()} file: the JSON is no object.")
-    try:
-        return gd.Document.model_validate(raw)
-    except ValidationError as error:
-        first = error.errors()[0]
-        where = ".".join(str(part) for part in first["loc"])
-        raise invalid(f"The glTF field {where} is invalid: {first['msg']}.") from None
+    return _validated(gd.Document, raw)
 
 
 def _range(start: int, length: int, size: int, what: str) -> None:
@@ -89,16 +86,16 @@ class GltfReader:
 
     def _check_extensions(self) -> None:
         supported = {"KHR_mesh_quantization"}
-        supported |= {"KHR_draco_mesh_compression"} if _draco() else set()
-        supported |= {"EXT_meshopt_compression"} if _meshopt() else set()
+        supported |= {"KHR_draco_mesh_compression"} if _available("DracoPy") else set()
+        supported |= {"EXT_meshopt_compression"} if _available("meshopt") else set()
         for name in self.doc.extensionsRequired:
             if name in supported or name.startswith(_HARMLESS_PREFIXES):
                 continue
             raise MeshError("unsupported_extension", (
                 f"The file requires the glTF extension {name[:80]}, which this service cannot "
                 "decode; export without it (plain or KHR_mesh_quantization"
-                + (", Draco" if _draco() else "") + (", meshopt" if _meshopt() else "")
-                + " are read)."))
+                + (", Draco" if _available("DracoPy") else "")
+                + (", meshopt" if _available("meshopt") else "") + " are read)."))
 
     def _item(self, kind: str, index: int):
         items = getattr(self.doc, kind)
@@ -285,7 +282,7 @@ class GltfReader:
             return None
         vertex_room, corner_room = self._room(vertices, triangles)
         draco = primitive.extensions.get("KHR_draco_mesh_compression")
-        if draco is not None and _draco():
+        if draco is not None and _available("DracoPy"):
             return self._draco_primitive(primitive, draco, vertex_room, corner_room)
         attributes = primitive.attributes
         if "POSITION" not in attributes:
@@ -463,12 +460,14 @@ def _varint(data: bytes, offset: int) -> tuple[int, int]:
     raise invalid("A Draco-compressed primitive's header is cut short.")
 
 
-def _validated(model, raw, where: str):
+def _validated(model, raw, *where: str):
+    """`raw` as the pydantic model; its first problem as a MeshError naming the field's path
+    (`where` leads to `raw` in the document)."""
     try:
         return model.model_validate(raw)
     except ValidationError as error:
         first = error.errors()[0]
-        field = ".".join(str(part) for part in (where, *first["loc"]))
+        field = ".".join(str(part) for part in (*where, *first["loc"]))
         raise invalid(f"The glTF field {field} is invalid: {first['msg']}.") from None
 
 
@@ -547,17 +546,11 @@ def _skin(positions: np.ndarray, transforms: np.ndarray, sets: list) -> np.ndarr
     return posed
 
 
-def _draco() -> bool:
+@cache
+def _available(module: str) -> bool:
+    """Whether an optional decoder (DracoPy, meshopt) imports here; asked once."""
     try:
-        import DracoPy  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def _meshopt() -> bool:
-    try:
-        import meshopt  # noqa: F401
+        importlib.import_module(module)
     except ImportError:
         return False
     return True
