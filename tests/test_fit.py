@@ -35,9 +35,10 @@ BUNDLE = Path(__file__).parent.parent / "checkpoints" / "default"
 SHAPE_MM, POSE_DEG = 10.0, 10.0  # the targets
 FIT_SECONDS = 2.0  # the default bound, in CPU seconds of the fitting thread
 # The optimisation stops at 82% of the bound, but every start's round, the limb searches and
-# measuring the result run whatever the time: a fresh-clone CI run on this shared host, while
-# it ran at half speed, took 2.10 s at the 2 s bound.
-MEASURING_S = 0.5
+# measuring the result run whatever the time, and on a loaded host they take longer: fresh-clone
+# CI runs on this shared host took 2.10 s and 2.66 s (timed out after 12 rounds) at the 2 s bound.
+# The test checks that the fit stops, not the host's speed: bench/fit.py measures the bound.
+MEASURING_S = FIT_SECONDS
 # The quality tests give the fit room for its whole schedule, so that its choices are tested,
 # not the host's load: at the 2 s bound the same CI run, at half speed, left a posed shuffled
 # body at 13.8 mm. The 2 s bound's accuracy is bench/fit.py's to measure. 6 s was too tight
