@@ -73,7 +73,7 @@ case "$command" in
     test-tools) setup; test_tools ;;
     train)
         setup
-        "$VENV/bin/python" -m model.data shapes --out data/shapes
+        "$VENV/bin/python" -m model.data shapes --count 16000 --children --out data/shapes
         "$VENV/bin/python" -m model.data poses --shapes data/shapes --out data/poses
         exec "$VENV/bin/python" -m model.train --config configs/default.toml \
             --out checkpoints/default "$@" ;;

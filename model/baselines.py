@@ -83,8 +83,8 @@ class GanPrior(LatentPrior):
         super().__init__(name, net.shape_ae, net.pose_ae)
 
     def shape_codes(self, count, generator):
-        return self.net.shape_gen(torch.randn(count, self.net.config.shape_noise,
-                                              generator=generator))
+        z = torch.randn(count, self.net.config.shape_noise, generator=generator)
+        return self.net.sample_shape_codes(z, generator=generator)
 
     def pose_codes(self, count, generator, labels: torch.Tensor | None = None):
         """`labels`: the categories of a conditioned generator (default: drawn in proportion

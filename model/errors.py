@@ -52,3 +52,14 @@ class InvalidLatent(DomainError):
     """A latent code of the wrong size."""
 
     code = "invalid_latent"
+
+
+class BodyConditionError(DomainError):
+    """Body conditions no body of the bundle can meet, or a bundle without them asked for
+    some; `condition` names the one at fault."""
+
+    code = "unmet_body_condition"
+
+    def __init__(self, message: str, condition: str | None = None):
+        super().__init__(message)
+        self.condition = condition

@@ -124,8 +124,8 @@ class Fitter:
         self._collapse_rig(humans)
         generator = torch.Generator().manual_seed(seed)
         with torch.no_grad():
-            shape_codes = net.shape_gen(torch.randn(1024, config.shape_noise,
-                                                    generator=generator).to(humans.device)).cpu()
+            z = torch.randn(1024, config.shape_noise, generator=generator).to(humans.device)
+            shape_codes = net.sample_shape_codes(z, generator=generator).cpu()
             z = torch.randn(1024, config.pose_noise, generator=generator).to(humans.device)
             # a conditioned pose generator: codes of every category alike
             labels = (torch.randint(config.pose_categories, (1024,), generator=generator)

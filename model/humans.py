@@ -18,11 +18,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
+import numpy as np
 import torch
 
-from model import plausibility
+from model import conditions, plausibility
 from model.bundle import Bundle
-from model.errors import CategoryError
+from model.conditions import DEFAULT_BODY, BodyRequest
+from model.errors import BodyConditionError, CategoryError
 from model.measure import BodyMeasure
 from model.rig import CANONICAL_JOINTS
 from model.rotations import geodesic_deg, matrix_to_quat, quat_to_matrix
@@ -32,6 +34,11 @@ ROWS = 2  # the fixed block shape of every batched product (see the module docst
 # The shape basis product (a 21 MB matrix) in blocks of 4: its cost is reading the basis, once
 # a block (0.96 ms a body alone, 0.29 at batch 64; docs/evaluation.md, "Block sizes").
 BASIS_ROWS = 4
+# A body's condition draws (the training body whose conditions it takes, and the noise of its
+# redraws) come from a stream of its own, apart from the seed's noise stream: (seed, this, attempt).
+BODY_STREAM = 0xB0D7
+# Bodies measured outside their asked ranges are drawn again, up to this many times.
+BODY_REDRAWS = 64
 
 
 def in_blocks(function: Callable[..., tuple[torch.Tensor, ...]], *inputs: torch.Tensor,
@@ -106,6 +113,11 @@ class HumanModel:
         # again (model/plausibility.py); None for bundles saved without the limits.
         self.plausibility = plausibility.bundle_check(bundle)
         self.pose_redraws = plausibility.REDRAWS
+        # The training bodies' conditions that conditioned draws pick from; None for a bundle
+        # whose shape prior is unconditioned.
+        self.body_conditioned = getattr(self.config, "shape_conditions", 0) > 0
+        self.condition_table = self.net.condition_table.cpu() if self.body_conditioned else None
+        self._candidates: dict[BodyRequest, torch.Tensor] = {}
 
     def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
@@ -140,9 +152,100 @@ class HumanModel:
     @torch.no_grad()
     def shape_codes_from_seeds(self, seeds: list[int],
                                truncation: float | list[float] = 1.0) -> torch.Tensor:
+        """(B, shape_latent) codes of the seeds' default bodies (adults, no measured range):
+        the codes of `sample_shapes(seeds, truncation)`."""
         z = self.noise(seeds, self.config.shape_noise, truncation)
+        table = self._conditions_of(seeds, [DEFAULT_BODY] * len(seeds), torch.arange(len(seeds)), 0)
+        return self._shape_codes(z, table)
+
+    def _shape_codes(self, z: torch.Tensor, table: torch.Tensor | None) -> torch.Tensor:
         with self.timer("shape", "sample"):
-            return in_blocks(lambda z: (self.net.shape_gen(z),), z)[0]
+            if table is None:
+                return in_blocks(lambda z: (self.net.shape_gen(z),), z)[0]
+            return in_blocks(lambda z, c: (self.net.sample_shape_codes(z, c),), z,
+                             table.to(self.device))[0]
+
+    def body_spans(self) -> dict | None:
+        """The range of every body condition over the bundle's bodies (None: unconditioned)."""
+        return None if self.condition_table is None else conditions.spans(self.condition_table)
+
+    def candidate_rows(self, body: BodyRequest) -> torch.Tensor:
+        """The condition table's rows that meet `body` (checked: BodyConditionError when none)."""
+        if not self.body_conditioned:
+            if body.asked:
+                raise BodyConditionError(f"this bundle ({self.bundle.bundle_id}) was trained "
+                                         "without body conditions, so body cannot be honoured",
+                                         condition="body")
+            return torch.zeros(0, dtype=torch.long)
+        if body not in self._candidates:
+            self._candidates[body] = conditions.matching_rows(self.condition_table, body)
+        return self._candidates[body]
+
+    def _conditions_of(self, seeds: list[int], bodies: list[BodyRequest], rows: torch.Tensor,
+                       attempt: int) -> torch.Tensor | None:
+        """(len(rows), C) raw conditions of those rows' `attempt`-th draws (None:
+        unconditioned): a training body that meets the row's request, picked by its stream."""
+        if not self.body_conditioned:
+            return None
+        picks = []
+        for row in rows.tolist():
+            candidates = self.candidate_rows(bodies[row])
+            u = np.random.default_rng([seeds[row], BODY_STREAM, attempt]).random()
+            picks.append(candidates[min(int(u * len(candidates)), len(candidates) - 1)])
+        return self.condition_table[torch.stack(picks)]
+
+    def _body_noise(self, seeds: list[int], rows: torch.Tensor, attempt: int,
+                    scales: list[float]) -> torch.Tensor:
+        """Shape noise of the rows' `attempt`-th redraws (attempt >= 1), from the body streams."""
+        noise = []
+        for row in rows.tolist():
+            rng = np.random.default_rng([seeds[row], BODY_STREAM, attempt])
+            rng.random()  # the condition pick
+            noise.append(torch.from_numpy(rng.standard_normal(self.config.shape_noise)).float()
+                         * scales[row])
+        return torch.stack(noise).to(self.device)
+
+    @torch.no_grad()
+    def sample_shapes(self, seeds: list[int], truncation: float | list[float] = 1.0,
+                      bodies: list[BodyRequest | None] | None = None) -> Shapes:
+        """Decoded shapes of the seeds, each meeting its body request (`bodies`, one per seed;
+        None: the default adult draw). A body measured outside its asked ranges is drawn again
+        from its own stream, up to BODY_REDRAWS times; BodyConditionError when no body of the
+        bundle meets a request, or when the redraws run out."""
+        bodies = [body or DEFAULT_BODY for body in (bodies or [None] * len(seeds))]
+        for body in dict.fromkeys(bodies):
+            self.candidate_rows(body)  # refuses what the bundle cannot meet, before any work
+        z = self.noise(seeds, self.config.shape_noise, truncation)
+        scales = [truncation] * len(seeds) if isinstance(truncation, int | float) else truncation
+
+        def draw(rows: torch.Tensor, attempt: int) -> tuple[torch.Tensor, ...]:
+            noise = z[rows] if attempt == 0 else self._body_noise(seeds, rows, attempt, scales)
+            codes = self._shape_codes(noise, self._conditions_of(seeds, bodies, rows, attempt))
+            shapes = self.decode_shapes(codes)
+            measured = shapes.measurements
+            return (codes, shapes.rest_vertices, shapes.bone_heads, measured["height_m"],
+                    measured["waist_m"], measured["mass_kg"], rows.clone())
+
+        low, high = conditions.measured_bounds(bodies)
+
+        def unmet(samples: tuple[torch.Tensor, ...]) -> torch.Tensor:
+            height, waist, mass, rows = samples[3:]
+            values = conditions.measured_values(height, mass, waist)
+            return ((values < low[rows]) | (values > high[rows])).any(1)
+
+        if not any(body.measured for body in bodies):
+            samples = draw(torch.arange(len(seeds)), 0)
+        else:
+            samples = plausibility.redraw_implausible(draw, unmet, len(seeds), BODY_REDRAWS)
+            failing = unmet(samples).nonzero()[:, 0]
+            if len(failing):
+                body = bodies[int(failing[0])]
+                raise BodyConditionError(
+                    f"no body met {body.measured} in {BODY_REDRAWS + 1} draws: the bundle's "
+                    "bodies rarely measure so; widen the range", condition="combination")
+        codes, vertices, heads, height, waist, mass, _ = samples
+        return Shapes(codes, vertices, heads, {"height_m": height, "waist_m": waist,
+                                               "mass_kg": mass})
 
     def resolve_categories(self, names: list[str] | None) -> list[str] | None:
         """The categories a request draws poses from: the named ones (checked), or the everyday
@@ -319,6 +422,22 @@ class HumanModel:
         shapes = self.decode_shapes(codes)
         error_mm = (shapes.rest_vertices - vertices).norm(dim=-1) * 1000.0
         return shapes, {"mean_mm": error_mm.mean(-1), "max_mm": error_mm.amax(-1)}
+
+    @torch.no_grad()
+    def phenotypes(self, shapes: Shapes) -> list[dict]:
+        """Each body's estimated phenotype, the inverse of the body conditions: height, mass
+        and BMI measured, and for a conditioned bundle the sex blend (0 female, 1 male), the
+        sex it reads as and the age in years estimated from the code."""
+        height = shapes.measurements["height_m"].double().cpu()
+        mass = shapes.measurements["mass_kg"].double().cpu()
+        rows = [{"height_m": round(float(h), 4), "mass_kg": round(float(m), 3),
+                 "bmi": round(float(m / h**2), 3)} for h, m in zip(height, mass, strict=True)]
+        estimate = self.net.estimate_phenotype(shapes.codes.to(self.device))
+        if estimate is not None:
+            for row, (blend, age) in zip(rows, estimate.double().cpu().tolist(), strict=True):
+                row.update(sex_blend=round(blend, 4), sex="male" if blend > 0.5 else "female",
+                           age_years=round(age, 2))
+        return rows
 
     @torch.no_grad()
     def reconstruct_poses(self, quats: torch.Tensor) -> tuple[Poses, torch.Tensor]:

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
+from model.conditions import DEFAULT_BODY, matching_rows
 from model.rig import CANONICAL_JOINTS
 from model.rotations import matrix_to_6d, sixd_to_matrix
 
@@ -36,9 +37,15 @@ class ModelConfig:
     # in the paper). Training sets it from the pose data set (TrainConfig.pose_conditioning);
     # a label embedding of `category_embedding` numbers joins the pose generator's noise, and
     # the pose discriminator projects its last hidden layer on an embedding of the label. The
-    # shape networks are never conditioned.
+    # shape networks are conditioned only through `shape_conditions`.
     pose_categories: int = 0
     category_embedding: int = 8
+    # Continuous body conditions the shape GAN is conditioned on (an extension of the paper; 0:
+    # none). Training sets it from the shape data set (TrainConfig.shape_conditioning): the
+    # standardised conditions (model/conditions.py) join the shape generator's noise, and the
+    # shape discriminator sees them beside the code and projects its last hidden layer on them.
+    shape_conditions: int = 0
+    condition_rows: int = 0  # the training bodies' conditions the draws pick from
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -169,6 +176,20 @@ class LabelInput(nn.Module):
         return torch.cat([x, self.embedding(labels.to(x.device).long())], dim=1)
 
 
+def check_conditions(conditions: torch.Tensor | None, expected: int, rows: int) -> torch.Tensor:
+    """The (rows, expected) conditions a network takes; an empty tensor for an unconditioned
+    one (which refuses conditions)."""
+    if expected == 0:
+        if conditions is not None:
+            raise ValueError("this network is not conditioned on body conditions")
+        return torch.zeros(rows, 0)
+    if conditions is None or conditions.shape != (rows, expected):
+        got = None if conditions is None else tuple(conditions.shape)
+        raise ValueError(f"this network is conditioned on {expected} body conditions: give "
+                         f"({rows}, {expected}) values, got {got}")
+    return conditions
+
+
 class Generator(nn.Module):
     """phi: noise z ~ N(0, I) (and a category label, when conditioned) -> a code of the
     auto-encoder's latent space. With `skip`, a linear map of the input is added to the MLP's
@@ -178,18 +199,23 @@ class Generator(nn.Module):
     `shape_noise_scale`, model/train.py `calibrate_noise_scale`)."""
 
     def __init__(self, noise: int, code: int, hidden: int, skip: bool = False,
-                 classes: int = 0, embedding: int = 8, noise_scale: float = 1.0):
+                 classes: int = 0, embedding: int = 8, noise_scale: float = 1.0,
+                 conditions: int = 0):
         super().__init__()
         self.noise_scale = noise_scale
         self.label = LabelInput(classes, embedding)
-        size = noise + self.label.size
+        self.conditions = conditions
+        size = noise + self.label.size + conditions
         self.net = mlp([size, hidden, hidden, code])
         self.skip = nn.Linear(size, code) if skip else None
 
-    def forward(self, z: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, labels: torch.Tensor | None = None,
+                conditions: torch.Tensor | None = None) -> torch.Tensor:
+        """`conditions`: (B, conditions) standardised values, when conditioned."""
         if self.noise_scale != 1.0:
             z = z * self.noise_scale
         x = self.label(z, labels)
+        x = torch.cat([x, check_conditions(conditions, self.conditions, len(x))], dim=1)
         out = self.net(x)
         return out if self.skip is None else out + self.skip(x)
 
@@ -204,16 +230,23 @@ class Discriminator(nn.Module):
     """
 
     def __init__(self, size: int, hidden: int, momentum: float = 0.01,
-                 minibatch_std: bool = False, classes: int = 0):
+                 minibatch_std: bool = False, classes: int = 0, conditions: int = 0):
         super().__init__()
         self.minibatch_std = minibatch_std
-        self.net = mlp([size + minibatch_std, hidden, hidden, 1], spectral=True)
+        self.conditions = conditions
+        self.net = mlp([size + minibatch_std + conditions, hidden, hidden, 1], spectral=True)
         # Conditioned: a projection discriminator (Miyato and Koyama 2018), logit + <e_y, h>
         # with h the last hidden layer. A label embedding appended to the input instead was
         # ignored: after 2,000 steps every category drew the same pose from the same noise.
         self.projection = nn.Embedding(classes, hidden) if classes else None
         if self.projection is not None:
             nn.init.zeros_(self.projection.weight)
+        # Continuous conditions: appended to the input (the joint of code and conditions is
+        # judged) and projected as the labels are, logit + <W c, h>.
+        self.condition_projection = nn.Linear(conditions, hidden, bias=False) if conditions \
+            else None
+        if self.condition_projection is not None:
+            nn.init.zeros_(self.condition_projection.weight)
         self.momentum = momentum
         self.register_buffer("code_mean", torch.zeros(size))
         self.register_buffer("code_std", torch.ones(size))
@@ -237,8 +270,10 @@ class Discriminator(nn.Module):
             self.code_std.lerp_(std, self.momentum)
         self.observed += 1
 
-    def forward(self, x: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
-        """Logits of (B, ...) inputs; `labels` (B,): their categories, when conditioned."""
+    def forward(self, x: torch.Tensor, labels: torch.Tensor | None = None,
+                conditions: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits of (B, ...) inputs; `labels` (B,): their categories, `conditions` (B, C):
+        their standardised body conditions, when conditioned."""
         x = (x.flatten(1) - self.code_mean) / self.code_std
         if self.minibatch_std:
             # The batch's mean spread as one more input (StyleGAN's minibatch standard
@@ -246,15 +281,19 @@ class Discriminator(nn.Module):
             # epsilon keeps the gradient finite where an input never varies (mocap wrists).
             spread = (x.var(0) + 1e-8).sqrt().mean() if len(x) > 1 else x.new_ones(())
             x = torch.cat([x, spread.expand(len(x), 1)], 1)
+        conditions = check_conditions(conditions, self.conditions, len(x))
+        hidden = self.net[:-1](torch.cat([x, conditions.to(x)], 1))
+        logits = self.net[-1](hidden)[:, 0]
+        if self.condition_projection is not None:
+            logits = logits + (self.condition_projection(conditions) * hidden).sum(1)
         if self.projection is None:
             if labels is not None:
                 raise ValueError("this discriminator is not conditioned on categories")
-            return self.net(x)[:, 0]
+            return logits
         if labels is None:
             raise ValueError("this discriminator is conditioned on categories: give one label "
                              "per row")
-        hidden = self.net[:-1](x)
-        return self.net[-1](hidden)[:, 0] + (self.projection(labels.long()) * hidden).sum(1)
+        return logits + (self.projection(labels.long()) * hidden).sum(1)
 
 
 class DSPP(nn.Module):
@@ -266,7 +305,19 @@ class DSPP(nn.Module):
         c = config
         self.shape_ae = ShapeAutoEncoder(c)
         self.pose_ae = PoseAutoEncoder(c)
-        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden, c.generator_skip)
+        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden, c.generator_skip,
+                                   conditions=c.shape_conditions)
+        if c.shape_conditions:
+            # The conditions' training mean and spread: raw values (years, metres, kg) in,
+            # standardised values to the networks (`standardise_conditions`).
+            self.register_buffer("condition_mean", torch.zeros(c.shape_conditions))
+            self.register_buffer("condition_std", torch.ones(c.shape_conditions))
+            # The training bodies' raw conditions, one row a body (model/conditions.py).
+            self.register_buffer("condition_table",
+                                 torch.zeros(c.condition_rows, c.shape_conditions))
+            # The inverse: a body's code -> its standardised sex blend and age (what
+            # /v1/reconstruct estimates), fitted on the training codes when the bundle is saved.
+            self.phenotype = mlp([c.shape_latent, c.hidden // 2, c.hidden // 2, 2])
         labels = {"classes": c.pose_categories, "embedding": c.category_embedding}
         self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden, c.generator_skip,
                                   **labels)
@@ -276,7 +327,8 @@ class DSPP(nn.Module):
                                  torch.full((c.pose_categories,), 1.0 / c.pose_categories))
         if c.discriminator == "code":
             self.shape_disc = Discriminator(c.shape_latent, c.hidden,
-                                            minibatch_std=c.minibatch_std)
+                                            minibatch_std=c.minibatch_std,
+                                            conditions=c.shape_conditions)
             self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std,
                                            classes=c.pose_categories)
         elif c.discriminator == "geometry":
@@ -286,15 +338,46 @@ class DSPP(nn.Module):
             points = min(c.geometry_points, c.vertex_count)
             index = torch.randperm(c.vertex_count, generator=torch.Generator().manual_seed(0))
             self.register_buffer("geometry_index", index[:points].sort().values)
-            self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std)
+            self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std,
+                                            conditions=c.shape_conditions)
             self.pose_disc = Discriminator(c.joint_count * 9, c.hidden,
                                            minibatch_std=c.minibatch_std,
                                            classes=c.pose_categories)
         else:
             raise ValueError(f"discriminator must be 'code' or 'geometry', got {c.discriminator!r}")
 
-    def sample_shape_codes(self, z: torch.Tensor) -> torch.Tensor:
-        return self.shape_gen(z)
+    def standardise_conditions(self, raw: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, C) body conditions in their units -> what the shape networks take."""
+        if raw is None or not self.config.shape_conditions:
+            return raw
+        return (raw.to(self.condition_mean) - self.condition_mean) / self.condition_std
+
+    def default_conditions(self, count: int, generator: torch.Generator | None = None
+                           ) -> torch.Tensor | None:
+        """(count, C) raw conditions of training adults drawn at random (None when the shape
+        prior is unconditioned); without a generator, from a fixed seed."""
+        if not self.config.shape_conditions:
+            return None
+        rows = matching_rows(self.condition_table.cpu(), DEFAULT_BODY)
+        generator = generator or torch.Generator().manual_seed(0)
+        pick = torch.randint(len(rows), (count,), generator=generator)
+        return self.condition_table[rows[pick]]
+
+    def estimate_phenotype(self, codes: torch.Tensor) -> torch.Tensor | None:
+        """(B, shape_latent) codes -> (B, 2) estimated sex blend (0 female, 1 male) and age in
+        years; None when the shape prior is unconditioned."""
+        if not self.config.shape_conditions:
+            return None
+        estimate = self.phenotype(codes) * self.condition_std[:2] + self.condition_mean[:2]
+        return torch.stack([estimate[:, 0].clamp(0.0, 1.0), estimate[:, 1]], dim=1)
+
+    def sample_shape_codes(self, z: torch.Tensor, conditions: torch.Tensor | None = None,
+                           generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, shape_noise) noise (and (B, C) raw body conditions, when conditioned) -> codes;
+        a conditioned generator given no conditions draws them from the training adults."""
+        if self.config.shape_conditions and conditions is None:
+            conditions = self.default_conditions(len(z), generator)
+        return self.shape_gen(z, conditions=self.standardise_conditions(conditions))
 
     def pose_labels(self, count: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """(count,) categories drawn in proportion to their training poses; without a generator,
@@ -311,9 +394,10 @@ class DSPP(nn.Module):
             labels = self.pose_labels(len(z), generator)
         return self.pose_gen(z, labels)
 
-    def sample_shapes(self, z: torch.Tensor) -> torch.Tensor:
+    def sample_shapes(self, z: torch.Tensor, conditions: torch.Tensor | None = None
+                      ) -> torch.Tensor:
         """(B, shape_noise) -> (B, V, 3) rest-pose vertices in metres."""
-        return self.shape_ae.decode(self.shape_gen(z))
+        return self.shape_ae.decode(self.sample_shape_codes(z, conditions))
 
     def sample_poses(self, z: torch.Tensor, labels: torch.Tensor | None = None) -> torch.Tensor:
         """(B, pose_noise) -> (B, J, 3, 3) joint rotations (of the `labels`' categories)."""

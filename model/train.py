@@ -18,6 +18,7 @@ import os
 import sys
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from tqdm import tqdm
 
 from model import realism
 from model.bundle import make_assets, save_bundle
+from model.conditions import COLUMNS, condition_table
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
 from model.device import pick_device
@@ -66,6 +68,9 @@ class TrainConfig:
     # n_category^-pose_balance (0: every pose alike; 1: every category alike).
     pose_conditioning: bool = True
     pose_balance: float = 0.5
+    # The shape GAN conditioned on the bodies' sex blend, age, height, mass and waist
+    # (model/conditions.py), when the shape data set records ages.
+    shape_conditioning: bool = True
     save_every: int = 2000
     log_every: int = 50
     pca_bodies: int = 3000
@@ -123,6 +128,16 @@ class TrainingData:
         raw = self._project(vertices, train)
         self.coeff_std = raw.std(0).clamp_min(1e-8) if len(raw) > 1 else torch.ones(basis_size)
         self.shape_coeffs = raw / self.coeff_std
+        # The training bodies' conditions (raw, and standardised for the networks), or None.
+        self.condition_table = self.condition_mean = self.condition_std = None
+        self.shape_conditions = None
+        if config.shape_conditioning and "age_years" in self.shapes.params:
+            table = torch.from_numpy(condition_table(self.shapes.params)[train])
+            self.condition_table = table
+            self.condition_mean = table.mean(0)
+            self.condition_std = table.std(0).clamp_min(1e-6) if len(table) > 1 \
+                else torch.ones(table.shape[1])
+            self.shape_conditions = (table - self.condition_mean) / self.condition_std
         train_poses = self.poses.split("train")
         self.pose_rotations = quat_to_matrix(torch.from_numpy(self.poses.quats[train_poses]))
         self.pose_labels = torch.from_numpy(self.poses.category[train_poses]).long()
@@ -140,14 +155,18 @@ class TrainingData:
         return torch.cat(parts)
 
     def batch(self, size: int, generator: torch.Generator, device, with_labels: bool = False):
-        """Random training shapes and poses (and the poses' category labels)."""
+        """Random training shapes and poses (and the poses' category labels and the shapes'
+        standardised conditions, None when unconditioned)."""
         s = torch.randint(len(self.shape_coeffs), (size,), generator=generator)
         if self.pose_balance:
             p = torch.multinomial(self.pose_weights, size, replacement=True, generator=generator)
         else:
             p = torch.randint(len(self.pose_rotations), (size,), generator=generator)
         batch = self.shape_coeffs[s].to(device), self.pose_rotations[p].to(device)
-        return (*batch, self.pose_labels[p].to(device)) if with_labels else batch
+        if not with_labels:
+            return batch
+        conditions = None if self.shape_conditions is None else self.shape_conditions[s].to(device)
+        return *batch, self.pose_labels[p].to(device), conditions
 
     def skin_fit_poses(self, count: int = 4096) -> np.ndarray:
         """(P, C, 4) training poses to re-fit the 4-influence skin over, at most `count` drawn
@@ -192,9 +211,11 @@ def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
     return pose_error(model.pose_ae.decode(model.pose_ae.encode(rotations)), rotations)
 
 
-def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None):
-    """Real and generated inputs of both discriminators: codes, or geometry for the baseline."""
-    fake_shape_code = model.shape_gen(z_shape)
+def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None,
+                         conditions=None):
+    """Real and generated inputs of both discriminators: codes, or geometry for the baseline.
+    Generated shapes take the real shapes' conditions, generated poses their categories."""
+    fake_shape_code = model.shape_gen(z_shape, conditions=conditions)
     fake_pose_code = model.pose_gen(z_pose, labels)  # the real poses' categories, if conditioned
     if model.config.discriminator == "code":
         return ((model.shape_ae.encoder(coeffs), fake_shape_code),
@@ -241,17 +262,19 @@ def update(optimiser: torch.optim.Optimizer, loss: torch.Tensor) -> None:
 
 
 def discriminator_loss(disc, real: torch.Tensor, fake: torch.Tensor, r1_gamma: float,
-                       labels: torch.Tensor | None = None):
+                       labels: torch.Tensor | None = None,
+                       conditions: torch.Tensor | None = None):
     """-log psi(real) - log(1 - psi(fake)), plus R1 (Mescheder et al. 2018): gamma / 2 times the
     squared gradient norm of the logit at real inputs, taken in the discriminator's standardised
     units so that one gamma suits both domains whatever their code scale."""
     if r1_gamma <= 0:
-        return F.softplus(-disc(real, labels)).mean() + F.softplus(disc(fake, labels)).mean()
+        return (F.softplus(-disc(real, labels, conditions)).mean()
+                + F.softplus(disc(fake, labels, conditions)).mean())
     real = real.detach().requires_grad_(True)
-    logits = disc(real, labels)
+    logits = disc(real, labels, conditions)
     (grad,) = torch.autograd.grad(logits.sum(), real, create_graph=True)
     penalty = (grad.flatten(1) * disc.code_std).pow(2).sum(1).mean()
-    return (F.softplus(-logits).mean() + F.softplus(disc(fake, labels)).mean()
+    return (F.softplus(-logits).mean() + F.softplus(disc(fake, labels, conditions)).mean()
             + 0.5 * r1_gamma * penalty)
 
 
@@ -309,8 +332,10 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
                generator: torch.Generator, device, average: GeneratorAverage | None = None,
                train_shape_ae: bool = True) -> dict[str, float]:
     c = model.config
-    coeffs, rotations, labels = data.batch(config.batch_size, generator, device, with_labels=True)
+    coeffs, rotations, labels, conditions = data.batch(config.batch_size, generator, device,
+                                                       with_labels=True)
     labels = labels if c.pose_categories else None
+    conditions = conditions if c.shape_conditions else None
     # 1. auto-encoders on real data; the shape one only during its first `shape_ae_steps`
     # (trained for the whole run, it overfits: 2.25 mm on held-out bodies against PCA's 2.12)
     with torch.set_grad_enabled(train_shape_ae):
@@ -324,18 +349,19 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     z_pose = torch.randn(config.batch_size, c.pose_noise, generator=generator).to(device)
     with torch.no_grad():
         (real_s, fake_s), (real_p, fake_p) = discriminator_inputs(
-            model, coeffs, rotations, z_shape, z_pose, labels)
+            model, coeffs, rotations, z_shape, z_pose, labels, conditions)
         model.shape_disc.observe(real_s)
         model.pose_disc.observe(real_p)
     # -log psi(real) - log(1 - psi(fake)), with psi = sigmoid(logit), plus the R1 penalty
-    d_shape = discriminator_loss(model.shape_disc, real_s, fake_s, config.r1_gamma)
+    d_shape = discriminator_loss(model.shape_disc, real_s, fake_s, config.r1_gamma,
+                                 conditions=conditions)
     d_pose = discriminator_loss(model.pose_disc, real_p, fake_p, config.r1_gamma, labels)
     update(optimisers.d, d_shape + d_pose)
 
     # 3. generators, non-saturating: -log psi(phi(z))
     (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose,
-                                                    labels)
-    g_shape = F.softplus(-model.shape_disc(fake_s)).mean()
+                                                    labels, conditions)
+    g_shape = F.softplus(-model.shape_disc(fake_s, conditions=conditions)).mean()
     g_pose = F.softplus(-model.pose_disc(fake_p, labels)).mean()
     update(optimisers.g, g_shape + g_pose)
     if average is not None:
@@ -385,11 +411,14 @@ class LatentMonitor:
     fitted to a small set are biased towards its own extremes.)"""
 
     def __init__(self, coeffs: torch.Tensor, rotations: torch.Tensor, config: ModelConfig,
-                 seed: int = 0, labels: torch.Tensor | None = None):
-        """`labels`: the real poses' categories, given to the generated ones (conditioned)."""
+                 seed: int = 0, labels: torch.Tensor | None = None,
+                 conditions: torch.Tensor | None = None):
+        """`labels`: the real poses' categories, given to the generated ones, and
+        `conditions`: the real shapes' standardised conditions (when conditioned)."""
         generator = torch.Generator().manual_seed(seed)
         self.coeffs, self.rotations = coeffs, rotations
         self.labels = labels if config.pose_categories else None
+        self.conditions = conditions if config.shape_conditions else None
         self.z_shape = torch.randn(len(coeffs), config.shape_noise, generator=generator)
         self.z_pose = torch.randn(len(rotations), config.pose_noise, generator=generator)
 
@@ -398,7 +427,8 @@ class LatentMonitor:
         device = next(model.parameters()).device
         real_shape = model.shape_ae.encoder(self.coeffs.to(device))
         real_pose = model.pose_ae.encode(self.rotations.to(device))
-        fake_shape = model.shape_gen(self.z_shape.to(device))
+        conditions = None if self.conditions is None else self.conditions.to(device)
+        fake_shape = model.shape_gen(self.z_shape.to(device), conditions=conditions)
         fake_pose = model.pose_gen(self.z_pose.to(device), self.labels)
         return {"shape": realism.spread_along_directions(real_shape, fake_shape, MATCH_DIRECTIONS),
                 "pose": realism.spread_along_directions(real_pose, fake_pose, MATCH_DIRECTIONS)}
@@ -422,8 +452,10 @@ def calibration_noise(count: int, width: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def calibrate_noise_scale(generator: torch.nn.Module, real_codes: torch.Tensor, noise: torch.Tensor,
-                          bounds: tuple[float, float] = (0.8, 1.25), iterations: int = 30) -> float:
+def calibrate_noise_scale(generator: Callable[[torch.Tensor], torch.Tensor],
+                          real_codes: torch.Tensor, noise: torch.Tensor,
+                          bounds: tuple[float, float] = (0.8, 1.25),
+                          iterations: int = 30) -> float:
     """The factor on the shape generator's noise at which the generated codes' covariance has
     the real codes' volume (log-determinant), by bisection; clamped to `bounds`.
 
@@ -448,6 +480,48 @@ def calibrate_noise_scale(generator: torch.nn.Module, real_codes: torch.Tensor, 
         else:
             high = middle
     return round(0.5 * (low + high), 5)
+
+
+def validation_codes(model: DSPP, data: TrainingData, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The validation bodies' codes and raw (sex blend, age) conditions."""
+    index = data.shapes.split("val")
+    coeffs = data._project(data.shapes.vertices, index) / data.coeff_std
+    with torch.no_grad():
+        codes = model.shape_ae.encoder(coeffs.to(device))
+    return codes, torch.from_numpy(condition_table(data.shapes.params)[index][:, :2])
+
+
+def fit_phenotype(model: DSPP, codes: torch.Tensor, targets: torch.Tensor,
+                  validation: tuple[torch.Tensor, torch.Tensor], device, steps: int = 3000,
+                  seed: int = 0) -> dict:
+    """Fit `model.phenotype` (code -> standardised sex blend and age) on the training codes,
+    from scratch and seeded, so that a resumed save fits the same head. Returns its errors on
+    the validation bodies: sex blend and age mean absolute errors, and how often the sex is
+    right."""
+    generator = torch.Generator().manual_seed(seed)
+    head = model.phenotype
+    with torch.random.fork_rng(devices=[]):  # a fresh, seeded start at every save
+        torch.manual_seed(seed)
+        for layer in head:
+            layer.reset_parameters()
+    optimiser = torch.optim.Adam(head.parameters(), lr=1e-3)
+    codes = codes.detach()
+    for _ in range(steps):
+        batch = torch.randint(len(codes), (256,), generator=generator).to(device)
+        loss = (head(codes[batch]) - targets[batch]).pow(2).mean()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+    val_codes, truth = validation
+    if not len(val_codes):
+        return {}
+    with torch.no_grad():
+        estimate = model.estimate_phenotype(val_codes).cpu().double()
+    truth = truth.double()
+    return {"sex_blend_mae": round(float((estimate[:, 0] - truth[:, 0]).abs().mean()), 4),
+            "sex_accuracy": round(float(((estimate[:, 0] > 0.5) == (truth[:, 0] > 0.5))
+                                        .double().mean()), 4),
+            "age_mae_years": round(float((estimate[:, 1] - truth[:, 1]).abs().mean()), 3)}
 
 
 @contextlib.contextmanager
@@ -514,9 +588,15 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
         noise = calibration_noise(len(data.shape_coeffs), model_config.shape_noise)
         with torch.no_grad():
             real_codes = raw.shape_ae.encoder(data.shape_coeffs.to(device))
-        scale = calibrate_noise_scale(raw.shape_gen, real_codes, noise.to(device))
+        conditions = None if data.shape_conditions is None else data.shape_conditions.to(device)
+        scale = calibrate_noise_scale(
+            lambda z: raw.shape_gen(z, conditions=conditions), real_codes, noise.to(device))
+        phenotype_error = None
+        if model_config.shape_conditions:
+            phenotype_error = fit_phenotype(raw, real_codes, conditions[:, :2],
+                                            validation_codes(raw, data, device), device)
         monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
-                                labels=data.pose_labels)
+                                labels=data.pose_labels, conditions=data.shape_conditions)
         raw_match = monitor.report(raw)["shape"]
         sampler = stack.enter_context(noise_scaled(raw, scale))
         metrics = {split: held_out_errors(sampler, data, split, train_config.eval_shapes, device)
@@ -531,7 +611,8 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
             "data": data.fingerprint,
             "pose_categories": data.pose_category_info(),
             "metrics": {"reconstruction": metrics, "latent_match": match,
-                        "shape_noise_scale": scale, "shape_latent_match_raw": raw_match},
+                        "shape_noise_scale": scale, "shape_latent_match_raw": raw_match,
+                        "phenotype_error": phenotype_error},
             "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
         }
         template = data.shapes.template
@@ -563,15 +644,22 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     data = TrainingData(config, model_config.shape_basis)
     if config.pose_conditioning:
         model_config = replace(model_config, pose_categories=len(data.poses.category_names))
+    if data.condition_table is not None:
+        model_config = replace(model_config, shape_conditions=len(COLUMNS),
+                               condition_rows=len(data.condition_table))
     model = DSPP(model_config)
     model.shape_ae.set_basis(data.mean, data.basis, data.coeff_std)
+    if model_config.shape_conditions:
+        model.condition_mean.copy_(data.condition_mean)
+        model.condition_std.copy_(data.condition_std)
+        model.condition_table.copy_(data.condition_table)
     if model_config.pose_categories:
         model.pose_label_prior.copy_(data.pose_label_prior)
     model.to(device).train()
     optimisers = Optimisers(model, config)
     average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
     monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
-                            labels=data.pose_labels)
+                            labels=data.pose_labels, conditions=data.shape_conditions)
     generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     step, wall, last = 0, 0.0, {}
     run_dir.mkdir(parents=True, exist_ok=True)

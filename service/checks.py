@@ -10,6 +10,7 @@ import numpy as np
 from model.errors import DomainError, OutOfRange
 
 if TYPE_CHECKING:
+    from model.conditions import BodyRequest
     from model.humans import HumanModel
 
 
@@ -35,3 +36,13 @@ def check_categories(humans: HumanModel, what: str, names: list[str] | None) -> 
     if names and what == "shape":
         raise DomainError("pose_category applies to what=human or pose.")
     humans.resolve_categories(names)
+
+
+def check_body(humans: HumanModel, what: str, body: BodyRequest | None) -> None:
+    """Reject body conditions before any work: DomainError for a pose, BodyConditionError for
+    conditions no body of the bundle meets."""
+    if body is None:
+        return
+    if what == "pose":
+        raise DomainError("body applies to what=human or shape.")
+    humans.candidate_rows(body)

@@ -124,7 +124,8 @@ def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction
         extras = {"reconstruction_error": job.error, "method": "template"}
     else:
         extras = {"fit_error": job.error, "method": "fit", "fit": job.fit}
-    geometry[0].extras.update({**extras, **job.placement})
+    geometry[0].extras.update({**extras, **job.placement,
+                               "phenotype": humans.phenotypes(job.shapes)[0]})
     return encode_humans(glb, geometry)  # rigged as a sampled human; at rest when unposed
 
 
@@ -180,6 +181,7 @@ def json_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstructio
         document["posed_vertices"] = job.posed_vertices[0].cpu().numpy()
         document["pose"] = None if poses is None else pose_dicts(poses.quats, humans.joints)[0]
     document["measurements"] = measurement_dicts(shapes.measurements)[0]
+    document["phenotype"] = humans.phenotypes(shapes)[0]
     document["error"] = job.error
     if job.fit is not None:
         document["fit"] = job.fit

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from model.conditions import BodyRequest
 from model.errors import InvalidLatent
 from model.humans import HumanModel, Poses, Shapes, interpolate_codes
 from service.checks import require_finite
@@ -32,6 +33,7 @@ class SampleJob:
     truncation: float = 1.0
     with_body: bool = False
     categories: tuple[str, ...] | None = None
+    body: BodyRequest | None = None
     options: GlbOptions = field(default_factory=GlbOptions)
 
     def __post_init__(self):
@@ -73,8 +75,9 @@ def _rows(value, start: int, stop: int):
 
 @torch.inference_mode()
 def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
-    """One batched forward pass for jobs of one kind (each job's seeds, truncation and pose
-    categories row by row); raises model.errors.CategoryError for a category the bundle lacks."""
+    """One batched forward pass for jobs of one kind (each job's seeds, truncation, body
+    conditions and pose categories row by row); raises model.errors.CategoryError for a
+    category the bundle lacks, BodyConditionError for conditions it cannot meet."""
     what = {job.what for job in jobs}
     if len(what) != 1:
         raise ValueError(f"one kind per batch, got {sorted(what)}")
@@ -84,7 +87,8 @@ def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
     BATCH_SIZE.observe(len(seeds))
     shapes = poses = None
     if what in ("human", "shape"):
-        shapes = humans.decode_shapes(humans.shape_codes_from_seeds(seeds, truncation))
+        bodies = [job.body for job in jobs for _ in range(job.count)]
+        shapes = humans.sample_shapes(seeds, truncation, bodies)
     if what in ("human", "pose"):
         per_seed = [None if job.categories is None else list(job.categories)
                     for job in jobs for _ in range(job.count)]

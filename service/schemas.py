@@ -65,6 +65,36 @@ async def require_json(request: Request) -> None:
                        "Send the request body as JSON with Content-Type: application/json.")
 
 
+Range = Annotated[list[Finite], Field(min_length=2, max_length=2,
+                                     description="[min, max], inclusive")]
+
+
+class BodyConditions(Strict):
+    """What a sampled body must be; every field optional (see /v1/models for the ranges the
+    bundle spans). No field asked: adults 18-80, as without `body`."""
+
+    sex: Literal["female", "male"] | None = Field(
+        None, description="anny's gender parameter below (female) or above (male) 0.5")
+    age: Range | None = Field(None, description="morphological age in years, as anny's "
+                              "calibrated distribution maps it; default 18-80")
+    height_m: Range | None = Field(None, description="measured height, m")
+    mass_kg: Range | None = Field(None, description="measured mass, kg")
+    bmi: Range | None = Field(None, description="measured mass / height^2, kg/m^2")
+    waist_m: Range | None = Field(None, description="measured waist circumference, m")
+
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
+        "examples": [{"sex": "female", "age": [65, 80]}, {"age": [6, 10]},
+                     {"sex": "male", "height_m": [1.85, 2.0], "bmi": [27, 35]}]})
+
+    @model_validator(mode="after")
+    def ordered(self):
+        for name in ("age", "height_m", "mass_kg", "bmi", "waist_m"):
+            bounds = getattr(self, name)
+            if bounds is not None and bounds[0] > bounds[1]:
+                raise ValueError(f"{name}: min must not exceed max")
+        return self
+
+
 class SampleRequest(Strict):
     what: Literal["human", "shape", "pose"] = Field("human", description="what to sample")
     count: Integer = Field(1, ge=1, le=MAX_COUNT)
@@ -75,6 +105,8 @@ class SampleRequest(Strict):
     with_body: bool = Field(False, description="pose only: also return the mean body in the "
                             "sampled pose")
     pose_category: PoseCategory = None
+    body: BodyConditions | None = Field(None, description="human or shape only: sex, age, "
+                                        "height, mass, BMI and waist ranges the body meets")
     # GLB options (#13); JSON ignores them.
     influences: Literal[4, 8] = Field(4, description="GLB skin influences per vertex: 4 (the "
                                       "default, what three.js and most engines read; re-fitted "
@@ -92,7 +124,9 @@ class SampleRequest(Strict):
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"},
-                     {"what": "pose", "count": 4, "seed": 1, "pose_category": ["walk", "run"]}]})
+                     {"what": "pose", "count": 4, "seed": 1, "pose_category": ["walk", "run"]},
+                     {"what": "human", "count": 8, "seed": 3,
+                      "body": {"sex": "female", "age": [65, 80]}}]})
 
 
 class ShapeInput(Strict):
@@ -192,12 +226,25 @@ class ShapeError(BaseModel):
     max_mm: float
 
 
+class Phenotype(BaseModel):
+    """The posted body's estimated phenotype: the inverse of a sample's `body` conditions."""
+
+    height_m: float
+    mass_kg: float
+    bmi: float
+    sex_blend: float | None = Field(None, description="0 female .. 1 male, estimated from the "
+                                    "code (a bundle with body conditions)")
+    sex: Literal["female", "male"] | None = None
+    age_years: float | None = Field(None, description="morphological age, estimated")
+
+
 class ShapeReconstruction(BaseModel):
     model: str
     what: Literal["shape"]
     latent: list[float]
     vertices: list[list[float]]
     measurements: Measurements
+    phenotype: Phenotype
     error: ShapeError
 
 
@@ -248,6 +295,9 @@ class ModelInfo(BaseModel):
     model: dict
     integrity: Integrity
     pose_categories: dict = Field(description="names, everyday ones, clips and frames per split")
+    body_conditions: dict = Field(description="the `body` fields a sample may ask, each with its "
+                                  "unit and the range the bundle's bodies span, and the default "
+                                  "draw (empty for a bundle whose shape prior is unconditioned)")
     device: str
 
 

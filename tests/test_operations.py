@@ -301,6 +301,8 @@ def test_a_generated_client_samples_a_human_and_a_pose(server, tmp_path):
         from dspp_client.api.model import models
         from dspp_client.api.ops import readyz
         from dspp_client.models import (
+            BodyConditions,
+            BodyConditionsSexType0,
             ModelInfo,
             Ready,
             SampleRequest,
@@ -320,6 +322,10 @@ def test_a_generated_client_samples_a_human_and_a_pose(server, tmp_path):
             [body] = human.samples
             assert body.seed == 7 and len(body.vertices) == 13718
             assert 1.3 < body.measurements.height_m < 2.2
+            child = sample.sync(client=api, body=SampleRequest(
+                what=SampleRequestWhat.SHAPE, seed=7, format_=SampleRequestFormatType0.JSON,
+                body=BodyConditions(sex=BodyConditionsSexType0.FEMALE, age=[4.0, 6.0])))
+            assert child.samples[0].measurements.height_m < 1.35
             pose = sample.sync(client=api, body=SampleRequest(what=SampleRequestWhat.POSE,
                                                               seed=7))
             assert isinstance(pose, SampleResponse)

@@ -317,5 +317,7 @@ def test_the_bundle_samples_with_the_calibrated_noise_scale(trained):
     raw.load_state_dict(state["model"])
     raw.shape_gen.load_state_dict(state["average"]["shape"])
     z = torch.randn(4, 8, generator=torch.Generator().manual_seed(0))
+    conditions = bundle.model.standardise_conditions(bundle.model.default_conditions(4))
     with torch.no_grad():  # the bundle's generator is the averaged one at the scaled noise
-        assert torch.equal(bundle.model.shape_gen(z), raw.shape_gen(z * scale))
+        assert torch.equal(bundle.model.shape_gen(z, conditions=conditions),
+                           raw.shape_gen(z * scale, conditions=conditions))

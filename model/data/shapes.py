@@ -50,11 +50,13 @@ def template_assets(model) -> dict[str, np.ndarray]:
 class ShapeSampler:
     """Draws anny parameters and builds the rest bodies they produce, in batches."""
 
-    def __init__(self, model, children: bool = False, symmetric: bool = True):
+    def __init__(self, model, children: bool = False, symmetric: bool = True,
+                 ages: tuple[float, float] | None = None):
+        """Ages drawn uniformly from `ages` (years), else 2-80 with `children`, else 18-80."""
         from anny.shape_distribution import SimpleShapeDistribution
 
         self.model = model
-        low, high = ALL_AGES if children else ADULT_AGES
+        low, high = ages or (ALL_AGES if children else ADULT_AGES)
         ages = torch.distributions.Uniform(torch.tensor(low), torch.tensor(high))
         self.distribution = SimpleShapeDistribution(model, morphological_age_distribution=ages)
         self.phenotype_labels = list(model.phenotype_labels)
@@ -66,6 +68,11 @@ class ShapeSampler:
             for i, label in enumerate(labels):
                 if label.startswith("r-") and "l-" + label[2:] in labels:
                     self.mirror_source[i] = labels.index("l-" + label[2:])
+
+    def morphological_age(self, phenotypes: torch.Tensor) -> torch.Tensor:
+        """(B,) the years that anny's calibration maps each body's age parameter to."""
+        age = phenotypes[:, self.phenotype_labels.index("age")]
+        return self.distribution.morphological_age_mapping.anny_to_morphological_age(age).float()
 
     def sample_parameters(self, count: int):
         _, kwargs = self.distribution.sample(count)
@@ -107,8 +114,8 @@ def build_shapes(count: int, seed: int, out: Path, children: bool = False,
         vertices_file = np.lib.format.open_memmap(
             tmp / "vertices.npy", mode="w+", dtype=np.float32, shape=(count, vertex_count, 3))
         heads_all = np.zeros((count, bone_count, 3), dtype=np.float32)
-        params = {"phenotypes": [], "local_changes": [], "height_m": [], "waist_m": [],
-                  "mass_kg": []}
+        params = {"phenotypes": [], "local_changes": [], "age_years": [], "height_m": [],
+                  "waist_m": [], "mass_kg": []}
         generation_started = time.time()
         with tqdm(total=count, desc="shapes", unit="body") as bar:
             for start in range(0, count, batch_size):
@@ -119,6 +126,7 @@ def build_shapes(count: int, seed: int, out: Path, children: bool = False,
                 heads_all[start:start + n] = heads.numpy()
                 params["phenotypes"].append(phenotypes.numpy())
                 params["local_changes"].append(local.numpy())
+                params["age_years"].append(sampler.morphological_age(phenotypes).numpy())
                 for key, value in measurements(vertices, faces, waist).items():
                     params[key].append(value.numpy())
                 bar.update(n)

@@ -7,6 +7,7 @@ import orjson
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
+from model.conditions import ADULT_AGES, UNITS
 from model.skinning import humanoid_map
 from service.metrics import exposition
 from service.routes.common import json_response
@@ -54,6 +55,14 @@ def public_manifest(manifest: dict) -> dict:
     return {**{k: manifest.get(k) for k in keys}, "training": training or None}
 
 
+def body_conditions(humans) -> dict:
+    spans = humans.body_spans()
+    if spans is None:
+        return {}
+    fields = {name: {"unit": UNITS[name], "range": span} for name, span in spans.items()}
+    return {"fields": fields, "default": {"age": list(ADULT_AGES)}}
+
+
 @router.get("/v1/models", tags=["model"], responses=MODEL_ROUTE_ERRORS,
             response_model=ModelInfo, response_model_exclude_none=True)
 def models(state: ReadyState) -> dict:
@@ -68,7 +77,7 @@ def models(state: ReadyState) -> dict:
         "counts": categories.counts if categories else {},
     }
     return {**public_manifest(state.bundle.manifest), "integrity": state.bundle.integrity,
-            "pose_categories": pose_categories,
+            "pose_categories": pose_categories, "body_conditions": body_conditions(state.humans),
             "device": str(state.humans.device)}
 
 

@@ -4,7 +4,8 @@ the work itself is service/generate.py."""
 
 from fastapi import APIRouter, Depends, Request, Response
 
-from service.checks import check_categories
+from model.conditions import BodyRequest
+from service.checks import check_body, check_categories
 from service.errors import ApiError
 from service.formats import Output, choose_format, media_types
 from service.generate import SampleJob
@@ -25,11 +26,19 @@ RESPONSES = responses(SampleResponse, "GLB (one scene, humans side by side) or J
                       *POST_ERRORS)
 
 
+def body_request(body: SampleRequest) -> BodyRequest | None:
+    if body.body is None:
+        return None
+    return BodyRequest(**{name: value if name == "sex" else tuple(value)
+                          for name, value in body.body.model_dump(exclude_none=True).items()})
+
+
 def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
     names = category_list(body.pose_category)
     return SampleJob(what=body.what, fmt=fmt, count=body.count, seed=body.seed,
                      truncation=body.truncation, with_body=body.with_body,
                      categories=None if names is None else tuple(names),
+                     body=body_request(body),
                      options=GlbOptions(body.influences, body.skeleton, body.layout,
                                         body.compress))
 
@@ -49,6 +58,7 @@ async def sample(body: SampleRequest, request: Request,
     """
     default = "json" if body.what == "pose" else "glb"
     check_categories(state.humans, body.what, category_list(body.pose_category))
+    check_body(state.humans, body.what, body_request(body))
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
         raise ApiError(406, "not_acceptable", f"Accept must admit {media_types()}.")
