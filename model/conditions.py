@@ -23,6 +23,9 @@ SEXES = {"female": (0.0, 0.5), "male": (0.5, 1.0)}
 UNITS = {"sex": "female or male", "age": "years", "height_m": "m", "mass_kg": "kg",
          "bmi": "kg/m^2", "waist_m": "m"}
 MEASURED = ("height_m", "mass_kg", "bmi", "waist_m")
+# A generated body measures close to its conditions, not exactly: rows this far inside an asked
+# range (at most a quarter of its width) are preferred, so that few bodies are drawn again.
+MARGINS = {"height_m": 0.01, "mass_kg": 1.0, "bmi": 0.3, "waist_m": 0.01}
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,22 @@ def matching_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
         raise BodyConditionError(f"no body of this bundle meets these conditions together "
                                  f"({described}); each alone is met", condition="combination")
     return mask.nonzero()[:, 0]
+
+
+def preferred_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
+    """The rows of `matching_rows` whose measured values lie inside the asked ranges by their
+    MARGINS, when there are any; else all of them."""
+    rows = matching_rows(table, request)
+    if not request.measured:
+        return rows
+    inner = {}
+    for name, (low, high) in request.measured.items():
+        margin = min(MARGINS[name], (high - low) / 4)
+        inner[name] = (low + margin, high - margin)
+    try:
+        return matching_rows(table, BodyRequest(**{**request.asked, **inner}))
+    except BodyConditionError:
+        return rows
 
 
 def measured_values(height_m: torch.Tensor, mass_kg: torch.Tensor, waist_m: torch.Tensor

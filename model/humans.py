@@ -117,7 +117,7 @@ class HumanModel:
         # whose shape prior is unconditioned.
         self.body_conditioned = getattr(self.config, "shape_conditions", 0) > 0
         self.condition_table = self.net.condition_table.cpu() if self.body_conditioned else None
-        self._candidates: dict[BodyRequest, torch.Tensor] = {}
+        self._candidates: dict = {}  # per body request: its rows, and ("mean", body): their mean
 
     def _compose_head_regressor(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The vertex -> bone-head regressor composed with the shape basis, in float64: (J * 3,)
@@ -155,7 +155,9 @@ class HumanModel:
         """(B, shape_latent) codes of the seeds' default bodies (adults, no measured range):
         the codes of `sample_shapes(seeds, truncation)`."""
         z = self.noise(seeds, self.config.shape_noise, truncation)
-        table = self._conditions_of(seeds, [DEFAULT_BODY] * len(seeds), torch.arange(len(seeds)), 0)
+        scales = [truncation] * len(seeds) if isinstance(truncation, int | float) else truncation
+        table = self._conditions_of(seeds, [DEFAULT_BODY] * len(seeds), torch.arange(len(seeds)),
+                                    0, scales)
         return self._shape_codes(z, table)
 
     def _shape_codes(self, z: torch.Tensor, table: torch.Tensor | None) -> torch.Tensor:
@@ -178,21 +180,34 @@ class HumanModel:
                                          condition="body")
             return torch.zeros(0, dtype=torch.long)
         if body not in self._candidates:
-            self._candidates[body] = conditions.matching_rows(self.condition_table, body)
+            self._candidates[body] = conditions.preferred_rows(self.condition_table, body)
         return self._candidates[body]
 
     def _conditions_of(self, seeds: list[int], bodies: list[BodyRequest], rows: torch.Tensor,
-                       attempt: int) -> torch.Tensor | None:
+                       attempt: int, truncation: list[float]) -> torch.Tensor | None:
         """(len(rows), C) raw conditions of those rows' `attempt`-th draws (None:
-        unconditioned): a training body that meets the row's request, picked by its stream."""
+        unconditioned): a training body that meets the row's request, picked by its stream.
+        A truncation below 1 pulls the conditions towards the mean of the bodies that meet the
+        request, as it pulls the noise towards 0 (a convex blend: they still meet it)."""
         if not self.body_conditioned:
             return None
-        picks = []
+        picked = []
         for row in rows.tolist():
             candidates = self.candidate_rows(bodies[row])
             u = np.random.default_rng([seeds[row], BODY_STREAM, attempt]).random()
-            picks.append(candidates[min(int(u * len(candidates)), len(candidates) - 1)])
-        return self.condition_table[torch.stack(picks)]
+            values = self.condition_table[candidates[min(int(u * len(candidates)),
+                                                         len(candidates) - 1)]]
+            if truncation[row] < 1.0:
+                mean = self._candidate_mean(bodies[row])
+                values = mean + truncation[row] * (values - mean)
+            picked.append(values)
+        return torch.stack(picked)
+
+    def _candidate_mean(self, body: BodyRequest) -> torch.Tensor:
+        key = ("mean", body)
+        if key not in self._candidates:
+            self._candidates[key] = self.condition_table[self.candidate_rows(body)].mean(0)
+        return self._candidates[key]
 
     def _body_noise(self, seeds: list[int], rows: torch.Tensor, attempt: int,
                     scales: list[float]) -> torch.Tensor:
@@ -220,7 +235,8 @@ class HumanModel:
 
         def draw(rows: torch.Tensor, attempt: int) -> tuple[torch.Tensor, ...]:
             noise = z[rows] if attempt == 0 else self._body_noise(seeds, rows, attempt, scales)
-            codes = self._shape_codes(noise, self._conditions_of(seeds, bodies, rows, attempt))
+            codes = self._shape_codes(noise, self._conditions_of(seeds, bodies, rows, attempt,
+                                                                 scales))
             shapes = self.decode_shapes(codes)
             measured = shapes.measurements
             return (codes, shapes.rest_vertices, shapes.bone_heads, measured["height_m"],

@@ -32,6 +32,21 @@ def volume_m3(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out).to(vertices.device, torch.float32).view(batch)
 
 
+def differentiable_measures(vertices: torch.Tensor, faces: torch.Tensor,
+                            waist_loop: torch.Tensor) -> torch.Tensor:
+    """(B, 3) height (m), mass (kg) and waist (m) of (B, V, 3) bodies, in torch ops that carry
+    gradients (training's measured-condition loss); the same quantities as `BodyMeasure`."""
+    # The signed tetrahedra (origin, face), from each coordinate's (B, V) plane: gathering
+    # (B, F, 3, 3) corners and their cross products cost 3x more, forward and backward.
+    x, y, z = (vertices[..., i].contiguous() for i in range(3))
+    (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = (
+        [plane.index_select(1, faces[:, corner]) for corner in range(3)] for plane in (x, y, z))
+    signed = (x0 * (y1 * z2 - z1 * y2) + y0 * (z1 * x2 - x1 * z2)
+              + z0 * (x1 * y2 - y1 * x2)).sum(1) / 6.0
+    return torch.stack([height_m(vertices), signed * BODY_DENSITY_KG_M3,
+                        waist_m(vertices, waist_loop)], dim=1)
+
+
 class BodyMeasure:
     """Height, waist circumference (m) and mass (kg) of rest-pose (B, V, 3) bodies in metres,
     for one template: its face index is laid out once."""

@@ -30,11 +30,12 @@ from tqdm import tqdm
 
 from model import realism
 from model.bundle import make_assets, save_bundle
-from model.conditions import COLUMNS, condition_table
+from model.conditions import COLUMNS, HEIGHT, MASS, WAIST, condition_table
 from model.data.poses import PoseData
 from model.data.shapes import ShapeData
 from model.device import pick_device
 from model.io import atomic_write
+from model.measure import differentiable_measures
 from model.networks import DSPP, ModelConfig
 from model.plausibility import learned_limits
 from model.rotations import geodesic_deg, quat_to_matrix
@@ -71,6 +72,10 @@ class TrainConfig:
     # The shape GAN conditioned on the bodies' sex blend, age, height, mass and waist
     # (model/conditions.py), when the shape data set records ages.
     shape_conditioning: bool = True
+    # The generated body's measured height, mass and waist against its conditions, squared in
+    # standardised units, times this, joins the shape generator's loss (0: off). The conditions
+    # of a training body are its measurements, so a generated body should measure them too.
+    condition_loss_weight: float = 10.0
     save_every: int = 2000
     log_every: int = 50
     pca_bodies: int = 3000
@@ -138,6 +143,8 @@ class TrainingData:
             self.condition_std = table.std(0).clamp_min(1e-6) if len(table) > 1 \
                 else torch.ones(table.shape[1])
             self.shape_conditions = (table - self.condition_mean) / self.condition_std
+        self.faces = torch.from_numpy(self.shapes.template["faces"]).long()
+        self.waist_loop = torch.from_numpy(self.shapes.template["waist_loop"]).long()
         train_poses = self.poses.split("train")
         self.pose_rotations = quat_to_matrix(torch.from_numpy(self.poses.quats[train_poses]))
         self.pose_labels = torch.from_numpy(self.poses.category[train_poses]).long()
@@ -209,6 +216,25 @@ def shape_rec_loss(model: DSPP, coeffs: torch.Tensor) -> torch.Tensor:
 
 def pose_rec_loss(model: DSPP, rotations: torch.Tensor) -> torch.Tensor:
     return pose_error(model.pose_ae.decode(model.pose_ae.encode(rotations)), rotations)
+
+
+MEASURED_COLUMNS = [HEIGHT, MASS, WAIST]  # differentiable_measures' order
+# Bodies of a batch measured for the loss: a whole batch of 64 cost 0.3 s a step on this CPU
+# (the volume, forward and backward), four times the rest of the step.
+CONDITION_LOSS_ROWS = 16
+
+
+def measured_condition_loss(model: DSPP, codes: torch.Tensor, conditions: torch.Tensor,
+                            data: "TrainingData") -> torch.Tensor:
+    """Mean squared error, in standardised units, of the decoded bodies' measured height, mass
+    and waist against their (standardised) conditions, over the first CONDITION_LOSS_ROWS."""
+    codes, conditions = codes[:CONDITION_LOSS_ROWS], conditions[:CONDITION_LOSS_ROWS]
+    vertices = model.shape_ae.decode(codes)
+    device = vertices.device
+    measured = differentiable_measures(vertices, data.faces.to(device), data.waist_loop.to(device))
+    mean = model.condition_mean[MEASURED_COLUMNS]
+    std = model.condition_std[MEASURED_COLUMNS]
+    return ((measured - mean) / std - conditions[:, MEASURED_COLUMNS]).pow(2).mean()
 
 
 def discriminator_inputs(model: DSPP, coeffs, rotations, z_shape, z_pose, labels=None,
@@ -362,6 +388,10 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
     (_, fake_s), (_, fake_p) = discriminator_inputs(model, coeffs, rotations, z_shape, z_pose,
                                                     labels, conditions)
     g_shape = F.softplus(-model.shape_disc(fake_s, conditions=conditions)).mean()
+    if conditions is not None and config.condition_loss_weight > 0:
+        rows = slice(0, CONDITION_LOSS_ROWS)
+        g_shape = g_shape + config.condition_loss_weight * measured_condition_loss(
+            model, model.shape_gen(z_shape[rows], conditions=conditions[rows]), conditions, data)
     g_pose = F.softplus(-model.pose_disc(fake_p, labels)).mean()
     update(optimisers.g, g_shape + g_pose)
     if average is not None:

@@ -163,3 +163,27 @@ def test_models_lists_the_conditions_and_reconstruct_estimates_the_phenotype(cli
     assert response.status_code == 200, response.text
     phenotype = response.json()["phenotype"]
     assert phenotype["age_years"] < 14 and phenotype["height_m"] < 1.4
+
+
+def test_training_measures_bodies_as_the_service_does_with_gradients(tiny_shapes):
+    import numpy as np
+
+    from model.measure import differentiable_measures, measurements
+
+    vertices = torch.from_numpy(np.array(tiny_shapes.vertices[:4])).requires_grad_(True)
+    faces = torch.from_numpy(tiny_shapes.template["faces"]).long()
+    waist = torch.from_numpy(tiny_shapes.template["waist_loop"]).long()
+    measured = differentiable_measures(vertices, faces, waist)
+    expected = measurements(vertices.detach(), faces, waist)
+    for column, name in enumerate(("height_m", "mass_kg", "waist_m")):
+        torch.testing.assert_close(measured[:, column], expected[name], rtol=1e-4, atol=0)
+    measured.sum().backward()
+    assert vertices.grad.abs().sum() > 0
+
+
+def test_rows_inside_a_measured_range_are_preferred_to_rows_at_its_edges():
+    from model.conditions import preferred_rows
+
+    assert preferred_rows(TABLE, BodyRequest(height_m=(1.58, 1.80))).tolist() == [2, 5]
+    assert preferred_rows(TABLE, BodyRequest(height_m=(1.75, 1.80))).tolist() == [3, 5]  # none
+    assert preferred_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5]
