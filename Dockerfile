@@ -17,6 +17,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN command -v python3 >/dev/null || (apt-get update \
     && apt-get install -y --no-install-recommends python3 python3-venv \
     && rm -rf /var/lib/apt/lists/*)
+# meshoptimizer (GLB levels of detail) comes as source only: the build stage compiles it.
+RUN command -v g++ >/dev/null || (apt-get update \
+    && apt-get install -y --no-install-recommends g++ \
+    && rm -rf /var/lib/apt/lists/*)
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 # torch first, from its own index: PyPI's default wheel is the multi-GB CUDA build.

@@ -16,7 +16,7 @@ from model.humans import HumanModel
 from service.batching import Batcher
 from service.errors import ApiError
 from service.generate import warm_up
-from service.gltf import GlbTemplate
+from service.gltf import GlbTemplate, build_lods
 from service.limits import MALLOC_TRIM, BodyLimiter
 from service.metrics import MODEL_INFO, inference_timer
 from service.settings import Settings
@@ -49,6 +49,7 @@ class ServiceState:
             bundle = load_bundle(self.settings.bundle, device)
             self.humans = HumanModel(bundle, device, timer=inference_timer(device))
             self.glb = GlbTemplate.from_bundle(bundle)
+            build_lods(self.glb, self.humans.mean_shape.rest_vertices[0].cpu().numpy())
             warm_up(self.humans, self.glb)
             # The loaded objects (about 330,000) out of the collector's sight: else a full
             # collection walks them all (144 ms, once in 4,000 pose requests), a stall every

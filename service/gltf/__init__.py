@@ -19,12 +19,14 @@ its template index, in every variant (meshopt and Draco reorder the vertices).
 The parts, each importing only those above it:
 - `container`: buffer views, accessors, the binary file;
 - `template`: the template, its vertex order and skins, the options, one body's input;
+- `lod`: the levels of detail, simplified once per template;
 - `posing`: normals, the skeleton's pose, footprints and layout of several bodies;
 - `compression`: a body's primitive, plain, quantized, meshopt or Draco;
 - `encoders`: `encode_humans`, `encode_shapes`, `encode_morph_sequence`.
 """
 
 from service.gltf.encoders import encode_humans, encode_morph_sequence, encode_shapes
+from service.gltf.lod import build_lods
 from service.gltf.posing import (
     bone_transforms,
     layout_offsets,
@@ -38,6 +40,7 @@ from service.gltf.template import (
     ANNY_TO_GLTF,
     COMPRESSIONS,
     DEFAULT_OPTIONS,
+    LODS,
     TEMPLATE_INDEX,
     GlbOptions,
     GlbTemplate,
@@ -48,8 +51,9 @@ from service.gltf.template import (
 )
 
 __all__ = [
-    "ANNY_TO_GLTF", "COMPRESSIONS", "DEFAULT_OPTIONS", "TEMPLATE_INDEX", "GlbOptions",
-    "GlbTemplate", "HumanGeometry", "bone_transforms", "encode_humans", "encode_morph_sequence",
-    "encode_shapes", "layout_offsets", "place_bodies", "posed_footprints", "quat_matrices",
-    "quats_to_gltf", "skin_vertices", "to_gltf_axes", "truncate_influences", "vertex_normals",
+    "ANNY_TO_GLTF", "COMPRESSIONS", "DEFAULT_OPTIONS", "LODS", "TEMPLATE_INDEX", "GlbOptions",
+    "GlbTemplate", "HumanGeometry", "bone_transforms", "build_lods", "encode_humans",
+    "encode_morph_sequence", "encode_shapes", "layout_offsets", "place_bodies",
+    "posed_footprints", "quat_matrices", "quats_to_gltf", "skin_vertices", "to_gltf_axes",
+    "truncate_influences", "vertex_normals",
 ]

@@ -100,7 +100,7 @@ class _Primitives:
         """JOINTS and WEIGHTS per glTF vertex, built once per template and options. Weights
         are normalized unsigned integers (core glTF): 8 bits when quantized or Draco, else 16
         (steps of 1.5e-5; float32 weights took 477 kB of a 1.1 MB human, uint16 238 kB)."""
-        skin, vertex = self.skin, self.order.vertex
+        skin, vertex = self.skin, self.order.template_vertex
         small = self.quantized or self.compress == "draco"
         key = (id(skin), id(self.order), small)
         cache = self.template._shared

@@ -33,6 +33,8 @@ _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
 _QUANTIZATION, _MESHOPT, _DRACO = ("KHR_mesh_quantization", "EXT_meshopt_compression",
                                    "KHR_draco_mesh_compression")
 
+_LOD = "MSFT_lod"  # used, not required: a loader without it shows the finest level
+
 
 class _Builder:
     """Collects bufferViews and accessors over one buffer, every view 4-byte aligned.
@@ -45,7 +47,8 @@ class _Builder:
         self.chunks, self.length = [], 0
         self.views, self.accessors = [], []
         self.meshopt, self.fallback_length = meshopt, 0
-        self.extensions: set[str] = set()
+        self.extensions: set[str] = set()  # required
+        self.optional_extensions: set[str] = set()
 
     def _append(self, data) -> int:
         offset = self.length
@@ -135,8 +138,10 @@ class _Builder:
                             "extensions": {_MESHOPT: {"fallback": True}}})
         gltf = {"asset": {"version": "2.0", "generator": GENERATOR}, **gltf,
                 "buffers": buffers, "bufferViews": self.views, "accessors": self.accessors}
+        if self.extensions or self.optional_extensions:
+            gltf["extensionsUsed"] = sorted(self.extensions | self.optional_extensions)
         if self.extensions:
-            gltf["extensionsUsed"] = gltf["extensionsRequired"] = sorted(self.extensions)
+            gltf["extensionsRequired"] = sorted(self.extensions)
         # orjson: twenty times faster than json.dumps on the 104 skeleton nodes
         text = orjson.dumps(gltf, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
         text += b" " * (-len(text) % 4)

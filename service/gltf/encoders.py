@@ -10,11 +10,13 @@ from service.gltf.compression import _Primitives
 from service.gltf.container import (
     _ARRAY_BUFFER,
     _ELEMENT_ARRAY_BUFFER,
+    _LOD,
     _Builder,
     _check,
     _check_count,
     _numpy,
 )
+from service.gltf.lod import TRIANGLE_SHARES, Lod, levels
 from service.gltf.posing import (
     _footprint,
     bone_transforms,
@@ -22,7 +24,6 @@ from service.gltf.posing import (
     place_bodies,
     posed_footprints,
     quat_matrices,
-    vertex_normals,
 )
 from service.gltf.template import (
     DEFAULT_OPTIONS,
@@ -31,6 +32,7 @@ from service.gltf.template import (
     GlbTemplate,
     HumanGeometry,
     Skin,
+    _index_array,
     quats_to_gltf,
     to_gltf_axes,
 )
@@ -53,13 +55,14 @@ def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
     return np.stack([_check(getattr(body, name), shape, what) for body in bodies])
 
 
-def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
-    """For the whole batch: glTF-axes rest vertices (B, V, 3), heads (B, J, 3), per-exported-
-    bone quaternions (B, bones, 4), and the posed bodies' footprints (B, 4) and lowest y (B,).
+def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod):
+    """For the whole batch: glTF-axes rest vertices (B, U, 3) of the level's kept rows, heads
+    (B, J, 3), per-exported-bone quaternions (B, bones, 4), and the posed bodies' footprints
+    (B, 4) and lowest y (B,) over the level's vertices.
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
-    rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
+    rest = to_gltf_axes(lod.select(_stack(bodies, "rest_vertices", (template.vertex_count, 3))))
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
     quats[..., 3] = 1.0
@@ -70,7 +73,7 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry]):
         quats[np.ix_(with_pose, skin.canonical)] = quats_to_gltf(poses)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
-    footprints, lowest = posed_footprints(skin.skin_matrix, rest,
+    footprints, lowest = posed_footprints(lod.skin_matrix(skin), rest,
                                           bone_transforms(template, heads, rotations))
     return rest, heads, quats, footprints, lowest
 
@@ -86,12 +89,13 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
     Rest vertices, bone heads and rotations are converted for all bodies at once; the
     footprints and normals are kernels that walk the bodies one by one, a bulk batch split
-    over the cores (`model.bulk`).
+    over the cores (`model.bulk`). With `lod=all`, each level of a human is a mesh node of its
+    own skin over the same skeleton (`_level_nodes`).
     """
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
-    order = template.vertex_order(options.compress)
-    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies)
+    lods = levels(template, options.lod)
+    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0])
     offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
     # the skeletons' numbers for the whole batch at once, one conversion to lists each
@@ -100,11 +104,13 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     translations[:, skin.root] = bone_heads[:, skin.root]
     translations, rotations = _tuples(translations), _tuples(quats[:, skin.canonical])
     builder = _Builder(meshopt=options.compress == "meshopt")
-    primitives = _Primitives(template, builder, order, options.compress, skin)
+    writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
+                           options.compress, skin) for lod in lods]
+    # lods[0] is level 0 when a file holds several: the others are its subsets
+    rests = [rest] + [lod.select(rest) for lod in lods[1:]]
+    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]
     nodes, meshes, skins, scene = [], [], [], []
-    normals = vertex_normals(rest, template)  # the batch at once: split over the cores
     for i, body in enumerate(bodies):
-        primitive, dequantize = primitives.add(rest[i], normals[i])
         rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
         holder = {"name": f"human_{i}_rig", "translation": placements[i],
                   "children": rig.holder_children}
@@ -113,15 +119,44 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
         nodes.append(holder)
         nodes += _skeleton_nodes(skin, rig, translations[i],
                                  None if body.pose_quats is None else rotations[i])
-        skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
-                      "inverseBindMatrices": builder.accessor(
-                          _inverse_binds(bone_heads[i], dequantize)),
-                      "extras": {"humanoid_bones": rig.humanoid, "weights": skin.fit}})
-        meshes.append({"name": f"human_{i}", "primitives": [primitive]})
-        nodes.append({"name": f"human_{i}", "mesh": i, "skin": i, "extras": body.extras})
-        scene += [rig.holder, len(nodes) - 1]
+        level_nodes = []
+        for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
+                                                          strict=True):
+            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
+            skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
+                          "inverseBindMatrices": builder.accessor(
+                              _inverse_binds(bone_heads[i], dequantize)),
+                          "extras": {"humanoid_bones": rig.humanoid, "weights": skin.fit}})
+            name = _level_name(f"human_{i}", lod, len(lods))
+            meshes.append(_mesh(name, primitive, lod, options))
+            nodes.append({"name": name, "mesh": len(meshes) - 1, "skin": len(skins) - 1,
+                          "extras": body.extras})
+            level_nodes.append(len(nodes) - 1)
+        _link_levels(nodes, level_nodes, builder)
+        scene += [rig.holder, level_nodes[0]]
     return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
                         "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
+
+
+def _level_name(name: str, lod: Lod, count: int) -> str:
+    """A mesh's name: `name`, with a `_lod{k}` suffix for levels below 0 of a file of all."""
+    return name if count == 1 or lod.level == 0 else f"{name}_lod{lod.level}"
+
+
+def _mesh(name: str, primitive: dict, lod: Lod, options: GlbOptions) -> dict:
+    """A mesh of one primitive; with a `lod` option, its extras name its level."""
+    mesh = {"name": name, "primitives": [primitive]}
+    if options.lod != 0:
+        mesh["extras"] = {"lod": lod.level, "triangles": lod.triangle_count}
+    return mesh
+
+
+def _link_levels(nodes: list[dict], level_nodes: list[int], builder: _Builder) -> None:
+    """MSFT_lod on the finest level's node (the one in the scene), naming the coarser ones,
+    which stay out of the scene: loaders without the extension show the finest."""
+    if len(level_nodes) > 1:
+        nodes[level_nodes[0]]["extensions"] = {_LOD: {"ids": level_nodes[1:]}}
+        builder.optional_extensions.add(_LOD)
 
 
 def _seeds(bodies: list[HumanGeometry]) -> list[int]:
@@ -200,57 +235,80 @@ def _inverse_binds(heads: np.ndarray, dequantize: np.ndarray | None) -> np.ndarr
 def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
                   options: GlbOptions = DEFAULT_OPTIONS) -> bytes:
     """Rest-pose bodies (no skin), each on y = 0 through its node's translation, placed by
-    their footprints as humans are; the mesh keeps the rest vertices in glTF axes."""
+    their footprints as humans are; the mesh keeps the rest vertices in glTF axes. With
+    `lod=all`, each level of a body is a node of its own, linked as humans' are."""
     _check_count(bodies)
-    order = template.vertex_order(options.compress)
-    rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3)))
+    lods = levels(template, options.lod)
+    rests = to_gltf_axes(lods[0].select(
+        _stack(bodies, "rest_vertices", (template.vertex_count, 3))))
     footprints, lowest = zip(*map(_footprint, rests), strict=True)
     offsets, headings = place_bodies(np.stack(footprints), options.layout, _seeds(bodies))
     builder = _Builder(meshopt=options.compress == "meshopt")
-    primitives = _Primitives(template, builder, order, options.compress, None)
-    nodes, meshes = [], []
-    normals = vertex_normals(rests, template)
-    for body, rest, normal, low, (x_offset, z_offset), heading in zip(
-            bodies, rests, normals, lowest, offsets, headings, strict=True):
-        primitive, dequantize = primitives.add(rest, normal)
-        name = f"shape_{len(meshes)}"
-        meshes.append({"name": name, "primitives": [primitive]})
-        node = {"name": name, "mesh": len(meshes) - 1, "extras": body.extras,
-                "translation": [float(x_offset), -float(low), float(z_offset)]}
-        if heading:
-            node["rotation"] = heading_quaternion(heading)
-        if dequantize is not None:  # T R S: the dequantizing shift turns with the body
-            node["translation"] = (np.array(node["translation"])
-                                   + _turn_about_y(heading) @ dequantize[:3, 3]).tolist()
-            node["scale"] = [float(dequantize[0, 0])] * 3
-        nodes.append(node)
-    return builder.glb({"scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}],
+    writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
+                           options.compress, None) for lod in lods]
+    level_rests = [rests] + [lod.select(rests) for lod in lods[1:]]
+    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, level_rests, strict=True)]
+    nodes, meshes, scene = [], [], []
+    for i, (body, low, (x_offset, z_offset), heading) in enumerate(zip(
+            bodies, lowest, offsets, headings, strict=True)):
+        level_nodes = []
+        for lod, writer, level_rest, level_normals in zip(lods, writers, level_rests, normals,
+                                                          strict=True):
+            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
+            name = _level_name(f"shape_{i}", lod, len(lods))
+            meshes.append(_mesh(name, primitive, lod, options))
+            nodes.append(_shape_node(name, len(meshes) - 1, body.extras,
+                                     [float(x_offset), -float(low), float(z_offset)], heading,
+                                     dequantize))
+            level_nodes.append(len(nodes) - 1)
+        _link_levels(nodes, level_nodes, builder)
+        scene.append(level_nodes[0])
+    return builder.glb({"scene": 0, "scenes": [{"nodes": scene}],
                         "nodes": nodes, "meshes": meshes, "materials": [_MATERIAL]})
 
 
+def _shape_node(name: str, mesh: int, extras: dict, translation: list[float], heading: float,
+                dequantize: np.ndarray | None) -> dict:
+    """A rest shape's node: its place, heading and, for quantized positions, the dequantizing
+    shift and scale."""
+    node = {"name": name, "mesh": mesh, "extras": extras, "translation": translation}
+    if heading:
+        node["rotation"] = heading_quaternion(heading)
+    if dequantize is not None:  # T R S: the dequantizing shift turns with the body
+        node["translation"] = (np.array(node["translation"])
+                               + _turn_about_y(heading) @ dequantize[:3, 3]).tolist()
+        node["scale"] = [float(dequantize[0, 0])] * 3
+    return node
+
+
 def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = None,
-                          fps: float = FPS) -> bytes:
+                          fps: float = FPS, lod: int = 0) -> bytes:
     """A sequence of (S, V, 3) bodies (Anny axes, rest or posed) as one mesh with morph targets.
 
     Each frame is put on the ground. The base mesh is frame 0 and target k - 1 holds the
     displacement (POSITION and NORMAL) of frame k; a LINEAR animation of the node's weights
     plays the frames at `fps` (keyframe k: weight 1 on frame k's target, 0 elsewhere; keyframe 0
     all zero), so that between keyframes the body blends linearly from one frame to the next.
+    `lod` 0 to 3 is the level of detail of the mesh.
     """
+    if lod not in (0, *TRIANGLE_SHARES):
+        raise ValueError(f"a morph sequence has one level of detail, 0 to 3, got {lod!r}")
+    (level,) = levels(template, lod)
     frames = _numpy(frames)
     if frames.ndim != 3 or len(frames) < 2:
         raise ValueError(f"frames: expected (S >= 2, V, 3), got shape {list(frames.shape)}")
-    frames = to_gltf_axes(_check(frames, (len(frames), template.vertex_count, 3), "vertices"))
+    frames = to_gltf_axes(level.select(
+        _check(frames, (len(frames), template.vertex_count, 3), "vertices")))
     frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
-    normals = np.stack([vertex_normals(frame, template) for frame in frames])
-    vertex = template.order.vertex
-    frames, normals = frames[:, vertex], normals[:, vertex]
+    normals = np.stack([level.normals(frame) for frame in frames])
+    order = level.order
+    frames, normals = frames[:, order.vertex], normals[:, order.vertex]
     builder = _Builder()
     attributes = {"POSITION": builder.accessor(frames[0], _ARRAY_BUFFER, bounds=True),
                   "NORMAL": builder.accessor(normals[0], _ARRAY_BUFFER)}
-    if template.order.texcoords is not None:
-        attributes["TEXCOORD_0"] = builder.accessor(template.order.texcoords, _ARRAY_BUFFER)
-    attributes[TEMPLATE_INDEX] = builder.accessor(template.order.template_index, _ARRAY_BUFFER)
+    if order.texcoords is not None:
+        attributes["TEXCOORD_0"] = builder.accessor(order.texcoords, _ARRAY_BUFFER)
+    attributes[TEMPLATE_INDEX] = builder.accessor(order.template_index, _ARRAY_BUFFER)
     targets = [{"POSITION": builder.accessor(frames[k] - frames[0], _ARRAY_BUFFER, bounds=True),
                 "NORMAL": builder.accessor(normals[k] - normals[0], _ARRAY_BUFFER)}
                for k in range(1, len(frames))]
@@ -259,9 +317,12 @@ def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = N
     weights = np.eye(len(frames), len(targets), k=-1, dtype=np.float32).reshape(-1)
     sampler = {"input": builder.accessor(times, bounds=True), "output": builder.accessor(weights),
                "interpolation": "LINEAR"}
+    indices = _index_array(order.indices, len(order.vertex))
     mesh = {"name": "sequence", "weights": [0.0] * len(targets), "extras": {"targetNames": names},
             "primitives": [{"attributes": attributes, "targets": targets, "material": 0,
-                            "indices": builder.accessor(template.indices, _ELEMENT_ARRAY_BUFFER)}]}
+                            "indices": builder.accessor(indices, _ELEMENT_ARRAY_BUFFER)}]}
+    if lod:
+        mesh["extras"].update({"lod": lod, "triangles": level.triangle_count})
     animation = {"name": "sequence", "samplers": [sampler],
                  "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}
     node = {"name": "sequence", "mesh": 0, "extras": {**(extras or {}), "fps": fps}}

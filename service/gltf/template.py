@@ -30,6 +30,9 @@ LAYOUTS = ("row", "grid", "scatter")
 COMPRESSIONS = ("none", "quantize", "meshopt", "draco")
 
 
+LODS = (0, 1, 2, 3, "all")
+
+
 ANNY_TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float32)
 
 
@@ -40,16 +43,18 @@ class GlbOptions:
     bodies (`row` along +X, `grid` of rows, `scatter`: random places and headings from the
     bodies' seeds), compression (`none`, `quantize`:
     KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
-    KHR_draco_mesh_compression)."""
+    KHR_draco_mesh_compression), level of detail (`lod` 0 to 3: about 100, 50, 25 and 10% of
+    the triangles, `service.gltf.lod`; `all`: every level in one file, linked by MSFT_lod)."""
 
     influences: int = 4  # what three.js and most engines read; 8 on request
     skeleton: str = "full"
     layout: str = "row"
     compress: str = "none"
+    lod: int | str = 0
 
     def __post_init__(self):
         for name, allowed in (("influences", INFLUENCES), ("skeleton", SKELETONS),
-                              ("layout", LAYOUTS), ("compress", COMPRESSIONS)):
+                              ("layout", LAYOUTS), ("compress", COMPRESSIONS), ("lod", LODS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {list(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -93,17 +98,23 @@ def quats_to_gltf(quats: np.ndarray) -> np.ndarray:
 
 @dataclass
 class VertexOrder:
-    """glTF vertices over the template: `vertex` (N,) the template vertex of each, `texcoords`
-    (N, 2) float32 glTF UVs (origin top left) or None, `indices` (3F,) the corners."""
+    """glTF vertices over the template: `vertex` (N,) the row of each in the per-body arrays
+    `gather` reads, `texcoords` (N, 2) float32 glTF UVs (origin top left) or None, `indices`
+    (3F,) the corners. `source` (U,) is the template vertex of each row, for a level of detail
+    whose bodies keep U of the template's vertices; None: the rows are the template's vertices.
+    `template_vertex` (N,) is the template vertex of each glTF vertex."""
 
     vertex: np.ndarray
     texcoords: np.ndarray | None
     indices: np.ndarray
+    source: np.ndarray | None = None
+    template_vertex: np.ndarray = field(init=False)
     template_index: np.ndarray = field(init=False)
-    kept: int = field(init=False)  # the first `kept` glTF vertices are template vertices 0, 1, ...
+    kept: int = field(init=False)  # the first `kept` glTF vertices are rows 0, 1, ...
 
     def __post_init__(self):
-        self.template_index = np.ascontiguousarray(self.vertex.astype(np.float32))
+        self.template_vertex = self.vertex if self.source is None else self.source[self.vertex]
+        self.template_index = np.ascontiguousarray(self.template_vertex.astype(np.float32))
         moved = np.flatnonzero(self.vertex != np.arange(len(self.vertex)))
         self.kept = int(moved[0]) if len(moved) else len(self.vertex)
 
@@ -215,6 +226,7 @@ class GlbTemplate:
         self.glb_vertex_count = len(self.order.vertex)
         self.indices = _index_array(self.order.indices, self.glb_vertex_count)
         self._skins, self._orders, self._shared, self._rigs = {}, {}, {}, None
+        self.lods = {}  # the levels of detail 1 to 3 (`service.gltf.lod.build_lods`)
         self.default_skin = self.skin(8, "full")
         self.skin_matrix = self.default_skin.skin_matrix
 
@@ -282,15 +294,7 @@ class GlbTemplate:
         if compress != "meshopt":
             return self.order
         if "meshopt" not in self._orders:
-            import meshopt
-
-            indices, remap, unique = meshopt.reorder_mesh(
-                self.order.indices.astype(np.uint32), triangles=True, optsize=False)
-            source = np.argsort(remap)[:unique]  # the old vertex at each new place
-            base = self.order
-            self._orders["meshopt"] = VertexOrder(
-                base.vertex[source], None if base.texcoords is None else base.texcoords[source],
-                indices.astype(np.int64))
+            self._orders["meshopt"] = meshopt_order(self.order)
         return self._orders["meshopt"]
 
     def rigs(self):
@@ -303,6 +307,18 @@ class GlbTemplate:
                                         self.skin_weights),
                 Rig.from_sparse_weights(self.bone_names, self.parents, self.joints, self.weights))
         return self._rigs
+
+
+def meshopt_order(base: VertexOrder) -> VertexOrder:
+    """`base` reordered for meshopt's codecs (vertex cache, then fetch order)."""
+    import meshopt
+
+    indices, remap, unique = meshopt.reorder_mesh(
+        base.indices.astype(np.uint32), triangles=True, optsize=False)
+    source = np.argsort(remap)[:unique]  # the old vertex at each new place
+    return VertexOrder(base.vertex[source],
+                       None if base.texcoords is None else base.texcoords[source],
+                       indices.astype(np.int64), base.source)
 
 
 def _largest(dense: np.ndarray, keep: int) -> tuple[np.ndarray, np.ndarray]:
