@@ -63,6 +63,7 @@ class Sequence:
     shapes: Shapes
     poses: Poses | None
     frames: torch.Tensor
+    lod: int = 0  # GLB level of detail
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ def glb_samples(humans: HumanModel, glb: GlbTemplate, job: Samples) -> bytes:
 
 def glb_sequence(humans: HumanModel, glb: GlbTemplate, job: Sequence) -> bytes:
     return encode_morph_sequence(glb, job.frames.cpu().numpy(), {
-        "what": job.what, "steps": len(job.frames), "method": job.method})
+        "what": job.what, "steps": len(job.frames), "method": job.method}, lod=job.lod)
 
 
 def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction) -> bytes:

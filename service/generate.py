@@ -148,6 +148,7 @@ class InterpolateJob:
     fmt: str = "json"
     truncation: float = 1.0
     categories: tuple[str, ...] | None = None
+    lod: int = 0  # GLB level of detail
 
 
 def endpoint_code(humans: HumanModel, end: tuple, domain: str, truncation: float,
@@ -183,5 +184,5 @@ def run_interpolate(humans: HumanModel, glb: GlbTemplate, job: InterpolateJob) -
     fmt = FORMATS[job.fmt]
     with encode_timer(job.fmt):
         data = fmt.sequence(humans, glb, Sequence(job.what, job.method, codes, shapes, poses,
-                                                  frames))
+                                                  frames, job.lod))
     return fmt.output(data, f"interpolate-{job.what}")

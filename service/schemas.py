@@ -9,6 +9,7 @@ from pydantic_core import PydanticCustomError
 
 from service.errors import ApiError
 from service.formats import FORMATS
+from service.gltf import LODS
 
 FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
 # 2**53 - 1: the largest integer every JSON parser holds exactly (JavaScript's doubles, and the
@@ -38,6 +39,21 @@ Seed = Annotated[int, Field(strict=False, ge=0, le=REQUEST_SEED_MAX,
                             description="non-negative integer"),
                  BeforeValidator(_no_text_or_bool)]
 Format = Literal[tuple(FORMATS)]  # "glb", "json": the registry's names
+
+
+def _levels_of_detail(allowed: tuple) -> BeforeValidator:
+    """A level of detail among `allowed`, never true or false (to Python, True == 1)."""
+    def check(value):
+        if isinstance(value, bool) or value not in allowed:
+            raise PydanticCustomError("literal_error", "Input should be one of {allowed}",
+                                      {"allowed": ", ".join(map(repr, allowed))})
+        return value
+    return BeforeValidator(check)
+
+
+# One schema per type of value (a mixed enum defeats typed client generators).
+LevelOfDetail = Annotated[Literal[0, 1, 2, 3] | Literal["all"], _levels_of_detail(LODS)]
+SequenceLevelOfDetail = Annotated[Literal[0, 1, 2, 3], _levels_of_detail(LODS[:-1])]
 CategoryName = Annotated[str, Field(min_length=1, max_length=64)]
 PoseCategory = Annotated[
     CategoryName | Annotated[list[CategoryName], Field(min_length=1, max_length=32)] | None,
@@ -89,6 +105,11 @@ class SampleRequest(Strict):
     compress: Literal["none", "quantize", "meshopt", "draco"] = Field(
         "none", description="GLB compression: KHR_mesh_quantization, EXT_meshopt_compression "
         "(quantized), or KHR_draco_mesh_compression")
+    lod: LevelOfDetail = Field(
+        0, description="GLB level of detail: 0 (every triangle), 1, 2 or 3 (about 50, 25 and 10% "
+        "of them: a subset of the vertices with new triangles, UV seams and skin kept), or all "
+        "(every level in one file: each body's finest mesh node names the coarser ones with "
+        "MSFT_lod)")
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"},
@@ -134,6 +155,8 @@ class InterpolateRequest(Strict):
     truncation: float = Field(1.0, gt=0.0, le=4.0)
     format: Format = "json"
     pose_category: PoseCategory = None
+    lod: SequenceLevelOfDetail = Field(0, description="GLB level of detail of the sequence's "
+                                       "mesh, 0 to 3 as /v1/sample's; JSON ignores it")
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "steps": 8,

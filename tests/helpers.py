@@ -223,3 +223,22 @@ def posed_lowest_y(template: GlbTemplate, vertices: np.ndarray, heads: np.ndarra
                    rotations: np.ndarray) -> float:
     """The lowest y of the skinned body (glTF axes, root left in place), 8 largest weights."""
     return float(posed_vertices(template, vertices, heads, rotations)[:, 1].min())
+
+
+# ---- levels of detail -----------------------------------------------------------------------
+
+def lod_surface_error_mm(vertices: np.ndarray, faces: np.ndarray, lod_faces: np.ndarray,
+                         samples: int = 20_000) -> tuple[float, float]:
+    """(mean, max) symmetric surface distance in mm between a body (V, 3) over the template's
+    `faces` and the same vertices over a level's `lod_faces` (template vertex indices): points
+    sampled by area on each surface, measured to the other (`model.surface.surface_distances`
+    over each point's 8 nearest vertices' triangles: never below the true distance)."""
+    from model.surface import FaceRing, sample_surface, surface_distances
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    there, _ = sample_surface(vertices, lod_faces, samples)
+    back, _ = sample_surface(vertices, faces, samples)
+    distances = np.concatenate([
+        surface_distances(there, vertices, FaceRing(faces, len(vertices)), 8),
+        surface_distances(back, vertices, FaceRing(lod_faces, len(vertices)), 8)]) * 1e3
+    return float(distances.mean()), float(distances.max())

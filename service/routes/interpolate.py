@@ -43,7 +43,7 @@ async def interpolate(body: InterpolateRequest, request: Request,
     check_categories(state.humans, body.what, names)
     job = InterpolateJob(body.what, endpoint(body.start), endpoint(body.end), body.steps,
                          body.method, body.format, body.truncation,
-                         None if names is None else tuple(names))
+                         None if names is None else tuple(names), body.lod)
     output = await unless_disconnected(request, interpolate_within_bound(state, job))
     return output_response(output, request)
 

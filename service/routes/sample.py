@@ -31,7 +31,7 @@ def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
                      truncation=body.truncation, with_body=body.with_body,
                      categories=None if names is None else tuple(names),
                      options=GlbOptions(body.influences, body.skeleton, body.layout,
-                                        body.compress))
+                                        body.compress, body.lod))
 
 
 @router.post("/v1/sample", responses=RESPONSES, response_class=Response,

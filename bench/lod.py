@@ -1,0 +1,115 @@
+"""Benchmark: the GLB levels of detail, their surface error and what they save.
+
+    .venv/bin/python bench/lod.py [--bundle checkpoints/default] [--repeats 5]
+
+Per level: triangles and glTF vertices of one body; the mean and max symmetric surface distance
+(mm, 10,000 points each way) against lod 0 of the same body, on 20 held-out bodies (seeds
+9000-9019, which no test uses) at rest and in their sampled pose (posing is per vertex, so a
+level's posed body is the posed lod-0 body's kept vertices); then a count=64 crowd of humans as
+one GLB per level: its bytes and median encode time (lod 0, the baseline, in the same run), and
+the same for lod=all.
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
+sys.path.insert(0, str(Path.cwd() / "tests"))
+
+from service.formats import human_geometries
+from service.gltf import GlbOptions, encode_humans
+from service.gltf.lod import levels
+from service.settings import Settings
+from service.state import ServiceState
+
+from helpers import lod_surface_error_mm
+
+SEEDS = list(range(9000, 9020))
+CROWD_SEEDS = list(range(9000, 9064))
+SAMPLES = 10_000  # surface points on each side of a body
+
+
+def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]:
+    """Per level: the (mean, max) surface distance over the bodies, at rest and posed."""
+    humans, template = state.humans, state.glb
+    shapes = humans.decode_shapes(humans.shape_codes_from_seeds(SEEDS))
+    poses = humans.decode_poses(humans.pose_codes_from_seeds(SEEDS))
+    bodies = {"rest": shapes.rest_vertices.numpy(),
+              "posed": humans.pose_vertices(shapes, poses).numpy()}
+    rows = {}
+    for lod in levels(template, "all")[1:]:
+        lod_faces = lod.kept[lod.faces]
+        rows[lod.level] = {}
+        for name, vertices in bodies.items():
+            errors = np.array([lod_surface_error_mm(body, template.faces, lod_faces, SAMPLES)
+                               for body in vertices])
+            rows[lod.level][name] = (errors[:, 0].mean(), errors[:, 1].max())
+    return rows
+
+
+def crowd_rows(state: ServiceState, repeats: int) -> dict:
+    """Per `lod` option: (bytes, median encode seconds) of a count=64 GLB of humans."""
+    humans = state.humans
+    shapes = humans.decode_shapes(humans.shape_codes_from_seeds(CROWD_SEEDS))
+    poses = humans.decode_poses(humans.pose_codes_from_seeds(CROWD_SEEDS))
+    bodies = human_geometries(shapes, poses, CROWD_SEEDS)
+    rows = {}
+    for lod in (0, 1, 2, 3, "all"):
+        options = GlbOptions(lod=lod)
+        data = encode_humans(state.glb, bodies, options)  # warm: the level's shared arrays
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            encode_humans(state.glb, bodies, options)
+            times.append(time.perf_counter() - start)
+        rows[lod] = (len(data), statistics.median(times))
+    return rows
+
+
+def loaded_state(bundle: Path) -> ServiceState:
+    """The service's state on `bundle` (CPU), its levels of detail built as at start-up."""
+    state = ServiceState(Settings(bundle=bundle, device="cpu"))
+    state.load()
+    if not state.ready.is_set():
+        raise SystemExit(f"cannot load the bundle: {state.error}")
+    return state
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
+    parser.add_argument("--repeats", type=int, default=5, help="encodes per level, timed")
+    args = parser.parse_args()
+    state = loaded_state(args.bundle)
+    errors, crowds = error_rows(state), crowd_rows(state, args.repeats)
+    base_bytes, base_seconds = crowds[0]
+    print(f"bundle {state.bundle.bundle_id}; errors over {len(SEEDS)} bodies (seeds "
+          f"{SEEDS[0]}-{SEEDS[-1]}): mean of the means, max of the maxima; crowd: count=64, "
+          f"median of {args.repeats} encodes")
+    print("| lod | triangles | vertices | rest mean / max mm | posed mean / max mm "
+          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for lod in (0, 1, 2, 3, "all"):
+        size, seconds = crowds[lod]
+        if lod == "all":
+            shape, rest, posed = "every level", "", ""
+        else:
+            (level,) = levels(state.glb, lod)
+            shape = f"{level.triangle_count} | {len(level.order.vertex)}"
+            rest = posed = "0 / 0"
+            if lod:
+                rest = "{:.2f} / {:.1f}".format(*errors[lod]["rest"])
+                posed = "{:.2f} / {:.1f}".format(*errors[lod]["posed"])
+        print(f"| {lod} | {shape} | {rest} | {posed} | {size / 1e6:.2f} | "
+              f"{size / base_bytes:.0%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.0%} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
