@@ -28,6 +28,7 @@ from service.gltf import (
     GlbTemplate,
     HumanGeometry,
     bone_transforms,
+    build_lods,
     encode_humans,
     encode_morph_sequence,
     encode_shapes,
@@ -41,14 +42,15 @@ from service.gltf import (
     truncate_influences,
     vertex_normals,
 )
+from service.gltf.lod import TRIANGLE_SHARES, levels
 from service.gltf.posing import _footprint
 
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
-from helpers import posed_lowest_y, truncation_error_mm
+from helpers import lod_surface_error_mm, posed_lowest_y, truncation_error_mm
 
 VERTICES, FACES, BONES = 13718, 27420, 104
 COMPONENTS = {5120: np.int8, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-WIDTHS = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 
 
 # ---- a tiny GLB reader ----------------------------------------------------------------------
@@ -169,7 +171,10 @@ def placement(gltf: dict, mesh_node: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def template(tiny_shapes):
-    return GlbTemplate.from_assets(tiny_shapes.template, tiny_shapes.template["bone_names"])
+    """The tiny set's template, its levels of detail simplified from the set's mean body."""
+    template = GlbTemplate.from_assets(tiny_shapes.template, tiny_shapes.template["bone_names"])
+    build_lods(template, np.mean(np.asarray(tiny_shapes.vertices), axis=0))
+    return template
 
 
 @pytest.fixture(scope="module")
@@ -570,6 +575,11 @@ VARIANTS = {  # name: (what, count, options)
     "human-4-humanoid": ("human", 1, GlbOptions(influences=4, skeleton="humanoid")),
     "humans3-grid-humanoid": ("human", 3, GlbOptions(skeleton="humanoid", layout="grid")),
     "shapes": ("shape", 2, GlbOptions()),
+    "human-lod3": ("human", 1, GlbOptions(lod=3)),
+    "humans3-lods-all": ("human", 3, GlbOptions(lod="all")),
+    "shapes-lods-all-quantize": ("shape", 2, GlbOptions(lod="all", compress="quantize")),
+    "humans3-lod2-meshopt": ("human", 3, GlbOptions(lod=2, compress="meshopt")),
+    "human-lod1-draco": ("human", 1, GlbOptions(lod=1, compress="draco")),
 }
 for _compress in ("quantize", "meshopt", "draco"):
     VARIANTS[f"human-{_compress}"] = ("human", 1, GlbOptions(compress=_compress))
@@ -589,11 +599,13 @@ def encodings(template, bodies, tiny_shapes):
     encoded = {name: encode_variant(template, bodies, name) for name in VARIANTS}
     encoded["sequence"] = encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
                                                 {"steps": 3})
+    encoded["sequence-lod2"] = encode_morph_sequence(
+        template, np.array(tiny_shapes.vertices[:3]), {"steps": 3}, lod=2)
     return encoded
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", [*VARIANTS, "sequence"])
+@pytest.mark.parametrize("kind", [*VARIANTS, "sequence", "sequence-lod2"])
 def test_khronos_validator_accepts(kind, encodings):
     report = validate_glb(encodings[kind])
     issues = report["issues"]
@@ -634,15 +646,21 @@ def test_seams_are_split_into_vertices_with_one_uv_each(template, tiny_shapes):
     assert np.abs(order.texcoords[corners] - expected).max() < 1e-6
 
 
-def test_every_variant_keeps_the_template_order(template, bodies):
+@pytest.mark.parametrize("lod", [0, 2])
+def test_every_variant_keeps_the_template_order(template, bodies, lod):
     """Positions read back from each compression, put in template order by _TEMPLATE_INDEX,
-    are the rest body (to each codec's precision) and the faces are the template's."""
+    are the rest body (to each codec's precision) and the faces are the template's (the
+    level's, over its kept template vertices)."""
     import DracoPy
 
+    (level,) = levels(template, lod)
+    kept = range(VERTICES) if level.kept is None else level.kept
+    level_faces = template.faces if level.kept is None else level.kept[level.faces]
     rest = to_gltf_axes(bodies[0].rest_vertices).astype(np.float64)
     tolerance = {"none": 1e-6, "quantize": 3e-5, "meshopt": 3e-5, "draco": 2e-4}
     for compress, atol in tolerance.items():
-        gltf, binary = read_glb(encode_humans(template, bodies[:1], GlbOptions(compress=compress)))
+        gltf, binary = read_glb(encode_humans(template, bodies[:1],
+                                              GlbOptions(compress=compress, lod=lod)))
         (mesh_node,) = human_mesh_nodes(gltf)
         primitive = gltf["meshes"][0]["primitives"][0]
         if compress == "draco":
@@ -665,9 +683,9 @@ def test_every_variant_keeps_the_template_order(template, bodies):
                 matrix[:3, 3] += head  # undo the root's inverse bind translation
                 positions = positions @ matrix[:3, :3].T + matrix[:3, 3]
         assert np.abs(positions - rest[index]).max() < atol, compress
-        assert set(np.unique(index)) == set(range(VERTICES)), compress
+        assert set(np.unique(index)) == set(kept), compress
         assert np.array_equal(np.sort(np.sort(index[faces], 1), 0),
-                              np.sort(np.sort(template.faces, 1), 0)), compress
+                              np.sort(np.sort(level_faces, 1), 0)), compress
 
 
 def test_compressed_humans_skin_like_the_plain_one(template, bodies):
@@ -897,7 +915,7 @@ def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout)
 
 def test_bad_options_are_clear_errors():
     for name, value in (("influences", 6), ("skeleton", "mixamo"), ("layout", "circle"),
-                        ("compress", "zip")):
+                        ("compress", "zip"), ("lod", 4)):
         with pytest.raises(ValueError, match=name):
             GlbOptions(**{name: value})
 
@@ -908,7 +926,7 @@ def scene_box(template, bodies, name: str) -> np.ndarray:
     """The (2, 3) box of a variant's bodies as placed and posed, from the plain file's engine
     skinning (humans) or node transforms (shapes)."""
     what, count, options = VARIANTS[name]
-    plain = GlbOptions(options.influences, options.skeleton, options.layout)
+    plain = GlbOptions(options.influences, options.skeleton, options.layout, lod=options.lod)
     encode = encode_humans if what == "human" else encode_shapes
     gltf, binary = read_glb(encode(template, bodies[:count], plain))
     points = []
@@ -935,7 +953,9 @@ def test_three_js_loads_every_variant(template, bodies, encodings):
         for name, (what, count, options) in VARIANTS.items():
             report = page.load(encodings[name], f"{name}.glb")
             assert report["meshes"] == count and report["uvs"] == count, (name, report)
-            assert report["vertices"] == count * template.glb_vertex_count, (name, report)
+            # three.js has no MSFT_lod: it shows the finest level of a file of all
+            level = levels(template, options.lod)[0]
+            assert report["vertices"] == count * len(level.order.vertex), (name, report)
             if what == "human":
                 bones = len(template.skin(options.influences, options.skeleton).bones)
                 assert report["skinned"] == count and report["bones"] == count * bones, name
@@ -996,3 +1016,161 @@ def test_scattered_shapes_stand_where_they_stand_whatever_the_compression(templa
     plain, quantized = (read_mesh(encode_shapes(template, seeded, GlbOptions(
         layout="scatter", compress=compress)), "glb") for compress in ("none", "quantize"))
     assert np.abs(quantized.vertices - plain.vertices).max() < 1e-3
+
+
+# ---- levels of detail -----------------------------------------------------------------------
+
+LOD_BOUND_MM = {1: 1.0, 2: 2.0, 3: 4.0}  # mean surface distance to lod 0, issue 26
+
+
+def test_each_level_keeps_about_its_share_of_the_triangles(template):
+    previous = VERTICES
+    for level, share in TRIANGLE_SHARES.items():
+        (lod,) = levels(template, level)
+        assert abs(lod.triangle_count / FACES - share) < 0.01, (level, lod.triangle_count)
+        assert len(lod.kept) < previous
+        previous = len(lod.kept)
+
+
+def test_levels_are_a_vertex_subset_with_new_faces_and_the_same_uvs(template, tiny_shapes):
+    """A level's glTF vertices are template (vertex, UV) pairs of lod 0; its triangles are
+    new, none degenerate; the same reference gives the same levels."""
+    base = template.order
+    pairs = {(int(v), tuple(uv)) for v, uv in zip(base.vertex, base.texcoords, strict=True)}
+    again = GlbTemplate.from_assets(tiny_shapes.template, tiny_shapes.template["bone_names"])
+    build_lods(again, np.mean(np.asarray(tiny_shapes.vertices), axis=0))
+    for level in TRIANGLE_SHARES:
+        (lod,) = levels(template, level)
+        order = lod.order
+        assert np.array_equal(lod.kept, np.unique(lod.kept))
+        assert set(np.unique(order.template_vertex)) == set(lod.kept)
+        assert {(int(v), tuple(uv)) for v, uv in zip(order.template_vertex, order.texcoords,
+                                                      strict=True)} <= pairs
+        corners = order.template_vertex[order.indices].reshape(-1, 3)
+        assert (corners[:, 0] != corners[:, 1]).all() and (corners[:, 1] != corners[:, 2]).all()
+        assert (corners[:, 0] != corners[:, 2]).all()
+        assert np.array_equal(lod.kept[lod.faces], corners)  # normals over the file's triangles
+        (same,) = levels(again, level)
+        assert np.array_equal(same.kept, lod.kept) and np.array_equal(same.faces, lod.faces)
+
+
+@pytest.mark.parametrize("lod", [1, 2, 3])
+def test_a_level_has_uvs_and_the_skin_of_lod_zero(template, bodies, lod):
+    """Four influences whose weights sum to one, UVs in [0, 1], and the engine skinning of
+    every kept vertex is that of lod 0 (about the body's place: a level's footprint, and so
+    its centring, is its own)."""
+    options = GlbOptions(influences=4, lod=lod)
+    gltf, binary = read_glb(encode_humans(template, bodies[:1], options))
+    full, full_binary = read_glb(encode_humans(template, bodies[:1]))
+    (node,), (full_node,) = human_mesh_nodes(gltf), human_mesh_nodes(full)
+    mesh = gltf["meshes"][gltf["nodes"][node]["mesh"]]
+    assert mesh["extras"] == {"lod": lod, "triangles": levels(template, lod)[0].triangle_count}
+    attributes = mesh["primitives"][0]["attributes"]
+    assert set(attributes) == {"POSITION", "NORMAL", "TEXCOORD_0", TEMPLATE_INDEX, "JOINTS_0",
+                               "WEIGHTS_0"}
+    weights = attribute_values(gltf, binary, attributes["WEIGHTS_0"])
+    assert np.abs(weights.sum(1) - 1.0).max() < 1e-4
+    uvs = attribute_values(gltf, binary, attributes["TEXCOORD_0"])
+    assert uvs.min() >= 0.0 and uvs.max() <= 1.0
+    index = template_index(gltf, binary, node)
+    posed = np.empty((VERTICES, 3))
+    posed[template_index(full, full_binary, full_node)] = (
+        engine_skinning(full, full_binary, full_node) - placement(full, full_node))
+    skinned = engine_skinning(gltf, binary, node) - placement(gltf, node)
+    assert np.abs(skinned - posed[index]).max() < 1e-5
+
+
+def test_each_level_is_within_its_error_bound_at_rest_and_posed(template, bodies):
+    """The mean symmetric surface distance to lod 0 of a posed body (the skinned lod-0
+    file, which a level's vertices are a subset of) and of its rest shape."""
+    gltf, binary = read_glb(encode_humans(template, bodies[2:3]))
+    (node,) = human_mesh_nodes(gltf)
+    posed = np.empty((VERTICES, 3))
+    posed[template_index(gltf, binary, node)] = engine_skinning(gltf, binary, node)
+    rest = to_gltf_axes(bodies[2].rest_vertices)
+    for level, bound in LOD_BOUND_MM.items():
+        (lod,) = levels(template, level)
+        for name, body in (("rest", rest), ("posed", posed)):
+            mean, _ = lod_surface_error_mm(body, template.faces, lod.kept[lod.faces], 5000)
+            assert mean < bound, (level, name, mean)
+
+
+def test_lod_zero_is_the_file_of_a_template_without_levels(template, bodies, tiny_shapes):
+    plain = GlbTemplate.from_assets(tiny_shapes.template, tiny_shapes.template["bone_names"])
+    frames = np.array(tiny_shapes.vertices[:3])
+    assert encode_humans(template, bodies, GlbOptions(lod=0)) == encode_humans(plain, bodies)
+    assert encode_shapes(template, bodies, GlbOptions(lod=0)) == encode_shapes(plain, bodies)
+    assert encode_morph_sequence(template, frames) == encode_morph_sequence(plain, frames)
+    with pytest.raises(ValueError, match="levels of detail"):
+        encode_humans(plain, bodies, GlbOptions(lod=1))
+
+
+@pytest.mark.parametrize("what", ["human", "shape"])
+def test_lods_all_holds_every_level_linked_by_msft_lod(template, bodies, what):
+    encode = encode_humans if what == "human" else encode_shapes
+    gltf, _ = read_glb(encode(template, bodies[:2], GlbOptions(lod="all", compress="quantize")))
+    assert "MSFT_lod" in gltf["extensionsUsed"]
+    assert "MSFT_lod" not in gltf["extensionsRequired"]
+    roots = gltf["scenes"][0]["nodes"]
+    finest = [i for i in roots if "mesh" in gltf["nodes"][i]]
+    assert len(finest) == 2 and len(gltf["meshes"]) == 2 * 4
+    for i in finest:
+        ids = gltf["nodes"][i]["extensions"]["MSFT_lod"]["ids"]
+        assert not set(ids) & set(roots)
+        chain = [i, *ids]
+        meshes = [gltf["meshes"][gltf["nodes"][n]["mesh"]] for n in chain]
+        assert [mesh["extras"]["lod"] for mesh in meshes] == [0, 1, 2, 3]
+        assert [mesh["extras"]["triangles"] for mesh in meshes] == [
+            levels(template, k)[0].triangle_count for k in range(4)]
+        if what == "human":  # every level skinned by the body's one skeleton
+            joints = {tuple(gltf["skins"][gltf["nodes"][n]["skin"]]["joints"]) for n in chain}
+            assert len(joints) == 1
+
+
+def test_a_level_writes_a_body_the_same_in_any_batch(template, bodies):
+    alone, alone_binary = read_glb(encode_humans(template, bodies[1:2], GlbOptions(lod=2)))
+    crowd, crowd_binary = read_glb(encode_humans(template, bodies, GlbOptions(lod=2)))
+    for name in ("POSITION", "NORMAL"):
+        one = alone["meshes"][0]["primitives"][0]["attributes"][name]
+        many = crowd["meshes"][1]["primitives"][0]["attributes"][name]
+        assert np.array_equal(accessor_array(alone, alone_binary, one),
+                              accessor_array(crowd, crowd_binary, many)), name
+
+
+def test_a_morph_sequence_at_a_level(template, tiny_shapes):
+    (lod,) = levels(template, 3)
+    gltf, binary = read_glb(encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]),
+                                                  lod=3))
+    mesh = gltf["meshes"][0]
+    assert mesh["extras"]["lod"] == 3
+    primitive = mesh["primitives"][0]
+    assert gltf["accessors"][primitive["indices"]]["count"] == 3 * lod.triangle_count
+    index = accessor_array(gltf, binary, primitive["attributes"][TEMPLATE_INDEX]).astype(int)
+    assert set(index) == set(lod.kept)
+    with pytest.raises(ValueError, match="one level"):
+        encode_morph_sequence(template, np.array(tiny_shapes.vertices[:3]), lod="all")
+
+
+def test_lod_reaches_the_file_through_the_service(client):
+    template = client.app.state.service.glb
+    response = client.post("/v1/sample", json={"seed": 5, "count": 2, "lod": 2})
+    assert response.status_code == 200, response.text
+    gltf, _ = read_glb(response.content)
+    indices = gltf["accessors"][gltf["meshes"][0]["primitives"][0]["indices"]]
+    assert indices["count"] == 3 * levels(template, 2)[0].triangle_count
+    response = client.post("/v1/sample", json={"seed": 5, "what": "shape", "lod": "all"})
+    assert response.status_code == 200, response.text
+    assert len(read_glb(response.content)[0]["meshes"]) == 4
+    response = client.post("/v1/interpolate", json={
+        "what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "steps": 2, "format": "glb",
+        "lod": 1})
+    assert response.status_code == 200, response.text
+    assert read_glb(response.content)[0]["meshes"][0]["extras"]["lod"] == 1
+    for value in (4, -1, "2", True, 1.5, "ALL", None):
+        response = client.post("/v1/sample", json={"seed": 1, "lod": value})
+        assert response.status_code == 422, (value, response.text)
+        assert "lod" in response.text
+    response = client.post("/v1/interpolate", json={
+        "what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "format": "glb",
+        "lod": "all"})
+    assert response.status_code == 422, response.text
