@@ -107,7 +107,7 @@ def main() -> int:
                 rest = "{:.2f} / {:.1f}".format(*errors[lod]["rest"])
                 posed = "{:.2f} / {:.1f}".format(*errors[lod]["posed"])
         print(f"| {lod} | {shape} | {rest} | {posed} | {size / 1e6:.2f} | "
-              f"{size / base_bytes:.0%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.0%} |")
+              f"{size / base_bytes:.1%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.1%} |")
     return 0
 
 

@@ -164,14 +164,18 @@ def _numpy(value) -> np.ndarray:
 
 
 def _check(array, shape: tuple, what: str) -> np.ndarray:
-    array = _numpy(array)
+    array = _check_shape(_numpy(array), shape, what)
+    if not np.isfinite(array).all():
+        raise ValueError(f"{what}: NaN or infinite values")
+    return array
+
+
+def _check_shape(array: np.ndarray, shape: tuple, what: str) -> np.ndarray:
     if array.shape != shape:
         if what == "vertices" and array.ndim >= 2:
             raise ValueError(f"{what}: the template has {shape[-2]} vertices, got "
                              f"{array.shape[-2]} (shape {list(array.shape)})")
         raise ValueError(f"{what}: expected shape {list(shape)}, got {list(array.shape)}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{what}: NaN or infinite values")
     return array
 
 

@@ -14,6 +14,7 @@ from service.gltf.container import (
     _Builder,
     _check,
     _check_count,
+    _check_shape,
     _numpy,
 )
 from service.gltf.lod import TRIANGLE_SHARES, Lod, levels
@@ -47,12 +48,18 @@ SPACING_M = 0.8  # distance between neighbours of a morph-free file of rest shap
 FPS = 10.0  # keyframes per second of a morph sequence
 
 
-def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
-    """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`."""
+def _stack(bodies: list[HumanGeometry], name: str, shape: tuple,
+           rows: np.ndarray | None = None) -> np.ndarray:
+    """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`;
+    with `rows` (a level's kept vertices), only those rows, which alone are checked finite."""
     if any(getattr(body, name) is None for body in bodies):
         raise ValueError("a human needs its rest bone heads")
     what = "vertices" if name == "rest_vertices" else name
-    return np.stack([_check(getattr(body, name), shape, what) for body in bodies])
+    arrays = [_numpy(getattr(body, name)) for body in bodies]
+    if rows is not None:
+        arrays = [np.take(_check_shape(array, shape, what), rows, axis=0) for array in arrays]
+        shape = (len(rows), *shape[1:])
+    return np.stack([_check(array, shape, what) for array in arrays])
 
 
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod):
@@ -62,7 +69,7 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: 
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
-    rest = to_gltf_axes(lod.select(_stack(bodies, "rest_vertices", (template.vertex_count, 3))))
+    rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3), lod.kept))
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
     quats[..., 3] = 1.0
@@ -239,8 +246,8 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     `lod=all`, each level of a body is a node of its own, linked as humans' are."""
     _check_count(bodies)
     lods = levels(template, options.lod)
-    rests = to_gltf_axes(lods[0].select(
-        _stack(bodies, "rest_vertices", (template.vertex_count, 3))))
+    rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3),
+                                lods[0].kept))
     footprints, lowest = zip(*map(_footprint, rests), strict=True)
     offsets, headings = place_bodies(np.stack(footprints), options.layout, _seeds(bodies))
     builder = _Builder(meshopt=options.compress == "meshopt")

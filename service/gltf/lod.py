@@ -1,4 +1,4 @@
-"""Levels of detail: `lod` 1, 2 and 3 keep about 50, 25 and 10% of the template's triangles.
+"""Levels of detail: `lod` 1, 2 and 3 keep about 50, 25 (23) and 10% of the template's triangles.
 
 Each level is simplified once per template, from one reference body (the bundle's mean rest
 shape), by meshoptimizer's quadric simplifier over the glTF vertices: its result indexes the
@@ -17,7 +17,10 @@ import scipy.sparse
 from model.geometry import vertex_normals
 from service.gltf.template import GlbTemplate, Skin, VertexOrder, meshopt_order, to_gltf_axes
 
-TRIANGLE_SHARES = {1: 0.5, 2: 0.25, 3: 0.1}  # of the template's triangles, per level
+# Of the template's triangles, per level. Level 2 keeps 23%, not 25: a body's skeleton nodes and
+# bind matrices (about 30 kB) do not shrink with it, and at 23% a crowd's file is under 30% of
+# lod 0's bytes (29.6% at count=64; 31.5% at 25%), well within its error bound (bench/lod.py).
+TRIANGLE_SHARES = {1: 0.5, 2: 0.23, 3: 0.1}
 
 # The reference is rounded to 0.1 mm before simplifying, so that the last bits of a device's
 # mean shape do not change a level's triangles.
