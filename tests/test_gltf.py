@@ -933,12 +933,12 @@ def scene_box(template, bodies, name: str) -> np.ndarray:
     if what == "human":
         points = [engine_skinning(gltf, binary, node) for node in human_mesh_nodes(gltf)]
     else:
-        matrices = global_matrices(gltf)
-        for index, node in enumerate(gltf["nodes"]):
+        for index, matrix in global_matrices(gltf).items():  # the scene's: no MSFT_lod levels
+            node = gltf["nodes"][index]
             position = accessor_array(gltf, binary,
                                       gltf["meshes"][node["mesh"]]["primitives"][0]["attributes"]
                                       ["POSITION"])
-            points.append(position @ matrices[index][:3, :3].T + matrices[index][:3, 3])
+            points.append(position @ matrix[:3, :3].T + matrix[:3, 3])
     points = np.concatenate(points)
     return np.stack([points.min(0), points.max(0)])
 
