@@ -1,13 +1,13 @@
 """Benchmark: the GLB levels of detail, their surface error and what they save.
 
-    .venv/bin/python bench/lod.py [--bundle checkpoints/default] [--repeats 5]
+    .venv/bin/python bench/lod.py [--bundle checkpoints/default] [--repeats 9]
 
 Per level: triangles and glTF vertices of one body; the mean and max symmetric surface distance
 (mm, 10,000 points each way) against lod 0 of the same body, on 20 held-out bodies (seeds
 9000-9019, which no test uses) at rest and in their sampled pose (posing is per vertex, so a
 level's posed body is the posed lod-0 body's kept vertices); then a count=64 crowd of humans as
-one GLB per level: its bytes and median encode time (lod 0, the baseline, in the same run), and
-the same for lod=all.
+one GLB per level: its bytes and median encode time, wall and CPU (lod 0, the baseline, in the
+same run, the levels taking turns), and the same for lod=all.
 """
 
 import argparse
@@ -32,6 +32,7 @@ from helpers import lod_surface_error_mm
 SEEDS = list(range(9000, 9020))
 CROWD_SEEDS = list(range(9000, 9064))
 SAMPLES = 10_000  # surface points on each side of a body
+LOD_OPTIONS = (0, 1, 2, 3, "all")
 
 
 def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]:
@@ -53,22 +54,24 @@ def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]
 
 
 def crowd_rows(state: ServiceState, repeats: int) -> dict:
-    """Per `lod` option: (bytes, median encode seconds) of a count=64 GLB of humans."""
+    """Per `lod` option: bytes, median encode wall seconds and median process CPU seconds (all
+    threads: steadier than wall time on a shared host) of a count=64 GLB of humans. The options
+    take turns within each round, so that the host's drift touches them all alike."""
     humans = state.humans
     shapes = humans.decode_shapes(humans.shape_codes_from_seeds(CROWD_SEEDS))
     poses = humans.decode_poses(humans.pose_codes_from_seeds(CROWD_SEEDS))
     bodies = human_geometries(shapes, poses, CROWD_SEEDS)
-    rows = {}
-    for lod in (0, 1, 2, 3, "all"):
-        options = GlbOptions(lod=lod)
-        data = encode_humans(state.glb, bodies, options)  # warm: the level's shared arrays
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            encode_humans(state.glb, bodies, options)
-            times.append(time.perf_counter() - start)
-        rows[lod] = (len(data), statistics.median(times))
-    return rows
+    options = {lod: GlbOptions(lod=lod) for lod in LOD_OPTIONS}
+    sizes = {lod: len(encode_humans(state.glb, bodies, options[lod])) for lod in LOD_OPTIONS}
+    wall, cpu = {lod: [] for lod in LOD_OPTIONS}, {lod: [] for lod in LOD_OPTIONS}
+    for _ in range(repeats):
+        for lod in LOD_OPTIONS:
+            start, start_cpu = time.perf_counter(), time.process_time()
+            encode_humans(state.glb, bodies, options[lod])
+            wall[lod].append(time.perf_counter() - start)
+            cpu[lod].append(time.process_time() - start_cpu)
+    return {lod: (sizes[lod], statistics.median(wall[lod]), statistics.median(cpu[lod]))
+            for lod in LOD_OPTIONS}
 
 
 def loaded_state(bundle: Path) -> ServiceState:
@@ -84,19 +87,19 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
-    parser.add_argument("--repeats", type=int, default=5, help="encodes per level, timed")
+    parser.add_argument("--repeats", type=int, default=9, help="encodes per level, timed")
     args = parser.parse_args()
     state = loaded_state(args.bundle)
     errors, crowds = error_rows(state), crowd_rows(state, args.repeats)
-    base_bytes, base_seconds = crowds[0]
+    base_bytes, base_seconds, base_cpu = crowds[0]
     print(f"bundle {state.bundle.bundle_id}; errors over {len(SEEDS)} bodies (seeds "
           f"{SEEDS[0]}-{SEEDS[-1]}): mean of the means, max of the maxima; crowd: count=64, "
-          f"median of {args.repeats} encodes")
+          f"median of {args.repeats} encodes, wall and process CPU")
     print("| lod | triangles | vertices | rest mean / max mm | posed mean / max mm "
-          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for lod in (0, 1, 2, 3, "all"):
-        size, seconds = crowds[lod]
+          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 | CPU ms | vs lod 0 |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for lod in LOD_OPTIONS:
+        size, seconds, cpu = crowds[lod]
         if lod == "all":
             shape, rest, posed = "every level", "", ""
         else:
@@ -107,7 +110,8 @@ def main() -> int:
                 rest = "{:.2f} / {:.1f}".format(*errors[lod]["rest"])
                 posed = "{:.2f} / {:.1f}".format(*errors[lod]["posed"])
         print(f"| {lod} | {shape} | {rest} | {posed} | {size / 1e6:.2f} | "
-              f"{size / base_bytes:.1%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.1%} |")
+              f"{size / base_bytes:.1%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.1%} | "
+              f"{cpu * 1e3:.1f} | {cpu / base_cpu:.1%} |")
     return 0
 
 

@@ -915,7 +915,7 @@ def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout)
 
 def test_bad_options_are_clear_errors():
     for name, value in (("influences", 6), ("skeleton", "mixamo"), ("layout", "circle"),
-                        ("compress", "zip"), ("lod", 4)):
+                        ("compress", "zip"), ("lod", 4), ("lod", True)):
         with pytest.raises(ValueError, match=name):
             GlbOptions(**{name: value})
 

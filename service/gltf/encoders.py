@@ -97,7 +97,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     Rest vertices, bone heads and rotations are converted for all bodies at once; the
     footprints and normals are kernels that walk the bodies one by one, a bulk batch split
     over the cores (`model.bulk`). With `lod=all`, each level of a human is a mesh node of its
-    own skin over the same skeleton (`_level_nodes`).
+    own skin over the same skeleton, linked by MSFT_lod (`_link_levels`).
     """
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
@@ -146,7 +146,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
 
 
 def _level_name(name: str, lod: Lod, count: int) -> str:
-    """A mesh's name: `name`, with a `_lod{k}` suffix for levels below 0 of a file of all."""
+    """A mesh's name: `name`, with a `_lod{k}` suffix for the coarser levels of a file of all."""
     return name if count == 1 or lod.level == 0 else f"{name}_lod{lod.level}"
 
 

@@ -19,11 +19,12 @@ from service.gltf.template import GlbTemplate, Skin, VertexOrder, meshopt_order,
 
 # Of the template's triangles, per level. Level 2 keeps 23%, not 25: a body's skeleton nodes and
 # bind matrices (about 30 kB) do not shrink with it, and at 23% a crowd's file is under 30% of
-# lod 0's bytes (29.6% at count=64; 31.5% at 25%), well within its error bound (bench/lod.py).
+# lod 0's bytes (29.7% at count=64; 31.5% at 25%), well within its error bound (bench/lod.py).
 TRIANGLE_SHARES = {1: 0.5, 2: 0.23, 3: 0.1}
 
-# The reference is rounded to 0.1 mm before simplifying, so that the last bits of a device's
-# mean shape do not change a level's triangles.
+# The reference is rounded to 0.1 mm before simplifying, so that another device's last-bit
+# differences in the mean shape seldom change a level's triangles (only a coordinate that lies
+# on a rounding boundary can).
 REFERENCE_DECIMALS = 4
 
 

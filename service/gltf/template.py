@@ -43,8 +43,8 @@ class GlbOptions:
     bodies (`row` along +X, `grid` of rows, `scatter`: random places and headings from the
     bodies' seeds), compression (`none`, `quantize`:
     KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
-    KHR_draco_mesh_compression), level of detail (`lod` 0 to 3: about 100, 50, 25 and 10% of
-    the triangles, `service.gltf.lod`; `all`: every level in one file, linked by MSFT_lod)."""
+    KHR_draco_mesh_compression), level of detail (`lod` 0 to 3: 100, 50, 23 and 10% of the
+    triangles, `service.gltf.lod`; `all`: every level in one file, linked by MSFT_lod)."""
 
     influences: int = 4  # what three.js and most engines read; 8 on request
     skeleton: str = "full"
@@ -55,9 +55,10 @@ class GlbOptions:
     def __post_init__(self):
         for name, allowed in (("influences", INFLUENCES), ("skeleton", SKELETONS),
                               ("layout", LAYOUTS), ("compress", COMPRESSIONS), ("lod", LODS)):
-            if getattr(self, name) not in allowed:
+            value = getattr(self, name)
+            if value not in allowed or isinstance(value, bool):  # to Python, True == 1
                 raise ValueError(f"{name} must be one of {list(allowed)}, "
-                                 f"got {getattr(self, name)!r}")
+                                 f"got {value!r}")
 
 
 DEFAULT_OPTIONS = GlbOptions()
