@@ -17,9 +17,11 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN command -v python3 >/dev/null || (apt-get update \
     && apt-get install -y --no-install-recommends python3 python3-venv \
     && rm -rf /var/lib/apt/lists/*)
-# meshoptimizer (GLB levels of detail) comes as source only: the build stage compiles it.
-RUN command -v g++ >/dev/null || (apt-get update \
-    && apt-get install -y --no-install-recommends g++ \
+# meshoptimizer (GLB levels of detail) comes as source only: the build stage compiles it, with
+# g++ and the interpreter's headers (python:3.11-slim has them; a Debian python3 needs -dev).
+RUN (command -v g++ >/dev/null && python3 -c "import sysconfig, os, sys; \
+sys.exit(not os.path.exists(sysconfig.get_paths()['include'] + '/Python.h'))") \
+    || (apt-get update && apt-get install -y --no-install-recommends g++ python3-dev \
     && rm -rf /var/lib/apt/lists/*)
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH

@@ -84,7 +84,8 @@ class GanPrior(LatentPrior):
 
     def shape_codes(self, count, generator):
         z = torch.randn(count, self.net.config.shape_noise, generator=generator)
-        return self.net.sample_shape_codes(z, generator=generator)
+        # the population trained on, as the real bodies it is scored against
+        return self.net.sample_shape_codes(z, generator=generator, adults=False)
 
     def pose_codes(self, count, generator, labels: torch.Tensor | None = None):
         """`labels`: the categories of a conditioned generator (default: drawn in proportion

@@ -352,13 +352,15 @@ class DSPP(nn.Module):
             return raw
         return (raw.to(self.condition_mean) - self.condition_mean) / self.condition_std
 
-    def default_conditions(self, count: int, generator: torch.Generator | None = None
-                           ) -> torch.Tensor | None:
-        """(count, C) raw conditions of training adults drawn at random (None when the shape
-        prior is unconditioned); without a generator, from a fixed seed."""
+    def default_conditions(self, count: int, generator: torch.Generator | None = None,
+                           adults: bool = True) -> torch.Tensor | None:
+        """(count, C) raw conditions of training adults (or of any training body, the whole
+        population trained on) drawn at random (None when the shape prior is unconditioned);
+        without a generator, from a fixed seed."""
         if not self.config.shape_conditions:
             return None
-        rows = matching_rows(self.condition_table.cpu(), DEFAULT_BODY)
+        rows = (matching_rows(self.condition_table.cpu(), DEFAULT_BODY) if adults
+                else torch.arange(len(self.condition_table)))
         generator = generator or torch.Generator().manual_seed(0)
         pick = torch.randint(len(rows), (count,), generator=generator)
         return self.condition_table[rows[pick]]
@@ -372,11 +374,13 @@ class DSPP(nn.Module):
         return torch.stack([estimate[:, 0].clamp(0.0, 1.0), estimate[:, 1]], dim=1)
 
     def sample_shape_codes(self, z: torch.Tensor, conditions: torch.Tensor | None = None,
-                           generator: torch.Generator | None = None) -> torch.Tensor:
+                           generator: torch.Generator | None = None,
+                           adults: bool = True) -> torch.Tensor:
         """(B, shape_noise) noise (and (B, C) raw body conditions, when conditioned) -> codes;
-        a conditioned generator given no conditions draws them from the training adults."""
+        a conditioned generator given no conditions draws them from the training adults (or
+        from every training body)."""
         if self.config.shape_conditions and conditions is None:
-            conditions = self.default_conditions(len(z), generator)
+            conditions = self.default_conditions(len(z), generator, adults)
         return self.shape_gen(z, conditions=self.standardise_conditions(conditions))
 
     def pose_labels(self, count: int, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -156,6 +156,15 @@ class TrainingData:
         self.fingerprint = {"shapes": self.shapes.meta["fingerprint"],
                             "poses": self.poses.meta["fingerprint"]}
 
+    def use_basis(self, mean: torch.Tensor, basis: torch.Tensor, coeff_std: torch.Tensor) -> None:
+        """Project the training shapes on a resumed model's own basis. The randomised PCA is
+        seeded, but its bits depend on the thread count: resumed with 2 threads instead of 1,
+        the basis came out different, and the frozen auto-encoder, fed coefficients of another
+        basis, went from 2.4 to 4.4 mm."""
+        self.mean, self.basis, self.coeff_std = mean.cpu(), basis.cpu(), coeff_std.cpu()
+        self.shape_coeffs = self._project(self.shapes.vertices,
+                                          self.shapes.split("train")) / self.coeff_std
+
     def _project(self, vertices, index, chunk: int = 512) -> torch.Tensor:
         parts = [(torch.from_numpy(np.array(vertices[index[i:i + chunk]])).flatten(1) - self.mean)
                  @ self.basis.T for i in range(0, len(index), chunk)]
@@ -705,6 +714,10 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
             average.load_state_dict(state["average"])
         generator.set_state(state["generator"])
         step, wall, last = state["step"], state["wall_seconds"], state.get("last", {})
+        ae = model.shape_ae
+        data.use_basis(ae.mean, ae.basis, ae.coeff_std)
+        monitor = LatentMonitor(data.shape_coeffs, data.pose_rotations, model_config,
+                                labels=data.pose_labels, conditions=data.shape_conditions)
         if rank:  # each rank draws its own batches
             generator.manual_seed(config.seed * 1000 + rank + step)
     log_handle, log = open_log(run_dir / "train_log.csv", step) if rank == 0 else (None, None)

@@ -177,6 +177,14 @@ def test_resume_continues_where_the_run_stopped(tiny_data, tmp_path, monkeypatch
                    "--device", "cpu"])
     assert torch.load(run_dir / "state.pt", weights_only=False)["step"] == 20
     monkeypatch.setattr(train_module, "train_step", real_step)
+    real_pca = train_module.fit_pca
+
+    def other_bits_pca(*args):  # another thread count: the same seed, other bits
+        mean, basis = real_pca(*args)
+        return mean, torch.cat([-basis[:1], basis[1:]])
+
+    # the resumed run trains on the model's own basis, not on one fitted anew
+    monkeypatch.setattr(train_module, "fit_pca", other_bits_pca)
     resumed, _ = run(tmp_path, config, "resumed", "--resume")
     assert [int(r["step"]) for r in log_rows(run_dir)] == list(range(5, 41, 5))
     a, b = load_file(straight / WEIGHTS), load_file(resumed / WEIGHTS)
