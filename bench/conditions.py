@@ -33,7 +33,7 @@ from model.measure import measurements
 AGE_BANDS = [(2, 12), (13, 17), (18, 39), (40, 64), (65, 80)]
 HEIGHT_BANDS = [(1.50, 1.60), (1.60, 1.70), (1.70, 1.80), (1.80, 1.90)]
 BMI_BANDS = [(18.5, 25.0), (25.0, 30.0), (30.0, 40.0)]
-SEX_BLENDS = {"female": (0.0, 0.5), "male": (0.5, 1.0)}
+SEX_BLENDS = {"male": (0.0, 0.5), "female": (0.5, 1.0)}  # anny: 0 male, 1 female
 MEASURES = ("height_m", "waist_m", "mass_kg")
 STRIDE = 4  # every 4th vertex, as the evaluation's shape spaces
 
@@ -67,7 +67,8 @@ class RealBodies:
             if body.sex:
                 low, high = SEX_BLENDS[body.sex]
                 blend = phenotypes[:, sampler.phenotype_labels.index("gender")]
-                ok &= (blend >= low) & (blend <= high) & (blend != 0.5)
+                ok &= (blend > low) & (blend <= high) if body.sex == "female" else \
+                    (blend >= low) & (blend <= high)
             bmi = measures["mass_kg"] / measures["height_m"] ** 2
             for name, values in (("height_m", measures["height_m"]), ("bmi", bmi)):
                 bounds = getattr(body, name)

@@ -18,8 +18,9 @@ from model.errors import BodyConditionError
 COLUMNS = ("sex_blend", "age_years", "height_m", "mass_kg", "waist_m")
 SEX_BLEND, AGE, HEIGHT, MASS, WAIST = range(len(COLUMNS))
 ADULT_AGES = (18.0, 80.0)  # the draw when no age is asked: the population served before
-# anny's gender parameter: 0 female, 1 male; its calibrated distribution splits them at 0.5.
-SEXES = {"female": (0.0, 0.5), "male": (0.5, 1.0)}
+# anny's gender parameter: 0 male, 1 female; its calibrated distribution takes the boys'
+# heights and weights up to 0.5 and the girls' above.
+SEXES = {"male": (0.0, 0.5), "female": (0.5, 1.0)}
 UNITS = {"sex": "female or male", "age": "years", "height_m": "m", "mass_kg": "kg",
          "bmi": "kg/m^2", "waist_m": "m"}
 MEASURED = ("height_m", "mass_kg", "bmi", "waist_m")
@@ -102,7 +103,7 @@ def matching_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
     mask = torch.ones(len(table), dtype=torch.bool)
     for name, bounds in asked.items():
         alone = _within(values[name], bounds)
-        if name == "sex":  # blends of exactly 0.5 belong to neither
+        if request.sex == "female" and name == "sex":  # 0.5 itself is a boy's, as in anny
             alone &= values[name] != 0.5
         if not alone.any():
             what = request.sex if name == "sex" else f"{list(bounds)} {UNITS[name]}"

@@ -442,7 +442,7 @@ class HumanModel:
     @torch.no_grad()
     def phenotypes(self, shapes: Shapes) -> list[dict]:
         """Each body's estimated phenotype, the inverse of the body conditions: height, mass
-        and BMI measured, and for a conditioned bundle the sex blend (0 female, 1 male), the
+        and BMI measured, and for a conditioned bundle the sex blend (0 male, 1 female), the
         sex it reads as and the age in years estimated from the code."""
         height = shapes.measurements["height_m"].double().cpu()
         mass = shapes.measurements["mass_kg"].double().cpu()
@@ -451,7 +451,7 @@ class HumanModel:
         estimate = self.net.estimate_phenotype(shapes.codes.to(self.device))
         if estimate is not None:
             for row, (blend, age) in zip(rows, estimate.double().cpu().tolist(), strict=True):
-                row.update(sex_blend=round(blend, 4), sex="male" if blend > 0.5 else "female",
+                row.update(sex_blend=round(blend, 4), sex="female" if blend > 0.5 else "male",
                            age_years=round(age, 2))
         return rows
 

@@ -366,7 +366,7 @@ class DSPP(nn.Module):
         return self.condition_table[rows[pick]]
 
     def estimate_phenotype(self, codes: torch.Tensor) -> torch.Tensor | None:
-        """(B, shape_latent) codes -> (B, 2) estimated sex blend (0 female, 1 male) and age in
+        """(B, shape_latent) codes -> (B, 2) estimated sex blend (0 male, 1 female) and age in
         years; None when the shape prior is unconditioned."""
         if not self.config.shape_conditions:
             return None

@@ -90,7 +90,7 @@ class BodyConditions(Strict):
     bundle spans). No field asked: adults 18-80, as without `body`."""
 
     sex: Literal["female", "male"] | None = Field(
-        None, description="anny's gender parameter below (female) or above (male) 0.5")
+        None, description="anny's gender parameter up to (male) or above (female) 0.5")
     age: Range | None = Field(None, description="morphological age in years, as anny's "
                               "calibrated distribution maps it; default 18-80")
     height_m: Range | None = Field(None, description="measured height, m")
@@ -255,7 +255,7 @@ class Phenotype(BaseModel):
     height_m: float
     mass_kg: float
     bmi: float
-    sex_blend: float | None = Field(None, description="0 female .. 1 male, estimated from the "
+    sex_blend: float | None = Field(None, description="0 male .. 1 female, estimated from the "
                                     "code (a bundle with body conditions)")
     sex: Literal["female", "male"] | None = None
     age_years: float | None = Field(None, description="morphological age, estimated")

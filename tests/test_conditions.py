@@ -4,6 +4,7 @@ committed default bundle."""
 
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -21,19 +22,22 @@ from model.humans import BODY_REDRAWS, HumanModel
 
 from helpers import ready_client
 
-# sex blend, age, height, mass, waist of six bodies
-TABLE = torch.tensor([[0.1, 5.0, 1.10, 19.0, 0.55], [0.9, 8.0, 1.28, 26.0, 0.60],
-                      [0.2, 30.0, 1.62, 58.0, 0.72], [0.8, 45.0, 1.80, 90.0, 0.98],
-                      [0.3, 70.0, 1.58, 66.0, 0.85], [0.7, 75.0, 1.75, 75.0, 0.90]])
+# sex blend (anny: 0 male, 1 female), age, height, mass, waist of seven bodies
+TABLE = torch.tensor([[0.9, 5.0, 1.10, 19.0, 0.55], [0.1, 8.0, 1.28, 26.0, 0.60],
+                      [0.8, 30.0, 1.62, 58.0, 0.72], [0.2, 45.0, 1.80, 90.0, 0.98],
+                      [0.7, 70.0, 1.58, 66.0, 0.85], [0.3, 75.0, 1.75, 75.0, 0.90],
+                      [0.5, 50.0, 1.70, 70.0, 0.88]])
 
 
 def test_the_default_draw_takes_adults_and_each_condition_filters_the_table():
-    assert matching_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5]
+    assert matching_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5, 6]
     assert matching_rows(TABLE, BodyRequest(sex="female")).tolist() == [2, 4]
+    assert matching_rows(TABLE, BodyRequest(sex="male")).tolist() == [3, 5, 6]  # 0.5: a boy's
     assert matching_rows(TABLE, BodyRequest(age=(2.0, 12.0))).tolist() == [0, 1]
     assert matching_rows(TABLE, BodyRequest(sex="male", bmi=(25.0, 30.0))).tolist() == [3]
     assert matching_rows(TABLE, BodyRequest(height_m=(1.7, 1.9), waist_m=(0.89, 1.0))).tolist() \
         == [3, 5]
+    assert matching_rows(TABLE, BodyRequest(bmi=(24.0, 25.0))).tolist() == [5, 6]
 
 
 def test_conditions_no_body_meets_are_refused_naming_the_condition_and_the_span():
@@ -125,6 +129,9 @@ def test_the_default_bundle_serves_children_the_elderly_and_measured_ranges(clie
     assert all(s["measurements"]["height_m"] < 1.35 for s in children), children
     adults = shapes_of(client)
     assert all(s["measurements"]["height_m"] > 1.35 for s in adults)
+    women, men = (np.mean([s["measurements"]["height_m"] for s in shapes_of(client, 16, sex=sex)])
+                  for sex in ("female", "male"))
+    assert men > women + 0.05, (men, women)  # anny's sexes the right way round
     tall = shapes_of(client, sex="male", height_m=[1.85, 1.95], bmi=[27, 33])
     for sample in tall:
         m = sample["measurements"]
@@ -184,6 +191,6 @@ def test_training_measures_bodies_as_the_service_does_with_gradients(tiny_shapes
 def test_rows_inside_a_measured_range_are_preferred_to_rows_at_its_edges():
     from model.conditions import preferred_rows
 
-    assert preferred_rows(TABLE, BodyRequest(height_m=(1.58, 1.80))).tolist() == [2, 5]
+    assert preferred_rows(TABLE, BodyRequest(height_m=(1.58, 1.80))).tolist() == [2, 5, 6]
     assert preferred_rows(TABLE, BodyRequest(height_m=(1.75, 1.80))).tolist() == [3, 5]  # none
-    assert preferred_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5]
+    assert preferred_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5, 6]
