@@ -24,7 +24,7 @@ import torch
 from model import realism
 from model.baselines import LinearGaussian
 from model.bundle import load_bundle
-from model.conditions import BodyRequest
+from model.conditions import BodyRequest, measured_bounds, measured_values
 from model.data.shapes import ShapeSampler, load_anny
 from model.errors import BodyConditionError
 from model.humans import HumanModel
@@ -110,16 +110,10 @@ def served(humans: HumanModel, body: BodyRequest | None, count: int, seed: int):
 
 
 def met(body: BodyRequest | None, measures: dict) -> float:
-    if body is None:
-        return 1.0
-    height, mass = measures["height_m"].double(), measures["mass_kg"].double()
-    ok = torch.ones(len(height), dtype=torch.bool)
-    for name, values in (("height_m", height), ("mass_kg", mass), ("bmi", mass / height**2),
-                         ("waist_m", measures["waist_m"].double())):
-        bounds = getattr(body, name)
-        if bounds:
-            ok &= (values >= bounds[0]) & (values <= bounds[1])
-    return float(ok.double().mean())
+    """The share of bodies measuring inside the request's ranges (the service's own test)."""
+    values = measured_values(measures["height_m"], measures["mass_kg"], measures["waist_m"])
+    low, high = measured_bounds([body or BodyRequest()] * len(values))
+    return float(((values >= low) & (values <= high)).all(1).double().mean())
 
 
 def bins() -> list[tuple[str, BodyRequest | None]]:

@@ -176,18 +176,20 @@ class LabelInput(nn.Module):
         return torch.cat([x, self.embedding(labels.to(x.device).long())], dim=1)
 
 
-def check_conditions(conditions: torch.Tensor | None, expected: int, rows: int) -> torch.Tensor:
-    """The (rows, expected) conditions a network takes; an empty tensor for an unconditioned
-    one (which refuses conditions)."""
+def check_conditions(conditions: torch.Tensor | None, expected: int, x: torch.Tensor
+                     ) -> torch.Tensor:
+    """The (len(x), expected) conditions a network takes beside its input `x`, on x's device;
+    an empty tensor for an unconditioned one (which refuses conditions)."""
+    rows = len(x)
     if expected == 0:
         if conditions is not None:
             raise ValueError("this network is not conditioned on body conditions")
-        return torch.zeros(rows, 0)
+        return x.new_zeros((rows, 0))
     if conditions is None or conditions.shape != (rows, expected):
         got = None if conditions is None else tuple(conditions.shape)
         raise ValueError(f"this network is conditioned on {expected} body conditions: give "
                          f"({rows}, {expected}) values, got {got}")
-    return conditions
+    return conditions.to(x)
 
 
 class Generator(nn.Module):
@@ -215,7 +217,7 @@ class Generator(nn.Module):
         if self.noise_scale != 1.0:
             z = z * self.noise_scale
         x = self.label(z, labels)
-        x = torch.cat([x, check_conditions(conditions, self.conditions, len(x))], dim=1)
+        x = torch.cat([x, check_conditions(conditions, self.conditions, x)], dim=1)
         out = self.net(x)
         return out if self.skip is None else out + self.skip(x)
 
@@ -281,8 +283,8 @@ class Discriminator(nn.Module):
             # epsilon keeps the gradient finite where an input never varies (mocap wrists).
             spread = (x.var(0) + 1e-8).sqrt().mean() if len(x) > 1 else x.new_ones(())
             x = torch.cat([x, spread.expand(len(x), 1)], 1)
-        conditions = check_conditions(conditions, self.conditions, len(x))
-        hidden = self.net[:-1](torch.cat([x, conditions.to(x)], 1))
+        conditions = check_conditions(conditions, self.conditions, x)
+        hidden = self.net[:-1](torch.cat([x, conditions], 1))
         logits = self.net[-1](hidden)[:, 0]
         if self.condition_projection is not None:
             logits = logits + (self.condition_projection(conditions) * hidden).sum(1)
