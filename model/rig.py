@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from model.rotations import quat_to_matrix
+from model.rotations import quat_to_matrix, rotation_between
 
 ROOT = "root"
 CANONICAL_JOINTS = [
@@ -105,6 +105,36 @@ class Rig:
                                                 quat_to_matrix(quats), self.canonical_parent)
         posed = blend(self.canonical_weights.to(world_rot), world_rot, shift, rest_vertices)
         return place_on_ground(posed) if on_ground else posed
+
+
+# The T-pose's chains: (upper, lower, end, side) for the arms, whose upper bone turns to
+# horizontal along +X (the body's left in Anny's and glTF's axes) times `side`; (upper, lower,
+# end) for the legs, whose knee straightens.
+T_POSE_ARMS = (("upperarm01.L", "lowerarm01.L", "wrist.L", 1.0),
+               ("upperarm01.R", "lowerarm01.R", "wrist.R", -1.0))
+T_POSE_LEGS = (("upperleg01.L", "lowerleg01.L", "foot.L"),
+               ("upperleg01.R", "lowerleg01.R", "foot.R"))
+
+
+def t_pose(heads: torch.Tensor) -> torch.Tensor:
+    """(B, C, 3) rest heads of the canonical joints, in axes whose +X is the body's left ->
+    (B, C, 3, 3) local rotations of the T-pose: each upper arm turned by the smallest rotation
+    to horizontal, straight out to its side; each forearm straightened onto it; each knee
+    straightened, the thigh kept at rest; every other joint at rest (so the parents of these
+    joints have no rotation and a local rotation here is a world one)."""
+    index = CANONICAL_JOINTS.index
+    rotations = torch.eye(3, dtype=heads.dtype).expand(*heads.shape[:2], 3, 3).clone()
+    for upper, lower, end, side in T_POSE_ARMS:
+        u, m, e = index(upper), index(lower), index(end)
+        out = heads.new_tensor([side, 0.0, 0.0]).expand(len(heads), 3)
+        turn = rotation_between(heads[:, m] - heads[:, u], out)
+        forearm = (turn @ (heads[:, e] - heads[:, m])[..., None])[..., 0]
+        rotations[:, u] = turn
+        rotations[:, m] = turn.transpose(-1, -2) @ rotation_between(forearm, out) @ turn
+    for upper, lower, end in T_POSE_LEGS:
+        u, m, e = index(upper), index(lower), index(end)
+        rotations[:, m] = rotation_between(heads[:, e] - heads[:, m], heads[:, m] - heads[:, u])
+    return rotations
 
 
 def canonical_tree(bone_names: list[str], parents) -> tuple[list[int], torch.Tensor]:

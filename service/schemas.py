@@ -142,6 +142,16 @@ class SampleRequest(Strict):
         "of them: a subset of the vertices with new triangles, UV seams and skin kept), or all "
         "(every level in one file: each body's finest mesh node names the coarser ones with "
         "MSFT_lod)")
+    bind: Literal["a", "t"] = Field(
+        "a", description="GLB bind pose of rigged bodies: a (the template's rest, upper arms 48 "
+        "degrees below horizontal) or t (upper arms horizontal, forearms and knees straight: "
+        "the rest body posed into it and skinned from there); the pose shown is the same in "
+        "world space either way")
+    bone_axes: Literal["world", "limb"] = Field(
+        "world", description="GLB bone frames: world (every bone's bind frame the world's "
+        "axes) or limb (each bone's +Y from its head towards its child, the mean of its "
+        "children where several, +Z forward; bind matrices to match), as Blender's import and "
+        "Mixamo-style retargeting expect")
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={
         "examples": [{"what": "human", "count": 2, "seed": 7, "format": "json"},

@@ -2,6 +2,7 @@
 template index, 4-influence and humanoid skins, crowds, compression, morph sequences, and the
 Khronos glTF validator."""
 
+import itertools
 import json
 import struct
 from types import SimpleNamespace
@@ -580,6 +581,10 @@ VARIANTS = {  # name: (what, count, options)
     "shapes-lods-all-quantize": ("shape", 2, GlbOptions(lod="all", compress="quantize")),
     "humans3-lod2-meshopt": ("human", 3, GlbOptions(lod=2, compress="meshopt")),
     "human-lod1-draco": ("human", 1, GlbOptions(lod=1, compress="draco")),
+    "human-t-limb": ("human", 1, GlbOptions(bind="t", bone_axes="limb")),
+    "humans3-t-limb-humanoid-meshopt": ("human", 3, GlbOptions(
+        skeleton="humanoid", compress="meshopt", bind="t", bone_axes="limb")),
+    "human-limb-draco": ("human", 1, GlbOptions(bone_axes="limb", compress="draco")),
 }
 for _compress in ("quantize", "meshopt", "draco"):
     VARIANTS[f"human-{_compress}"] = ("human", 1, GlbOptions(compress=_compress))
@@ -915,7 +920,8 @@ def test_a_crowd_of_64_has_no_contact(template, tiny_shapes, tiny_poses, layout)
 
 def test_bad_options_are_clear_errors():
     for name, value in (("influences", 6), ("skeleton", "mixamo"), ("layout", "circle"),
-                        ("compress", "zip"), ("lod", 4), ("lod", True)):
+                        ("compress", "zip"), ("lod", 4), ("lod", True), ("bind", "x"),
+                        ("bone_axes", "local")):
         with pytest.raises(ValueError, match=name):
             GlbOptions(**{name: value})
 
@@ -926,7 +932,8 @@ def scene_box(template, bodies, name: str) -> np.ndarray:
     """The (2, 3) box of a variant's bodies as placed and posed, from the plain file's engine
     skinning (humans) or node transforms (shapes)."""
     what, count, options = VARIANTS[name]
-    plain = GlbOptions(options.influences, options.skeleton, options.layout, lod=options.lod)
+    plain = GlbOptions(options.influences, options.skeleton, options.layout, lod=options.lod,
+                       bind=options.bind)
     encode = encode_humans if what == "human" else encode_shapes
     gltf, binary = read_glb(encode(template, bodies[:count], plain))
     points = []
@@ -977,8 +984,12 @@ def test_sample_options_reach_the_file(client):
     assert "JOINTS_1" not in attributes
     names = [gltf["nodes"][j]["name"] for j in gltf["skins"][1]["joints"]]
     assert names[0] == "h1_Hips" and len(names) == len(HUMANOID_BONES)
+    response = client.post("/v1/sample", json={"seed": 3, "bind": "t", "bone_axes": "limb"})
+    assert response.status_code == 200, response.text
+    gltf, _ = read_glb(response.content)
+    assert all("rotation" in gltf["nodes"][j] for j in gltf["skins"][0]["joints"])
     for field, value in (("influences", 6), ("skeleton", "x"), ("layout", "ring"),
-                         ("compress", "zip")):
+                         ("compress", "zip"), ("bind", "T"), ("bone_axes", "bone")):
         response = client.post("/v1/sample", json={"seed": 1, field: value})
         assert response.status_code == 422, (field, response.text)
 
@@ -1174,3 +1185,75 @@ def test_lod_reaches_the_file_through_the_service(client):
         "what": "shape", "start": {"seed": 1}, "end": {"seed": 2}, "format": "glb",
         "lod": "all"})
     assert response.status_code == 422, response.text
+
+
+# ---- bind pose and bone frames --------------------------------------------------------------
+
+def joint_positions(gltf: dict, mesh_node: int) -> np.ndarray:
+    """(n, 3) world positions of a human's joints as the file poses them."""
+    matrices = global_matrices(gltf)
+    return np.stack([matrices[j][:3, 3] for j in gltf["skins"][gltf["nodes"][mesh_node]["skin"]]
+                     ["joints"]])
+
+
+def bind_matrices(gltf: dict, binary: bytes, mesh_node: int) -> np.ndarray:
+    """(n, 4, 4) bind matrices of a human's joints: the inverses of its inverse bind matrices."""
+    skin = gltf["skins"][gltf["nodes"][mesh_node]["skin"]]
+    inverse = accessor_array(gltf, binary, skin["inverseBindMatrices"]).reshape(-1, 4, 4)
+    return np.linalg.inv(inverse.transpose(0, 2, 1).astype(np.float64))
+
+
+@pytest.mark.parametrize("skeleton", ["full", "humanoid"])
+def test_a_t_bind_has_the_arms_horizontal_and_the_same_pose(template, bodies, skeleton):
+    """bind=t: the mesh is bound with both upper arms and forearms horizontal, straight out; the
+    file's joints stand where the rest-bound file's stand; its surface stays near the other's
+    (skinning the T-posed body again is not the same blend: 1 mm mean, a few cm at most in the
+    armpits)."""
+    position = template.skin(4, skeleton).canonical  # of each canonical joint among the bones
+    rest_bound, rest_binary = read_glb(encode_humans(template, bodies[:1],
+                                                     GlbOptions(skeleton=skeleton)))
+    gltf, binary = read_glb(encode_humans(template, bodies[:1],
+                                          GlbOptions(skeleton=skeleton, bind="t")))
+    (node,) = human_mesh_nodes(gltf)
+    heads = bind_matrices(gltf, binary, node)[:, :3, 3]
+    for side in "LR":
+        arm = [position[CANONICAL_JOINTS.index(bone + side)]
+               for bone in ("upperarm01.", "lowerarm01.", "wrist.")]
+        for start, end in itertools.pairwise(arm):
+            direction = heads[end] - heads[start]
+            elevation = np.degrees(np.arcsin(abs(direction[1]) / np.linalg.norm(direction)))
+            assert elevation < 5.0, (side, elevation)
+            assert np.sign(direction[0]) == (1 if side == "L" else -1)
+    joints, reference = joint_positions(gltf, node), joint_positions(rest_bound, node)
+    assert np.abs((joints - joints[0]) - (reference - reference[0])).max() < 1e-5
+    surface = engine_skinning(gltf, binary, node)[:VERTICES]
+    expected = engine_skinning(rest_bound, rest_binary, node)[:VERTICES]
+    distance = np.linalg.norm(surface - expected - (joints[0] - reference[0]), axis=1)
+    assert distance.mean() < 1e-3 and distance.max() < 0.05, (distance.mean(), distance.max())
+
+
+@pytest.mark.parametrize("options", [GlbOptions(bone_axes="limb"),
+                                     GlbOptions(bone_axes="limb", bind="t", skeleton="humanoid")])
+def test_limb_bones_point_at_their_children_and_skin_the_same(template, bodies, options):
+    """bone_axes=limb: each joint's +Y points from its head to its child's (the mean of its
+    children's) within 1 degree, posed and bound; the engine's skinned body is the
+    world-aligned file's."""
+    world_axes = GlbOptions(options.influences, options.skeleton, bind=options.bind)
+    reference, reference_binary = read_glb(encode_humans(template, bodies[:2], world_axes))
+    gltf, binary = read_glb(encode_humans(template, bodies[:2], options))
+    matrices = global_matrices(gltf)
+    for node in human_mesh_nodes(gltf):
+        joints = gltf["skins"][gltf["nodes"][node]["skin"]]["joints"]
+        binds = bind_matrices(gltf, binary, node)
+        for frames in (np.stack([matrices[j] for j in joints]), binds):
+            for k, joint in enumerate(joints):
+                children = [joints.index(c) for c in gltf["nodes"][joint].get("children", [])]
+                if not children:
+                    continue
+                along = frames[children, :3, 3].mean(0) - frames[k, :3, 3]
+                if np.linalg.norm(along) < 1e-6:
+                    continue
+                cosine = frames[k, :3, 1] @ along / np.linalg.norm(along)
+                assert np.degrees(np.arccos(min(cosine, 1.0))) < 1.0, gltf["nodes"][joint]["name"]
+        expected = engine_skinning(reference, reference_binary, node)
+        assert np.abs(engine_skinning(gltf, binary, node) - expected).max() < 1e-5

@@ -21,6 +21,7 @@ The parts, each importing only those above it:
 - `template`: the template, its vertex order and skins, the options, one body's input;
 - `lod`: the levels of detail, simplified once per template;
 - `posing`: normals, the skeleton's pose, footprints and layout of several bodies;
+- `bind`: the T-pose bind and the limb-aligned bone frames;
 - `compression`: a body's primitive, plain, quantized, meshopt or Draco;
 - `encoders`: `encode_humans`, `encode_shapes`, `encode_morph_sequence`.
 """

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.rig import CANONICAL_JOINTS
+from service.gltf.bind import gltf_quats, inverse_bind_matrices, limb_frames, limb_nodes, t_bind
 from service.gltf.compression import _Primitives
 from service.gltf.container import (
     _ARRAY_BUFFER,
@@ -62,10 +63,12 @@ def _stack(bodies: list[HumanGeometry], name: str, shape: tuple,
     return np.stack([_check(array, shape, what) for array in arrays])
 
 
-def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod):
-    """For the whole batch: glTF-axes rest vertices (B, U, 3) of the level's kept rows, heads
-    (B, J, 3), per-exported-bone quaternions (B, bones, 4), and the posed bodies' footprints
-    (B, 4) and lowest y (B,) over the level's vertices.
+def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod,
+           bind: str = "a"):
+    """For the whole batch: glTF-axes bind vertices (B, U, 3) of the level's kept rows, bind
+    heads (B, J, 3), per-exported-bone quaternions (B, bones, 4) from the bind pose, and the
+    posed bodies' footprints (B, 4) and lowest y (B,) over the level's vertices. The bind pose
+    is the rest (`a`) or the T-pose (`t`, `service.gltf.bind.t_bind`).
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
@@ -80,7 +83,11 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: 
         quats[np.ix_(with_pose, skin.canonical)] = quats_to_gltf(poses)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
-    footprints, lowest = posed_footprints(lod.skin_matrix(skin), rest,
+    weights = lod.skin_matrix(skin)
+    if bind == "t":
+        rest, heads, rotations = t_bind(template, weights, rest, heads, rotations)
+        quats[:, skin.canonical] = gltf_quats(rotations)
+    footprints, lowest = posed_footprints(weights, rest,
                                           bone_transforms(template, heads, rotations))
     return rest, heads, quats, footprints, lowest
 
@@ -102,14 +109,23 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
     lods = levels(template, options.lod)
-    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0])
+    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0],
+                                                    options.bind)
     offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
     # the skeletons' numbers for the whole batch at once, one conversion to lists each
     bone_heads = heads[:, skin.bones]
-    translations = bone_heads - bone_heads[:, np.maximum(skin.parents, 0)]
-    translations[:, skin.root] = bone_heads[:, skin.root]
-    translations, rotations = _tuples(translations), _tuples(quats[:, skin.canonical])
+    frames = None
+    if options.bone_axes == "limb":
+        frames = limb_frames(bone_heads, skin.parents, skin.children)
+        translations, quats = limb_nodes(frames, bone_heads, quats, skin.parents)
+        rotated = list(range(len(skin.bones)))
+    else:
+        translations = bone_heads - bone_heads[:, np.maximum(skin.parents, 0)]
+        translations[:, skin.root] = bone_heads[:, skin.root]
+        rotated = skin.canonical.tolist()
+    translations, rotations = _tuples(translations), _tuples(quats[:, rotated])
+    always_rotated = options.bind != "a" or options.bone_axes != "world"
     builder = _Builder(meshopt=options.compress == "meshopt")
     writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
                            options.compress, skin) for lod in lods]
@@ -124,15 +140,16 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
         if headings[i]:
             holder["rotation"] = heading_quaternion(headings[i])
         nodes.append(holder)
-        nodes += _skeleton_nodes(skin, rig, translations[i],
-                                 None if body.pose_quats is None else rotations[i])
+        posed = always_rotated or body.pose_quats is not None
+        nodes += _skeleton_nodes(rig, translations[i], rotated, rotations[i] if posed else None)
         level_nodes = []
         for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
                                                           strict=True):
             primitive, dequantize = writer.add(level_rest[i], level_normals[i])
             skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
-                          "inverseBindMatrices": builder.accessor(
-                              _inverse_binds(bone_heads[i], dequantize)),
+                          "inverseBindMatrices": builder.accessor(_inverse_binds(
+                              bone_heads[i], None if frames is None else frames[i],
+                              dequantize)),
                           "extras": {"humanoid_bones": rig.humanoid, "weights": skin.fit}})
             name = _level_name(f"human_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
@@ -216,24 +233,26 @@ def _body_rig(skin: Skin, prefix: str, holder: int) -> _BodyRig:
     return skin.body_rigs[key]
 
 
-def _skeleton_nodes(skin: Skin, rig: _BodyRig, translations: list, rotations: list | None
-                    ) -> list[dict]:
-    """One body's bone nodes; `rotations` are the canonical joints' (None: the rest pose)."""
+def _skeleton_nodes(rig: _BodyRig, translations: list, rotated: list[int],
+                    rotations: list | None) -> list[dict]:
+    """One body's bone nodes; `rotations` are those of the bones at positions `rotated` (None:
+    no node turns)."""
     nodes = [{"name": name, "translation": translation}
              for name, translation in zip(rig.names, translations, strict=True)]
     if rotations is not None:
-        for j, rotation in zip(skin.canonical.tolist(), rotations, strict=True):
+        for j, rotation in zip(rotated, rotations, strict=True):
             nodes[j]["rotation"] = rotation
     for j, children in rig.children:
         nodes[j]["children"] = children
     return nodes
 
 
-def _inverse_binds(heads: np.ndarray, dequantize: np.ndarray | None) -> np.ndarray:
-    """(bones, 16) float32 column-major inverse bind matrices of bones at rest `heads`: a
-    translation by -head, after the dequantization of quantized positions if any."""
-    inverse_bind = np.tile(np.eye(4, dtype=np.float64), (len(heads), 1, 1))
-    inverse_bind[:, :3, 3] = -heads
+def _inverse_binds(heads: np.ndarray, frames: np.ndarray | None,
+                   dequantize: np.ndarray | None) -> np.ndarray:
+    """(bones, 16) float32 column-major inverse bind matrices of bones at bind `heads` with
+    bind `frames` (None: the world's axes, a translation by -head), after the dequantization
+    of quantized positions if any."""
+    inverse_bind = inverse_bind_matrices(heads, frames)
     if dequantize is not None:  # quantized positions: the skin applies their dequantization
         inverse_bind = inverse_bind @ dequantize
     return inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns

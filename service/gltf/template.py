@@ -33,6 +33,12 @@ COMPRESSIONS = ("none", "quantize", "meshopt", "draco")
 LODS = (0, 1, 2, 3, "all")
 
 
+BINDS = ("a", "t")
+
+
+BONE_AXES = ("world", "limb")
+
+
 ANNY_TO_GLTF = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float32)
 
 
@@ -44,17 +50,23 @@ class GlbOptions:
     bodies' seeds), compression (`none`, `quantize`:
     KHR_mesh_quantization, `meshopt`: quantized plus EXT_meshopt_compression, `draco`:
     KHR_draco_mesh_compression), level of detail (`lod` 0 to 3: 100, 50, 23 and 10% of the
-    triangles, `service.gltf.lod`; `all`: every level in one file, linked by MSFT_lod)."""
+    triangles, `service.gltf.lod`; `all`: every level in one file, linked by MSFT_lod), the
+    bind pose of rigged files (`a`: Anny's rest, arms 48 degrees down; `t`: arms horizontal,
+    forearms and knees straight) and their bone frames (`world`: the world's axes; `limb`: each
+    bone's +Y along its limb), `service.gltf.bind`."""
 
     influences: int = 4  # what three.js and most engines read; 8 on request
     skeleton: str = "full"
     layout: str = "row"
     compress: str = "none"
     lod: int | str = 0
+    bind: str = "a"
+    bone_axes: str = "world"
 
     def __post_init__(self):
         for name, allowed in (("influences", INFLUENCES), ("skeleton", SKELETONS),
-                              ("layout", LAYOUTS), ("compress", COMPRESSIONS), ("lod", LODS)):
+                              ("layout", LAYOUTS), ("compress", COMPRESSIONS), ("lod", LODS),
+                              ("bind", BINDS), ("bone_axes", BONE_AXES)):
             value = getattr(self, name)
             if value not in allowed or isinstance(value, bool):  # to Python, True == 1
                 raise ValueError(f"{name} must be one of {list(allowed)}, "

@@ -40,7 +40,7 @@ def sample_job(body: SampleRequest, fmt: str) -> SampleJob:
                      categories=None if names is None else tuple(names),
                      body=body_request(body),
                      options=GlbOptions(body.influences, body.skeleton, body.layout,
-                                        body.compress, body.lod))
+                                        body.compress, body.lod, body.bind, body.bone_axes))
 
 
 @router.post("/v1/sample", responses=RESPONSES, response_class=Response,
