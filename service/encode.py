@@ -44,4 +44,5 @@ def samples_document(model_id: str, seeds: list[int | None], latents: dict[str, 
 
 
 GLB_TYPE, JSON_TYPE = "model/gltf-binary", "application/json"
+VRM_TYPE = "model/vrm"  # not registered; what VRM tools send (a VRM is a GLB)
 

@@ -1,6 +1,7 @@
 """The output formats, one registry: each format's media type, download name and encoders.
-Adding a format (VRM, say) is one more `OutputFormat` in `FORMATS`; the request schemas, content
-negotiation, /v1/sample, /v1/interpolate and /v1/reconstruct read them from here.
+Adding a format is one more `OutputFormat` in `FORMATS`; the request schemas, content
+negotiation, /v1/sample, /v1/interpolate and /v1/reconstruct read them from here, and a format's
+`check` refuses, before any work, what it cannot hold (a VRM is one avatar).
 
 Encoders get the network outputs already checked finite (service/generate.py) and return bytes.
 A pose reconstruction (no body) is JSON whatever the format.
@@ -13,12 +14,14 @@ from dataclasses import dataclass, field
 import orjson
 import torch
 
+from model.errors import DomainError
 from model.humans import HumanModel, Poses, Shapes
 from service.checks import require_finite
 from service.encode import (
     GLB_TYPE,
     JSON_OPTIONS,
     JSON_TYPE,
+    VRM_TYPE,
     measurement_dicts,
     pose_dicts,
     samples_document,
@@ -31,6 +34,7 @@ from service.gltf import (
     encode_morph_sequence,
     encode_shapes,
 )
+from service.gltf.vrm import encode_vrm
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,8 @@ class OutputFormat:
     samples: Callable[[HumanModel, GlbTemplate, Samples], bytes]
     sequence: Callable[[HumanModel, GlbTemplate, Sequence], bytes]
     reconstruction: Callable[[HumanModel, GlbTemplate, Reconstruction], bytes]
+    # (route, what, count) -> None, or raises DomainError for what the format cannot hold
+    check: Callable[[str, str, int], None] | None = None
 
     def output(self, body: bytes, name: str) -> Output:
         filename = None if self.extension is None else name + self.extension
@@ -128,6 +134,31 @@ def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction
     geometry[0].extras.update({**extras, **job.placement,
                                "phenotype": humans.phenotypes(job.shapes)[0]})
     return encode_humans(glb, geometry)  # rigged as a sampled human; at rest when unposed
+
+
+# ---- VRM ----------------------------------------------------------------------------------
+
+def vrm_check(route: str, what: str, count: int) -> None:
+    """A VRM file is one avatar: a human or shape of /v1/sample, count 1, or a reconstruction."""
+    if route == "interpolate" or what == "pose" or count != 1:
+        raise DomainError("format vrm holds one avatar: what=human or shape with count 1 on "
+                          "/v1/sample, or a /v1/reconstruct body; use glb for the rest.",
+                          "unsupported_format")
+
+
+def vrm_samples(humans: HumanModel, glb: GlbTemplate, job: Samples) -> bytes:
+    (body,) = human_geometries(job.shapes, None, job.seeds)
+    return encode_vrm(glb, body, f"DSPP {job.what} {job.seeds[0]}", job.options)
+
+
+def vrm_sequence(humans: HumanModel, glb: GlbTemplate, job: Sequence) -> bytes:
+    vrm_check("interpolate", job.what, len(job.frames))  # raises: the route checks first
+
+
+def vrm_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction) -> bytes:
+    (body,) = human_geometries(job.shapes, None, [None])
+    body.extras.update({"method": job.method, "phenotype": humans.phenotypes(job.shapes)[0]})
+    return encode_vrm(glb, body, "DSPP reconstruction")
 
 
 # ---- JSON ---------------------------------------------------------------------------------
@@ -194,8 +225,17 @@ def json_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstructio
 FORMATS: dict[str, OutputFormat] = {
     "glb": OutputFormat(GLB_TYPE, ".glb", glb_samples, glb_sequence, glb_reconstruction),
     "json": OutputFormat(JSON_TYPE, None, json_samples, json_sequence, json_reconstruction),
+    "vrm": OutputFormat(VRM_TYPE, ".vrm", vrm_samples, vrm_sequence, vrm_reconstruction,
+                        vrm_check),
 }
 JSON = FORMATS["json"]
+
+
+def check_format(fmt: str, route: str, what: str, count: int) -> None:
+    """DomainError if format `fmt` cannot hold what the request asks (before any work)."""
+    check = FORMATS[fmt].check
+    if check is not None:
+        check(route, what, count)
 
 
 def choose_format(requested: str | None, accept: str | None, default: str) -> str | None:

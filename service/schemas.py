@@ -117,7 +117,8 @@ class SampleRequest(Strict):
     seed: Seed | None = Field(None, description="sample i uses seed + i; random when absent")
     truncation: float = Field(1.0, gt=0.0, le=4.0, description="scale of z ~ N(0, I)")
     format: Format | None = Field(None, description="default: glb, or json for poses; "
-                                  "without it the Accept header decides")
+                                  "without it the Accept header decides; vrm: one VRM 1.0 "
+                                  "avatar (what=human or shape, count 1), T-pose, no pose")
     with_body: bool = Field(False, description="pose only: also return the mean body in the "
                             "sampled pose")
     pose_category: PoseCategory = None

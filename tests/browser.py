@@ -28,8 +28,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / ".cache" / "three"
-PACKAGE = "three@0.170"
-VIEWER = ROOT / "tools" / "glb_viewer.html"
+PACKAGES = ("three@0.170", "@pixiv/three-vrm@3.5.5")
+VIEWERS = (ROOT / "tools" / "glb_viewer.html", ROOT / "tools" / "vrm_viewer.html")
 
 
 def _unavailable(reason: str):
@@ -47,14 +47,15 @@ def chromium() -> str:
 
 def three_modules() -> Path:
     modules = CACHE / "node_modules"
-    if (modules / "three" / "package.json").exists():
+    installed = [modules / "three" / "package.json", modules / "@pixiv/three-vrm/package.json"]
+    if all(path.exists() for path in installed):
         return modules
     if shutil.which("npm") is None:
         _unavailable("npm is not installed")
     CACHE.mkdir(parents=True, exist_ok=True)
     result = subprocess.run(["npm", "install", "--prefix", str(CACHE), "--no-audit", "--no-fund",
-                             PACKAGE], check=False, capture_output=True, text=True, timeout=300)
-    if result.returncode != 0 or not (modules / "three" / "package.json").exists():
+                             *PACKAGES], check=False, capture_output=True, text=True, timeout=300)
+    if result.returncode != 0 or not all(path.exists() for path in installed):
         _unavailable(f"npm install failed: {result.stderr.strip()[-500:]}")
     return modules
 
@@ -116,18 +117,29 @@ class Viewer:
              seconds: float = 60.0) -> dict:
         """three.js's report on a GLB: {"min", "max" (skinned box), "meshes", "skinned",
         "vertices", "uvs", "bones"}; raises on a loader error."""
+        return self._open("glb_viewer.html", data, name,
+                          "&tex=checker" if checker else "", seconds)
+
+    def load_vrm(self, data: bytes, name: str = "avatar.vrm", seconds: float = 60.0) -> dict:
+        """three-vrm's report on a VRM: {"version", "name", "license", "found" and "missing"
+        (required) humanoid bones, "joints" (world positions of the arms', hips' and head's),
+        "min", "max"}; raises on a loader error."""
+        return self._open("vrm_viewer.html", data, name, "", seconds)
+
+    def _open(self, viewer_page: str, data: bytes, name: str, query: str, seconds: float
+              ) -> dict:
         (self.folder / name).write_bytes(data)
-        query = f"f={name}" + ("&tex=checker" if checker else "")
-        self.page.call("Page.navigate", url=f"http://127.0.0.1:{self.port}/glb_viewer.html?{query}")
+        self.page.call("Page.navigate",
+                       url=f"http://127.0.0.1:{self.port}/{viewer_page}?f={name}{query}")
         deadline = time.time() + seconds
         while time.time() < deadline:
             title = self.page.title()
             if title.startswith("done "):
                 return json.loads(title[5:])
             if title.startswith("error "):
-                raise AssertionError(f"three.js could not load {name}: {title[6:]}")
+                raise AssertionError(f"{viewer_page} could not load {name}: {title[6:]}")
             time.sleep(0.1)
-        raise AssertionError(f"three.js did not finish loading {name} in {seconds} s")
+        raise AssertionError(f"{viewer_page} did not finish loading {name} in {seconds} s")
 
     def screenshot(self, path: Path) -> None:
         self.page.screenshot(path)
@@ -191,7 +203,8 @@ def viewer():
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "site"
         folder.mkdir()
-        shutil.copy(VIEWER, folder / "glb_viewer.html")
+        for viewer_page in VIEWERS:
+            shutil.copy(viewer_page, folder / viewer_page.name)
         (folder / "node_modules").symlink_to(modules)
         server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
                                                  partial(_Quiet, directory=str(folder)))

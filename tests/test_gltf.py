@@ -45,6 +45,7 @@ from service.gltf import (
 )
 from service.gltf.lod import TRIANGLE_SHARES, levels
 from service.gltf.posing import _footprint
+from service.gltf.vrm import encode_vrm, vrm_bone
 
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
 from helpers import lod_surface_error_mm, posed_lowest_y, truncation_error_mm
@@ -1000,16 +1001,20 @@ def test_topology_has_the_humanoid_map(client):
     assert len(rows) == len(HUMANOID_BONES)
 
 
-@pytest.mark.parametrize("what", ["shape", "human"])
+@pytest.mark.parametrize("what", ["shape", "human", "human-t", "human-vrm"])
 def test_template_index_round_trip_through_reconstruct(client, what):
-    """A GLB from /v1/sample, posted back, reconstructs its rest body in template order."""
+    """A GLB from /v1/sample, posted back, reconstructs its rest body in template order: its
+    bind-pose body by the template path, or, bound in a T-pose (bind=t, VRM), by the fit."""
     shape = client.post("/v1/sample", json={"what": "shape", "seed": 21, "format": "json"})
     rest = np.array(shape.json()["samples"][0]["vertices"])
-    glb = client.post("/v1/sample", json={"what": what, "seed": 21}).content
+    request = {"what": what.split("-")[0], "seed": 21}
+    request.update({"human-t": {"bind": "t"}, "human-vrm": {"format": "vrm"}}.get(what, {}))
+    glb = client.post("/v1/sample", json=request).content
     response = client.post("/v1/reconstruct",
                            files={"file": ("body.glb", glb, "model/gltf-binary")})
     assert response.status_code == 200, response.text
     result = response.json()
+    assert result["method"] == ("template" if what in ("shape", "human") else "fit")
     assert result["error"]["mean_mm"] < 5.0
     # The reconstruction is the rest body in template order (the file stands it on the ground
     # and the reader moves it back into the rest frame, up to a few cm: compare shapes).
@@ -1257,3 +1262,93 @@ def test_limb_bones_point_at_their_children_and_skin_the_same(template, bodies, 
                 assert np.degrees(np.arccos(min(cosine, 1.0))) < 1.0, gltf["nodes"][joint]["name"]
         expected = engine_skinning(reference, reference_binary, node)
         assert np.abs(engine_skinning(gltf, binary, node) - expected).max() < 1e-5
+
+
+# ---- VRM ------------------------------------------------------------------------------------
+
+REQUIRED_VRM_BONES = ["hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot",
+                      "rightUpperLeg", "rightLowerLeg", "rightFoot", "leftUpperArm",
+                      "leftLowerArm", "leftHand", "rightUpperArm", "rightLowerArm", "rightHand"]
+
+
+def test_vrm_bone_names():
+    assert vrm_bone("Hips") == "hips" and vrm_bone("LeftUpperArm") == "leftUpperArm"
+    assert vrm_bone("LeftThumbProximal") == "leftThumbMetacarpal"
+    assert vrm_bone("RightThumbIntermediate") == "rightThumbProximal"
+    assert vrm_bone("RightThumbDistal") == "rightThumbDistal"
+    assert vrm_bone("LeftIndexIntermediate") == "leftIndexIntermediate"
+
+
+@pytest.mark.parametrize("skeleton", ["full", "humanoid"])
+def test_a_vrm_is_one_t_posed_avatar_with_its_humanoid_bones(template, bodies, skeleton):
+    """VRMC_vrm 1.0 names a node for every humanoid bone (the required ones among them), meta
+    carries the licence; the skeleton rests in the T-pose it is bound in (no joint turns) and the
+    arms are horizontal; the body stands on y = 0."""
+    gltf, binary = read_glb(encode_vrm(template, bodies[0], "test", GlbOptions(
+        skeleton=skeleton)))
+    assert "VRMC_vrm" in gltf["extensionsUsed"]
+    vrm = gltf["extensions"]["VRMC_vrm"]
+    assert vrm["specVersion"] == "1.0"
+    assert vrm["meta"]["licenseUrl"] == "https://vrm.dev/licenses/1.0/"
+    assert vrm["meta"]["name"] == "test" and vrm["meta"]["authors"]
+    bones = vrm["humanoid"]["humanBones"]
+    assert set(REQUIRED_VRM_BONES) <= set(bones) and len(bones) == len(HUMANOID_BONES)
+    (node,) = human_mesh_nodes(gltf)
+    joints = gltf["skins"][0]["joints"]
+    assert {bone["node"] for bone in bones.values()} <= set(joints)
+    for joint in joints:
+        assert np.allclose(gltf["nodes"][joint].get("rotation", [0, 0, 0, 1]), [0, 0, 0, 1],
+                           atol=1e-6)
+    matrices = global_matrices(gltf)
+    for side in ("left", "right"):
+        arm = [matrices[bones[f"{side}{bone}"]["node"]][:3, 3]
+               for bone in ("UpperArm", "LowerArm", "Hand")]
+        assert abs(arm[2][1] - arm[0][1]) < 1e-4 and abs(arm[2][0]) > abs(arm[0][0]) + 0.3
+    assert abs(engine_skinning(gltf, binary, node)[:, 1].min()) < 1e-5
+
+
+def test_vrm_through_the_service(client):
+    for body, accept in (({"seed": 4, "format": "vrm"}, None),
+                         ({"what": "shape", "seed": 4}, "model/vrm")):
+        response = client.post("/v1/sample", json=body, headers={"Accept": accept or "*/*"})
+        assert response.status_code == 200, response.text
+        assert response.headers["content-type"] == "model/vrm"
+        assert ".vrm" in response.headers["content-disposition"]
+        gltf, _ = read_glb(response.content)
+        name = gltf["extensions"]["VRMC_vrm"]["meta"]["name"]
+        assert name == f"DSPP {body.get('what', 'human')} 4"
+    for body in ({"seed": 4, "count": 2, "format": "vrm"},
+                 {"what": "pose", "seed": 4, "format": "vrm"}):
+        response = client.post("/v1/sample", json=body)
+        assert response.status_code == 422, response.text
+        assert response.json()["error"]["code"] == "unsupported_format"
+    response = client.post("/v1/interpolate", json={"start": {"seed": 1}, "end": {"seed": 2},
+                                                    "format": "vrm"})
+    assert response.status_code == 422 and response.json()["error"]["code"] == "unsupported_format"
+    shape = client.post("/v1/sample", json={"what": "shape", "seed": 8, "format": "json"})
+    vertices = shape.json()["samples"][0]["vertices"]
+    response = client.post("/v1/reconstruct?format=vrm", json={"what": "shape",
+                                                               "vertices": vertices})
+    assert response.status_code == 200, response.text
+    assert "VRMC_vrm" in read_glb(response.content)[0]["extensions"]
+
+
+@pytest.mark.slow
+def test_three_vrm_loads_a_vrm_with_every_required_bone(template, bodies):
+    """@pixiv/three-vrm 3.5.5 in headless Chromium reads the file as VRM 1.0 with every
+    required humanoid bone; its arms stand horizontal; the Khronos validator passes it."""
+    from browser import viewer
+
+    data = encode_vrm(template, bodies[1], "three-vrm", GlbOptions(skeleton="humanoid"))
+    report = validate_glb(data)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, \
+        summary(report)
+    with viewer() as page:
+        loaded = page.load_vrm(data)
+    assert loaded["version"] == "1" and loaded["missing"] == [], loaded
+    assert set(REQUIRED_VRM_BONES) <= set(loaded["found"])
+    assert len(loaded["found"]) == len(HUMANOID_BONES)
+    joints = loaded["joints"]
+    for side in ("left", "right"):
+        assert abs(joints[f"{side}Hand"][1] - joints[f"{side}UpperArm"][1]) < 1e-3
+    assert abs(loaded["min"]["y"]) < 1e-4

@@ -6,8 +6,9 @@ Prints the size of one human (seed 7) in every variant, the largest distance of 
 8-influence skins to anny's full weights over the training poses (`--data`: the shape and pose
 data sets; a bundle without re-fitted 4-influence weights gets them fitted here), the closest
 vertices of two bodies of a 64-body crowd in each layout (and in the old 0.8 m row), and, with
-`--images`, writes a checker-textured body and a crowd as rendered by three.js in headless
-Chromium (tests/browser.py: needs `chromium` and npm).
+`--images`, writes a checker-textured body, a crowd and three bodies bound in a T-pose
+(`bind=t`, `bone_axes=limb`, posed) as three.js renders them, and a VRM as @pixiv/three-vrm loads
+it, in headless Chromium (tests/browser.py: needs `chromium` and npm).
 """
 
 import argparse
@@ -28,7 +29,9 @@ from model.skinning import dense_weights, refit_influences, skinning_error_mm, t
 from service.formats import human_geometries
 from service.gltf import COMPRESSIONS, GlbOptions, GlbTemplate, encode_humans, layout_offsets
 from service.gltf.encoders import _poses
+from service.gltf.lod import levels
 from service.gltf.posing import _footprints, quat_matrices
+from service.gltf.vrm import encode_vrm
 
 from helpers import posed_vertices  # from tests/, on sys.path above
 
@@ -44,7 +47,7 @@ def crowd_distance(template: GlbTemplate, crowd, layout: str | None) -> tuple[fl
     """The closest vertices (m) of two different bodies, and how many pairs are under 5 cm;
     layout None is the old placement, 0.8 m apart along X whatever the poses."""
     skin = template.skin(8, "full")
-    rest, heads, quats, _, _ = _poses(template, skin, crowd)
+    rest, heads, quats, _, _ = _poses(template, skin, crowd, levels(template, 0)[0])
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(crowd), -1, 3, 3)
     posed = [posed_vertices(template, rest[i], heads[i], rotations[i], skin.skin_matrix)
@@ -139,7 +142,14 @@ def main() -> int:
             page.load(encode_humans(template, bodies(humans, 0, 16), GlbOptions(
                 layout="grid", compress="meshopt")), "crowd.glb")
             page.screenshot(args.images / "glb_crowd.png")
-        print(f"\nwrote {args.images / 'glb_checker.png'} and {args.images / 'glb_crowd.png'}")
+            page.load(encode_humans(template, bodies(humans, 7, 3), GlbOptions(
+                bind="t", bone_axes="limb")), "bind_t.glb")
+            page.screenshot(args.images / "glb_bind_t.png")
+            (avatar,) = bodies(humans, 7, 1)
+            page.load_vrm(encode_vrm(template, avatar, "DSPP human 7"))
+            page.screenshot(args.images / "vrm_three_vrm.png")
+        print(f"\nwrote glb_checker.png, glb_crowd.png, glb_bind_t.png and vrm_three_vrm.png "
+              f"in {args.images}")
     return 0
 
 

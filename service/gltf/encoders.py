@@ -94,8 +94,16 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: 
 
 def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
                   options: GlbOptions = DEFAULT_OPTIONS) -> bytes:
-    """Posed, rigged humans in one scene, each standing on y = 0, placed by their posed
-    footprints (`options.layout`) so that no two come closer than 5 cm.
+    """The GLB of `human_document`."""
+    builder, gltf = human_document(template, bodies, options)
+    return builder.glb(gltf)
+
+
+def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
+                   options: GlbOptions = DEFAULT_OPTIONS) -> tuple[_Builder, dict]:
+    """Posed, rigged humans in one scene (the builder holding their data, and the glTF JSON),
+    each standing on y = 0, placed by their posed footprints (`options.layout`) so that no two
+    come closer than 5 cm.
 
     Each human is two scene root nodes: its skinned mesh (extras on it) and a `human_i_rig`
     node holding the root of its own skeleton and the body's place (so Blender makes one
@@ -126,6 +134,8 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
         rotated = skin.canonical.tolist()
     translations, rotations = _tuples(translations), _tuples(quats[:, rotated])
     always_rotated = options.bind != "a" or options.bone_axes != "world"
+    # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
+    bind_extras = {"bind": "t"} if options.bind == "t" else {}
     builder = _Builder(meshopt=options.compress == "meshopt")
     writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
                            options.compress, skin) for lod in lods]
@@ -135,6 +145,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
     nodes, meshes, skins, scene = [], [], [], []
     for i, body in enumerate(bodies):
         rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
+        skin_extras = {"humanoid_bones": rig.humanoid, "weights": skin.fit, **bind_extras}
         holder = {"name": f"human_{i}_rig", "translation": placements[i],
                   "children": rig.holder_children}
         if headings[i]:
@@ -150,7 +161,7 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
                           "inverseBindMatrices": builder.accessor(_inverse_binds(
                               bone_heads[i], None if frames is None else frames[i],
                               dequantize)),
-                          "extras": {"humanoid_bones": rig.humanoid, "weights": skin.fit}})
+                          "extras": skin_extras})
             name = _level_name(f"human_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
             nodes.append({"name": name, "mesh": len(meshes) - 1, "skin": len(skins) - 1,
@@ -158,8 +169,8 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
             level_nodes.append(len(nodes) - 1)
         _link_levels(nodes, level_nodes, builder)
         scene += [rig.holder, level_nodes[0]]
-    return builder.glb({"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
-                        "meshes": meshes, "skins": skins, "materials": [_MATERIAL]})
+    return builder, {"scene": 0, "scenes": [{"nodes": scene}], "nodes": nodes,
+                     "meshes": meshes, "skins": skins, "materials": [_MATERIAL]}
 
 
 def _level_name(name: str, lod: Lod, count: int) -> str:

@@ -268,7 +268,7 @@ class GltfReader:
             raise invalid(f"The {self.fmt.upper()} file holds no triangle mesh.")
         template_index = indices[0] if len(parts) == 1 else None
         return MeshFile(self.fmt, np.concatenate(parts), np.concatenate(faces), template_index,
-                        "skinned" in self.notes)
+                        "skinned" in self.notes or "t_bind" in self.notes)
 
     def _room(self, vertices: int, triangles: int) -> tuple[int, int]:
         """The vertices and triangle corners the primitives still read may hold."""
@@ -382,11 +382,15 @@ class GltfReader:
         every joint's world matrix times its inverse bind matrix is the same matrix (the file
         is in its bind pose, as a quantiser or a parent scale may leave it), that matrix
         places the mesh. A posed skeleton with float positions: the positions as stored are
-        the bind pose (the service's own GLBs carry the rest body so). A posed skeleton with
+        the bind pose (the service's own GLBs carry the rest body so, unless their skin's extras
+        say `"bind": "t"`: then the body is posed, and fitted as such). A posed skeleton with
         quantised positions (whose dequantisation lives in the inverse bind matrices): the
         body as an engine shows it, skinned by the file's own skeleton.
         """
         skin = self._item("skins", node.skin)
+        extras = (skin.model_extra or {}).get("extras")
+        if isinstance(extras, dict) and extras.get("bind") == "t":  # the service's bind=t
+            self.notes.append("t_bind")  # the stored body is T-posed: no rest body
         joints = skin.joints
         if max(joints) >= len(world):
             raise invalid("A skin names a joint node the file does not have.")

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from service.checks import check_categories
 from service.errors import ApiError
-from service.formats import Output
+from service.formats import Output, check_format
 from service.generate import InterpolateJob, run_interpolate
 from service.routes.common import output_response, responses, unless_disconnected
 from service.schemas import (
@@ -41,6 +41,7 @@ async def interpolate(body: InterpolateRequest, request: Request,
                        "latents with what=shape or what=pose.")
     names = category_list(body.pose_category)
     check_categories(state.humans, body.what, names)
+    check_format(body.format, "interpolate", body.what, body.steps)
     job = InterpolateJob(body.what, endpoint(body.start), endpoint(body.end), body.steps,
                          body.method, body.format, body.truncation,
                          None if names is None else tuple(names), body.lod)

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from model.conditions import BodyRequest
 from service.checks import check_body, check_categories
 from service.errors import ApiError
-from service.formats import Output, choose_format, media_types
+from service.formats import Output, check_format, choose_format, media_types
 from service.generate import SampleJob
 from service.gltf import GlbOptions
 from service.routes.common import output_response, responses, unless_disconnected
@@ -62,6 +62,7 @@ async def sample(body: SampleRequest, request: Request,
     fmt = choose_format(body.format, request.headers.get("accept"), default)
     if fmt is None:
         raise ApiError(406, "not_acceptable", f"Accept must admit {media_types()}.")
+    check_format(fmt, "sample", body.what, body.count)
     job = sample_job(body, fmt)
     output = await unless_disconnected(request, generate(state, job))
     return output_response(output, request)
