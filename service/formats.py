@@ -83,6 +83,7 @@ class Reconstruction:
     poses: Poses | None = None
     posed_vertices: torch.Tensor | None = None
     fit: dict | None = None
+    options: GlbOptions = field(default_factory=GlbOptions)  # how a GLB or VRM is written
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ def glb_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction
         extras = {"fit_error": job.error, "method": "fit", "fit": job.fit}
     geometry[0].extras.update({**extras, **job.placement,
                                "phenotype": humans.phenotypes(job.shapes)[0]})
-    return encode_humans(glb, geometry)  # rigged as a sampled human; at rest when unposed
+    return encode_humans(glb, geometry, job.options)  # rigged as sampled; at rest if unposed
 
 
 # ---- VRM ----------------------------------------------------------------------------------
@@ -158,7 +159,7 @@ def vrm_sequence(humans: HumanModel, glb: GlbTemplate, job: Sequence) -> bytes:
 def vrm_reconstruction(humans: HumanModel, glb: GlbTemplate, job: Reconstruction) -> bytes:
     (body,) = human_geometries(job.shapes, None, [None])
     body.extras.update({"method": job.method, "phenotype": humans.phenotypes(job.shapes)[0]})
-    return encode_vrm(glb, body, "DSPP reconstruction")
+    return encode_vrm(glb, body, "DSPP reconstruction", job.options)
 
 
 # ---- JSON ---------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from service.checks import require_finite
 from service.encode import JSON_OPTIONS, pose_dicts
 from service.formats import FORMATS, JSON, Output, Reconstruction
 from service.generate import check_outputs
-from service.gltf import GlbTemplate
+from service.gltf import DEFAULT_OPTIONS, GlbOptions, GlbTemplate
 from service.meshes import MeshFile
 from service.metrics import FIT_SECONDS, encode_timer
 
@@ -60,9 +60,10 @@ def check_vertex_count(humans: HumanModel, vertices: np.ndarray) -> None:
 
 
 def reconstruct_mesh(humans: HumanModel, glb: GlbTemplate, mesh: MeshFile, up: str | None,
-                     unit: str | None, fit: str, fmt: str, fit_seconds: float) -> Output:
+                     unit: str | None, fit: str, fmt: str, fit_seconds: float,
+                     options: GlbOptions = DEFAULT_OPTIONS) -> Output:
     """A mesh file: the template path when it is the template, else a fit (of at most
-    `fit_seconds`)."""
+    `fit_seconds`). `options`: how a GLB or VRM answer is written."""
     start = time.perf_counter()
     require_finite("uploaded mesh", mesh.vertices)  # 1e39 in an OBJ is inf as float32
     faces = humans.faces.cpu().numpy()
@@ -83,7 +84,7 @@ def reconstruct_mesh(humans: HumanModel, glb: GlbTemplate, mesh: MeshFile, up: s
     if ordered is not None and not mesh.posed:
         vertices = fitter.to_rest_frame(to_anny_axes(ordered, placement))
         return reconstruct_shape(humans, glb, vertices, fmt, placement, start,
-                                 {"flipped_diagonals": mesh.flipped_diagonals})
+                                 {"flipped_diagonals": mesh.flipped_diagonals}, options)
     try:
         if ordered is not None:  # the template, posed by the file's skeleton
             result = fitter.fit(to_anny_axes(ordered, placement), faces, pose=True,
@@ -95,7 +96,7 @@ def reconstruct_mesh(humans: HumanModel, glb: GlbTemplate, mesh: MeshFile, up: s
         FIT_SECONDS.labels("refused").observe(time.perf_counter() - start)
         raise
     FIT_SECONDS.labels("fitted").observe(result.wall_seconds)
-    return fitted_output(humans, glb, result, placement, fmt, start)
+    return fitted_output(humans, glb, result, placement, fmt, start, options)
 
 
 def placement_fields(placement: Placement | None) -> dict:
@@ -108,7 +109,8 @@ def placement_fields(placement: Placement | None) -> dict:
 @torch.inference_mode()
 def reconstruct_shape(humans: HumanModel, glb: GlbTemplate, vertices: np.ndarray, fmt: str,
                       placement: Placement | None = None, start: float | None = None,
-                      topology: dict | None = None) -> Output:
+                      topology: dict | None = None,
+                      options: GlbOptions = DEFAULT_OPTIONS) -> Output:
     """The template path: the shape encoder, then the decoder. `topology`: how an uploaded
     mesh matched the template (its quads split along the other diagonal)."""
     start = time.perf_counter() if start is None else start
@@ -118,12 +120,13 @@ def reconstruct_shape(humans: HumanModel, glb: GlbTemplate, vertices: np.ndarray
     error = {k: round(float(v[0]), 4) for k, v in errors.items()}
     return reconstruction_output(humans, glb, fmt, Reconstruction(
         "template", shapes, error, {**placement_fields(placement), **(topology or {})},
-        start))
+        start, options=options))
 
 
 @torch.inference_mode()
 def fitted_output(humans: HumanModel, glb: GlbTemplate, result: FitResult,
-                  placement: Placement, fmt: str, start: float) -> Output:
+                  placement: Placement, fmt: str, start: float,
+                  options: GlbOptions = DEFAULT_OPTIONS) -> Output:
     shapes = humans.decode_shapes(result.shape_code)
     poses = None
     if result.pose_code is not None:
@@ -136,7 +139,7 @@ def fitted_output(humans: HumanModel, glb: GlbTemplate, result: FitResult,
            "translation_m": result.translation.round(5)}
     return reconstruction_output(humans, glb, fmt, Reconstruction(
         "fit", shapes, error, placement_fields(placement), start, poses,
-        result.posed_vertices, fit))
+        result.posed_vertices, fit, options))
 
 
 def reconstruction_output(humans: HumanModel, glb: GlbTemplate, fmt: str,

@@ -1352,3 +1352,25 @@ def test_three_vrm_loads_a_vrm_with_every_required_bone(template, bodies):
     for side in ("left", "right"):
         assert abs(joints[f"{side}Hand"][1] - joints[f"{side}UpperArm"][1]) < 1e-3
     assert abs(loaded["min"]["y"]) < 1e-4
+
+
+def test_a_reconstruction_is_rigged_with_the_query_options(client):
+    """format=glb of /v1/reconstruct is the rigged human, written with the GLB options of the
+    query, as /v1/sample writes one; bad options are 422."""
+    shape = client.post("/v1/sample", json={"what": "shape", "seed": 8, "format": "json"})
+    body = {"what": "shape", "vertices": shape.json()["samples"][0]["vertices"]}
+    plain = read_glb(client.post("/v1/reconstruct?format=glb", json=body).content)[0]
+    response = client.post("/v1/reconstruct?format=glb&skeleton=humanoid&influences=8&lod=2"
+                           "&compress=quantize&bind=t&bone_axes=limb", json=body)
+    assert response.status_code == 200, response.text
+    gltf, _ = read_glb(response.content)
+    assert len(gltf["skins"][0]["joints"]) == len(HUMANOID_BONES) < len(plain["skins"][0]["joints"])
+    attributes = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert "JOINTS_1" in attributes and "JOINTS_1" not in plain["meshes"][0]["primitives"][0][
+        "attributes"]
+    assert gltf["meshes"][0]["extras"]["lod"] == 2
+    assert gltf["extensionsRequired"] == ["KHR_mesh_quantization"]
+    assert gltf["skins"][0]["extras"]["bind"] == "t"
+    for query in ("influences=6", "lod=4", "bind=x", "bone_axes=bone", "skeleton=mixamo"):
+        response = client.post(f"/v1/reconstruct?format=glb&{query}", json=body)
+        assert response.status_code == 422, (query, response.text)

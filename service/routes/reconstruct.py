@@ -4,11 +4,12 @@ service/reconstruct.py, the work (the template encoder or the fit)."""
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
 from service.errors import ApiError, validation_api_error
+from service.gltf import GlbOptions
 from service.meshes import MeshLimits, mesh_format, read_mesh
 from service.reconstruct import (  # noqa: F401 (pose_quaternions: tests/test_hardening.py)
     check_vertex_count,
@@ -76,10 +77,29 @@ async def read_input(request: Request, state: ServiceState):
                    "Send application/json or multipart/form-data with a mesh file.")
 
 
+def glb_options(
+    influences: Annotated[Literal["4", "8"], Query(
+        description="GLB/VRM skin influences per vertex, as /v1/sample's")] = "4",
+    skeleton: Annotated[Literal["full", "humanoid"], Query(
+        description="GLB/VRM skeleton, as /v1/sample's")] = "full",
+    compress: Annotated[Literal["none", "quantize", "meshopt", "draco"], Query(
+        description="GLB/VRM compression, as /v1/sample's")] = "none",
+    lod: Annotated[Literal["0", "1", "2", "3", "all"], Query(
+        description="GLB/VRM level of detail, as /v1/sample's")] = "0",
+    bind: Annotated[Literal["a", "t"], Query(
+        description="GLB bind pose, as /v1/sample's (a VRM is bound in t)")] = "a",
+    bone_axes: Annotated[Literal["world", "limb"], Query(
+        description="GLB/VRM bone frames, as /v1/sample's")] = "world",
+) -> GlbOptions:
+    """The GLB options of a reconstruction's rigged answer (query strings: numbers as text)."""
+    return GlbOptions(int(influences), skeleton, "row", compress,
+                      lod if lod == "all" else int(lod), bind, bone_axes)
+
+
 @router.post("/v1/reconstruct", responses=RESPONSES, openapi_extra=REQUEST_BODY,
              response_class=Response)
 async def reconstruct(
-    request: Request, state: ReadyState,
+    request: Request, state: ReadyState, options: Annotated[GlbOptions, Depends(glb_options)],
     format: Annotated[Format, Query()] = "json",
     up: Annotated[Literal["y", "z"] | None, Query(
         description="up axis of an uploaded mesh; detected from the body (its long axis) "
@@ -99,14 +119,16 @@ async def reconstruct(
     the template topology, the surface distance in mm and the time taken). The response says
     the `up` axis and `unit` it used and whether each was detected. JSON vertices (template
     order, Anny axes, metres) and JSON poses (rotations per joint) are encoded directly. A
-    GLB from /v1/sample posted back reconstructs its bind-pose (rest) body."""
+    GLB from /v1/sample posted back reconstructs its bind-pose (rest) body (a T-bound one, by
+    the fit). `format=glb` answers the skinned, rigged human /v1/sample would, in the fitted pose
+    (at rest when none), written with the GLB options of the query; `format=vrm`, the avatar."""
     what, values = await read_input(request, state)
     if what == "mesh":
         output = await run_in_threadpool(reconstruct_mesh, state.humans, state.glb, values, up,
-                                         unit, fit, format, state.settings.fit_seconds)
+                                         unit, fit, format, state.settings.fit_seconds, options)
     elif what == "shape":
         output = await run_in_threadpool(reconstruct_shape, state.humans, state.glb, values,
-                                         format)
+                                         format, options=options)
     else:
         output = await run_in_threadpool(reconstruct_pose, state.humans, values)
     return output_response(output)  # JSON not gzipped (unchanged)
