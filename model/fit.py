@@ -305,7 +305,10 @@ class Fitter:
             posed = self._points(state["x"], state["posed"], None)
         posed_np = posed.numpy().astype(np.float64)
         spread = self.subsets[3].numpy()
-        there = surface_distances(posed_np[spread], vertices, FaceRing(faces, len(vertices)))
+        scan = FaceRing(faces, len(vertices))
+        fitted = posed_np[spread]
+        # the fitted body where the mesh has a hole is no error of the fit
+        there = surface_distances(fitted, vertices, scan)[~scan.over_holes(fitted, vertices)]
         back = surface_distances(points, posed_np, self.ring)
         both = np.concatenate([there, back]) * 1000.0
         typical = float((((code[0] - self.shape_mean) / self.shape_std) ** 2).mean().sqrt())

@@ -55,6 +55,17 @@ class FaceRing:
         self.ring[vertex_of, slot] = order // 3
         self.faces = faces
         self.used = np.flatnonzero(counts)
+        # the vertices on a hole's rim: on an edge of one face only
+        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        unique, uses = np.unique(edges, axis=0, return_counts=True)
+        self.rim = np.zeros(vertex_count, dtype=bool)
+        self.rim[unique[uses == 1].reshape(-1)] = True
+
+    def over_holes(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """(N,) whether each point's nearest vertex of the mesh is on a hole's rim: a point of
+        another surface that lies over a hole of this one (a scan's cut-away part)."""
+        _, nearest = cKDTree(vertices[self.used]).query(points)
+        return self.rim[self.used[nearest]]
 
 
 def surface_distances(points: np.ndarray, vertices: np.ndarray, ring: FaceRing,

@@ -156,6 +156,8 @@ def remesh(vertices: np.ndarray, faces: np.ndarray, kind: str, seed: int):
             distance = np.linalg.norm(centres - seed_point, axis=1)
             keep = distance > np.quantile(distance, 0.1)
             mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+        elif step == "dropped":  # the vertices no face uses left out, as a scan has none
+            mesh.remove_unreferenced_vertices()
         elif step != "same":
             raise ValueError(step)
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)

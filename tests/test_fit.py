@@ -20,6 +20,7 @@ from model.errors import FitError
 from model.fit import Fitter
 from model.humans import HumanModel
 from model.placement import detect_placement, to_anny_axes
+from model.surface import FaceRing
 
 from helpers import (
     body,
@@ -117,6 +118,29 @@ def test_the_fit_keeps_its_time_bound(humans, fitter):
     # The bound stops the optimisation; measuring the result comes after it.
     assert time.thread_time() - start < 0.5 + 1.0
     assert result.timed_out and result.seconds < 1.5
+
+
+@pytest.mark.parametrize("seed", [45, 50])
+def test_a_scan_with_a_hole_is_fitted_and_its_hole_is_no_error(humans, fitter, seed):
+    """A rest body with a contiguous 10% of its faces cut away, the unused vertices dropped and
+    the rest shuffled, at the default bound: the fitted body over the hole is no error of the fit
+    (these two measured 6.2 and 7.7 mm with it counted, 0.6 and 0.9 without)."""
+    truth, surface, _ = body(humans, seed, False)
+    vertices, faces = remesh(surface, humans.faces.numpy(), "cut+dropped+shuffled", seed)
+    assert len(vertices) < len(surface)
+    _, result, rest = fit_file(humans, fitter, to_file(vertices, "y", "m"), faces)
+    assert result.mean_mm < 3.0, result.mean_mm
+    assert shape_error_mm(rest, truth) <= SHAPE_MM
+
+
+def test_points_over_a_hole_are_told_apart():
+    box = trimesh.creation.box()
+    ring = FaceRing(np.asarray(box.faces[2:]), len(box.vertices))  # one side's two faces cut
+    rim = np.unique(box.faces[:2])
+    assert set(np.flatnonzero(ring.rim)) == set(rim.tolist())
+    hole_centre = box.vertices[rim].mean(0)
+    points = np.stack([hole_centre * 1.1, -hole_centre * 1.1])
+    assert ring.over_holes(points, np.asarray(box.vertices)).tolist() == [True, False]
 
 
 @pytest.mark.slow
