@@ -5,6 +5,7 @@ correspondences).
 """
 
 import math
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -55,13 +56,19 @@ class FaceRing:
         self.ring[vertex_of, slot] = order // 3
         self.faces = faces
         self.used = np.flatnonzero(counts)
-        # the vertices on a hole's rim: on an edge of one face only (an edge as one number:
-        # np.unique over rows is ten times slower)
-        edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64), axis=1)
-        keys, uses = np.unique(edges[:, 0] * vertex_count + edges[:, 1], return_counts=True)
+        self.vertex_count = vertex_count
+
+    @cached_property
+    def rim(self) -> np.ndarray:
+        """(V,) the vertices on a hole's rim: on an edge of one face only (an edge as one
+        number: np.unique over rows is ten times slower)."""
+        count = self.vertex_count
+        edges = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64), axis=1)
+        keys, uses = np.unique(edges[:, 0] * count + edges[:, 1], return_counts=True)
         single = keys[uses == 1]
-        self.rim = np.zeros(vertex_count, dtype=bool)
-        self.rim[np.concatenate([single // vertex_count, single % vertex_count])] = True
+        rim = np.zeros(count, dtype=bool)
+        rim[np.concatenate([single // count, single % count])] = True
+        return rim
 
     def over_holes(self, points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
         """(N,) whether each point's nearest vertex of the mesh is on a hole's rim: a point of

@@ -9,7 +9,7 @@ from pydantic_core import PydanticCustomError
 
 from service.errors import ApiError
 from service.formats import FORMATS
-from service.gltf import LODS
+from service.gltf import BINDS, BONE_AXES, LODS
 
 FLOAT32_MAX = 3.4028234663852886e38  # numpy.finfo(numpy.float32).max
 # 2**53 - 1: the largest integer every JSON parser holds exactly (JavaScript's doubles, and the
@@ -143,12 +143,12 @@ class SampleRequest(Strict):
         "of them: a subset of the vertices with new triangles, UV seams and skin kept), or all "
         "(every level in one file: each body's finest mesh node names the coarser ones with "
         "MSFT_lod)")
-    bind: Literal["a", "t"] = Field(
+    bind: Literal[BINDS] = Field(
         "a", description="GLB bind pose of rigged bodies: a (the template's rest, upper arms 48 "
         "degrees below horizontal) or t (upper arms horizontal, forearms and knees straight: "
         "the rest body posed into it and skinned from there); the pose shown is the same in "
         "world space either way")
-    bone_axes: Literal["world", "limb"] = Field(
+    bone_axes: Literal[BONE_AXES] = Field(
         "world", description="GLB bone frames: world (every bone's bind frame the world's "
         "axes) or limb (each bone's +Y from its head towards its child, the mean of its "
         "children where several, +Z forward; bind matrices to match), as Blender's import and "

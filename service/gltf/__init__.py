@@ -39,9 +39,13 @@ from service.gltf.posing import (
 )
 from service.gltf.template import (
     ANNY_TO_GLTF,
+    BINDS,
+    BONE_AXES,
     COMPRESSIONS,
     DEFAULT_OPTIONS,
+    INFLUENCES,
     LODS,
+    SKELETONS,
     TEMPLATE_INDEX,
     GlbOptions,
     GlbTemplate,
@@ -52,7 +56,8 @@ from service.gltf.template import (
 )
 
 __all__ = [
-    "ANNY_TO_GLTF", "COMPRESSIONS", "DEFAULT_OPTIONS", "LODS", "TEMPLATE_INDEX", "GlbOptions",
+    "ANNY_TO_GLTF", "BINDS", "BONE_AXES", "COMPRESSIONS", "DEFAULT_OPTIONS", "INFLUENCES",
+    "LODS", "SKELETONS", "TEMPLATE_INDEX", "GlbOptions",
     "GlbTemplate", "HumanGeometry", "bone_transforms", "build_lods", "encode_humans",
     "encode_morph_sequence", "encode_shapes", "layout_offsets", "place_bodies",
     "posed_footprints", "quat_matrices", "quats_to_gltf", "skin_vertices", "to_gltf_axes",

@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse
 import torch
 
-from model.rig import t_pose
+from model.rig import canonical_transforms, t_pose
 from model.rotations import matrix_to_quat
 from service.gltf.posing import bone_transforms, quat_matrices, skin_vertices
 from service.gltf.template import GlbTemplate
@@ -36,9 +36,10 @@ def t_bind(template: GlbTemplate, weights: scipy.sparse.csr_matrix, rest: np.nda
     t_matrices = t_affine.reshape(*heads.shape[:2], 3, 4)
     t_heads = np.einsum("bjik,bjk->bji", t_matrices[..., :3], heads) + t_matrices[..., 3]
     t_world = t_matrices[:, canonical, :, :3]
-    world = bone_transforms(template, heads, rotations).reshape(t_matrices.shape)[
-        :, canonical, :, :3]
-    turn = world @ t_world.transpose(0, 1, 3, 2)  # (B, C, 3, 3) world turns from the T-pose
+    world, _ = canonical_transforms(torch.from_numpy(heads[:, canonical]),
+                                    torch.from_numpy(np.ascontiguousarray(rotations)),
+                                    template.canonical_parent)
+    turn = world.numpy() @ t_world.transpose(0, 1, 3, 2)  # (B, C, 3, 3) world turns from T
     parents = np.array(template.canonical_parent)
     parent_turn = np.where((parents < 0)[None, :, None, None], np.eye(3),
                            turn[:, np.maximum(parents, 0)])
@@ -97,12 +98,12 @@ def gltf_quats(matrices: np.ndarray) -> np.ndarray:
 
 
 def inverse_bind_matrices(heads: np.ndarray, frames: np.ndarray | None) -> np.ndarray:
-    """(n, 4, 4) inverse bind matrices of bones at bind `heads` (n, 3) with bind `frames`
-    (n, 3, 3; None: the world's axes): the inverse of [F | h], [F^T | -F^T h]."""
-    inverse = np.tile(np.eye(4), (len(heads), 1, 1))
+    """(..., n, 4, 4) inverse bind matrices of bones at bind `heads` (..., n, 3) with bind
+    `frames` (..., n, 3, 3; None: the world's axes): the inverse of [F | h], [F^T | -F^T h]."""
+    inverse = np.broadcast_to(np.eye(4), (*heads.shape[:-1], 4, 4)).copy()
     if frames is None:
-        inverse[:, :3, 3] = -heads
+        inverse[..., :3, 3] = -heads
         return inverse
-    inverse[:, :3, :3] = frames.transpose(0, 2, 1)
-    inverse[:, :3, 3] = -np.einsum("jki,jk->ji", frames, heads)
+    inverse[..., :3, :3] = np.swapaxes(frames, -1, -2)
+    inverse[..., :3, 3] = -np.einsum("...ki,...k->...i", frames, heads)
     return inverse

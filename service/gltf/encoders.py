@@ -64,11 +64,12 @@ def _stack(bodies: list[HumanGeometry], name: str, shape: tuple,
 
 
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod,
-           bind: str = "a"):
+           bind: str = "a", at_bind: bool = False):
     """For the whole batch: glTF-axes bind vertices (B, U, 3) of the level's kept rows, bind
     heads (B, J, 3), per-exported-bone quaternions (B, bones, 4) from the bind pose, and the
     posed bodies' footprints (B, 4) and lowest y (B,) over the level's vertices. The bind pose
-    is the rest (`a`) or the T-pose (`t`, `service.gltf.bind.t_bind`).
+    is the rest (`a`) or the T-pose (`t`, `service.gltf.bind.t_bind`); `at_bind` shows the
+    bodies in it, whatever their poses.
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
@@ -87,6 +88,9 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: 
     if bind == "t":
         rest, heads, rotations = t_bind(template, weights, rest, heads, rotations)
         quats[:, skin.canonical] = gltf_quats(rotations)
+    if at_bind:
+        rotations = np.broadcast_to(np.eye(3), rotations.shape)
+        quats[:] = (0.0, 0.0, 0.0, 1.0)
     footprints, lowest = posed_footprints(weights, rest,
                                           bone_transforms(template, heads, rotations))
     return rest, heads, quats, footprints, lowest
@@ -100,7 +104,8 @@ def encode_humans(template: GlbTemplate, bodies: list[HumanGeometry],
 
 
 def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
-                   options: GlbOptions = DEFAULT_OPTIONS) -> tuple[_Builder, dict]:
+                   options: GlbOptions = DEFAULT_OPTIONS, at_bind: bool = False
+                   ) -> tuple[_Builder, dict]:
     """Posed, rigged humans in one scene (the builder holding their data, and the glTF JSON),
     each standing on y = 0, placed by their posed footprints (`options.layout`) so that no two
     come closer than 5 cm.
@@ -118,7 +123,7 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
     skin = template.skin(options.influences, options.skeleton)
     lods = levels(template, options.lod)
     rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0],
-                                                    options.bind)
+                                                    options.bind, at_bind)
     offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
     # the skeletons' numbers for the whole batch at once, one conversion to lists each
@@ -133,6 +138,7 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         translations[:, skin.root] = bone_heads[:, skin.root]
         rotated = skin.canonical.tolist()
     translations, rotations = _tuples(translations), _tuples(quats[:, rotated])
+    inverse_binds = inverse_bind_matrices(bone_heads, frames)  # (B, bones, 4, 4)
     always_rotated = options.bind != "a" or options.bone_axes != "world"
     # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
     bind_extras = {"bind": "t"} if options.bind == "t" else {}
@@ -158,9 +164,8 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
                                                           strict=True):
             primitive, dequantize = writer.add(level_rest[i], level_normals[i])
             skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
-                          "inverseBindMatrices": builder.accessor(_inverse_binds(
-                              bone_heads[i], None if frames is None else frames[i],
-                              dequantize)),
+                          "inverseBindMatrices": builder.accessor(
+                              _inverse_binds(inverse_binds[i], dequantize)),
                           "extras": skin_extras})
             name = _level_name(f"human_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
@@ -258,12 +263,9 @@ def _skeleton_nodes(rig: _BodyRig, translations: list, rotated: list[int],
     return nodes
 
 
-def _inverse_binds(heads: np.ndarray, frames: np.ndarray | None,
-                   dequantize: np.ndarray | None) -> np.ndarray:
-    """(bones, 16) float32 column-major inverse bind matrices of bones at bind `heads` with
-    bind `frames` (None: the world's axes, a translation by -head), after the dequantization
-    of quantized positions if any."""
-    inverse_bind = inverse_bind_matrices(heads, frames)
+def _inverse_binds(inverse_bind: np.ndarray, dequantize: np.ndarray | None) -> np.ndarray:
+    """(bones, 16) float32 column-major inverse bind matrices: one body's (bones, 4, 4)
+    `inverse_bind_matrices` after the dequantization of quantized positions if any."""
     if dequantize is not None:  # quantized positions: the skin applies their dequantization
         inverse_bind = inverse_bind @ dequantize
     return inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns

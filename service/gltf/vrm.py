@@ -4,11 +4,6 @@ VRM names them, and the licence of a generated body in its meta."""
 
 from dataclasses import replace
 
-import numpy as np
-import torch
-
-from model.rig import t_pose
-from model.rotations import matrix_to_quat
 from service.gltf.encoders import human_document
 from service.gltf.template import DEFAULT_OPTIONS, GlbOptions, GlbTemplate, HumanGeometry
 
@@ -43,21 +38,14 @@ def vrm_bone(unity: str) -> str:
     return unity[0].lower() + unity[1:]
 
 
-def t_pose_quats(template: GlbTemplate, bone_heads: np.ndarray) -> np.ndarray:
-    """(C, 4) canonical-joint quaternions (w, x, y, z, Anny axes) of a body's T-pose."""
-    heads = torch.as_tensor(np.asarray(bone_heads, dtype=np.float64)[template.canonical_bones])
-    return matrix_to_quat(t_pose(heads[None]))[0].numpy()
-
-
 def encode_vrm(template: GlbTemplate, body: HumanGeometry, name: str,
                options: GlbOptions = DEFAULT_OPTIONS) -> bytes:
-    """One human as a VRM 1.0 file: T-pose bind with the skeleton in that pose (a VRM's rest;
+    """One human as a VRM 1.0 file: T-pose bind with the skeleton resting in it (a VRM's rest;
     the body's own pose is not applied), Y-up facing +Z on y = 0, every humanoid bone of the
     skin in `VRMC_vrm.humanoid`. `options` give the influences, skeleton, compression, level of
     detail and bone frames; bind and layout are VRM's."""
-    posed = HumanGeometry(body.rest_vertices, body.bone_heads,
-                          t_pose_quats(template, body.bone_heads), body.extras)
-    builder, gltf = human_document(template, [posed], replace(options, bind="t", layout="row"))
+    builder, gltf = human_document(template, [body], replace(options, bind="t", layout="row"),
+                                   at_bind=True)
     index = {node["name"]: i for i, node in enumerate(gltf["nodes"])}
     rows = gltf["skins"][0]["extras"]["humanoid_bones"]
     gltf["extensions"] = {VRM: {

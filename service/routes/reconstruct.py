@@ -9,7 +9,15 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import TypeAdapter, ValidationError
 
 from service.errors import ApiError, validation_api_error
-from service.gltf import GlbOptions
+from service.gltf import (
+    BINDS,
+    BONE_AXES,
+    COMPRESSIONS,
+    INFLUENCES,
+    LODS,
+    SKELETONS,
+    GlbOptions,
+)
 from service.meshes import MeshLimits, mesh_format, read_mesh
 from service.reconstruct import (  # noqa: F401 (pose_quaternions: tests/test_hardening.py)
     check_vertex_count,
@@ -77,18 +85,23 @@ async def read_input(request: Request, state: ServiceState):
                    "Send application/json or multipart/form-data with a mesh file.")
 
 
+def _text(values: tuple) -> tuple[str, ...]:
+    """Allowed option values as query strings."""
+    return tuple(map(str, values))
+
+
 def glb_options(
-    influences: Annotated[Literal["4", "8"], Query(
+    influences: Annotated[Literal[_text(INFLUENCES)], Query(
         description="GLB/VRM skin influences per vertex, as /v1/sample's")] = "4",
-    skeleton: Annotated[Literal["full", "humanoid"], Query(
+    skeleton: Annotated[Literal[SKELETONS], Query(
         description="GLB/VRM skeleton, as /v1/sample's")] = "full",
-    compress: Annotated[Literal["none", "quantize", "meshopt", "draco"], Query(
+    compress: Annotated[Literal[COMPRESSIONS], Query(
         description="GLB/VRM compression, as /v1/sample's")] = "none",
-    lod: Annotated[Literal["0", "1", "2", "3", "all"], Query(
+    lod: Annotated[Literal[_text(LODS)], Query(
         description="GLB/VRM level of detail, as /v1/sample's")] = "0",
-    bind: Annotated[Literal["a", "t"], Query(
+    bind: Annotated[Literal[BINDS], Query(
         description="GLB bind pose, as /v1/sample's (a VRM is bound in t)")] = "a",
-    bone_axes: Annotated[Literal["world", "limb"], Query(
+    bone_axes: Annotated[Literal[BONE_AXES], Query(
         description="GLB/VRM bone frames, as /v1/sample's")] = "world",
 ) -> GlbOptions:
     """The GLB options of a reconstruction's rigged answer (query strings: numbers as text)."""
