@@ -22,6 +22,7 @@ from pathlib import Path
 import httpx
 import pytest
 import yaml
+from prometheus_client.multiprocess import MultiProcessCollector
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,6 +95,30 @@ def service(tmp: Path, workers: int, bundle: Path,
            "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir), **(extra_env or {})}
     with process([sys.executable, "-m", "service"], log, env) as child:
         yield Service(f"http://127.0.0.1:{port}", metrics_dir, log, child)
+
+
+def worker_values(metrics_dir: Path, kind: str, name: str, **labels: str) -> dict[int, float]:
+    """Per worker pid: the sum of the samples called name with these labels in its own
+    multiprocess file (kind `histogram`, `gauge_max`, ...)."""
+    values = {}
+    for path in metrics_dir.glob(f"{kind}_*.db"):
+        pid = int(path.stem.rsplit("_", 1)[1])
+        for metric in MultiProcessCollector.merge([str(path)], accumulate=True):
+            values[pid] = values.get(pid, 0.0) + sum(
+                s.value for s in metric.samples
+                if s.name == name and labels.items() <= s.labels.items())
+    return values
+
+
+def wait_until_every_worker_loaded(server: Service, workers: int, seconds: float = 240) -> None:
+    """/readyz answers from whichever worker takes the connection, so one 200 says nothing of
+    the others: wait until each worker's own metrics file shows the bundle loaded."""
+    def loaded():
+        assert server.process.poll() is None, server.log.read_text()[-2000:]
+        ready = worker_values(server.metrics_dir, "gauge_max", "dspp_model_info")
+        return len(ready) == workers and all(v == 1 for v in ready.values())
+
+    wait_until(loaded, seconds, f"all {workers} workers loaded", server.log)
 
 
 def prometheus_binary() -> str:

@@ -122,15 +122,14 @@ def test_over_5000_generated_malformed_files_are_read_or_refused():
 
 @pytest.mark.slow
 def test_a_real_service_answers_every_malformed_upload_without_a_5xx_or_a_crash(tmp_path):
-    from servers import ROOT, service, wait_until
+    from servers import ROOT, service, wait_until_every_worker_loaded
 
     rng = random.Random(28)
     uploads = [(name, fmt, data) for name, (data, fmt, _) in NAMED_CASES.items()]
     uploads += [(f"generated {i}", fmt, mutate(fmt, data, rng))
                 for i, (fmt, data) in enumerate(rng.choices(BASES, k=400))]
     with service(tmp_path, 2, ROOT / "checkpoints" / "default") as server:
-        wait_until(lambda: httpx.get(f"{server.url}/readyz", timeout=5).status_code == 200,
-                   180, "ready", server.log)
+        wait_until_every_worker_loaded(server, 2)
         statuses: dict[int, int] = {}
         with httpx.Client(base_url=server.url, timeout=60) as client:
             for name, fmt, data in uploads:

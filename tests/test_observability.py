@@ -5,14 +5,21 @@ import json
 import re
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
-from pathlib import Path
 
 import httpx
 import pytest
-from prometheus_client.multiprocess import MultiProcessCollector
 from prometheus_client.parser import text_string_to_metric_families
 
-from servers import ROOT, prometheus, query, service, wait_until  # from tests/, on sys.path
+# from tests/, on sys.path
+from servers import (
+    ROOT,
+    prometheus,
+    query,
+    service,
+    wait_until,
+    wait_until_every_worker_loaded,
+    worker_values,
+)
 
 BUNDLE = ROOT / "checkpoints" / "default"
 PROMETHEUS_CONFIG = ROOT / "deploy" / "prometheus" / "prometheus.yml"
@@ -20,19 +27,6 @@ DASHBOARD = ROOT / "deploy" / "grafana" / "dashboards" / "dspp.json"
 REQUESTS = "dspp_http_request_duration_seconds_count"
 DESIGN_METRICS = ("dspp_http_request_duration_seconds", "dspp_inference_seconds",
                   "dspp_encode_seconds", "dspp_batch_size", "dspp_model_info")
-
-
-def worker_values(metrics_dir: Path, kind: str, name: str, **labels: str) -> dict[int, float]:
-    """Per worker pid: the sum of the samples called name with these labels in its own
-    multiprocess file (kind `histogram`, `gauge_max`, ...)."""
-    values = {}
-    for path in metrics_dir.glob(f"{kind}_*.db"):
-        pid = int(path.stem.rsplit("_", 1)[1])
-        for metric in MultiProcessCollector.merge([str(path)], accumulate=True):
-            values[pid] = values.get(pid, 0.0) + sum(
-                s.value for s in metric.samples
-                if s.name == name and labels.items() <= s.labels.items())
-    return values
 
 
 def scrape(url: str) -> list:
@@ -51,12 +45,7 @@ def total(url: str, name: str, **labels: str) -> float:
 def two_workers(tmp_path_factory):
     """The service with DSPP_WORKERS=2, once both workers have loaded the bundle."""
     with service(tmp_path_factory.mktemp("two-workers"), workers=2, bundle=BUNDLE) as server:
-        def both_ready():
-            assert server.process.poll() is None, server.log.read_text()
-            ready = worker_values(server.metrics_dir, "gauge_max", "dspp_model_info")
-            return len(ready) == 2 and all(v == 1 for v in ready.values())
-
-        wait_until(both_ready, 240, "both workers loaded", server.log)
+        wait_until_every_worker_loaded(server, 2)
         yield server
 
 
