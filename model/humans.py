@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from model import conditions, plausibility
+from model import conditions, interpenetration, plausibility
 from model.bundle import Bundle
 from model.conditions import DEFAULT_BODY, BodyRequest
 from model.errors import BodyConditionError, CategoryError
@@ -113,6 +113,7 @@ class HumanModel:
         # again (model/plausibility.py); None for bundles saved without the limits.
         self.plausibility = plausibility.bundle_check(bundle)
         self.pose_redraws = plausibility.REDRAWS
+        self.limb_clearing = True  # humans' limbs cleared of their own bodies (clear_of_bodies)
         # The training bodies' conditions that conditioned draws pick from; None for a bundle
         # whose shape prior is unconditioned.
         self.body_conditioned = getattr(self.config, "shape_conditions", 0) > 0
@@ -343,6 +344,41 @@ class HumanModel:
                 return draw(torch.arange(len(seeds)), 0)
             return plausibility.redraw_implausible(draw, implausible, len(seeds),
                                                    self.pose_redraws)
+
+    @cached_property
+    def limb_layout(self) -> interpenetration.PartLayout:
+        """Which template vertices make up the torso, thighs and limbs (`clear_of_bodies`)."""
+        return interpenetration.PartLayout.from_rig(self.rig.to("cpu"))
+
+    @cached_property
+    def canonical_parents(self) -> list[int]:
+        return self.rig.canonical_tree()[0]
+
+    @torch.no_grad()
+    def clear_of_bodies(self, shapes: Shapes, poses: Poses) -> tuple[Poses, torch.Tensor]:
+        """Pose b put on body b, each arm or leg that sinks into that body's torso or thighs
+        turned outward at its shoulder or hip until it clears, inside the learned limits
+        (`model.interpenetration.clear_limbs`); the poses of the other rows keep their bits.
+        Returns the poses (their codes as drawn) and the (B, 4) turns in degrees (left arm,
+        left leg, right arm, right leg). Bundles saved without learned limits, and
+        `limb_clearing` off: as drawn."""
+        turns = torch.zeros(len(poses.quats), len(interpenetration.LIMB_JOINTS))
+        if self.plausibility is None or not self.limb_clearing:
+            return poses, turns
+        check, parents = self.plausibility, self.canonical_parents
+        heads = shapes.bone_heads[:, self.rig.canonical_bones].cpu()
+        profiles = interpenetration.body_profiles(self.limb_layout, heads,
+                                                  shapes.rest_vertices.cpu(), parents)
+        limits = np.stack([check.low.double().numpy(), check.high.double().numpy()])
+        rotations = quat_to_matrix(poses.quats.cpu().double()).numpy()
+        cleared, degrees = interpenetration.clear_limbs(rotations, self.limb_layout, profiles,
+                                                        parents, limits)
+        quats = poses.quats.clone()
+        rows, limbs = np.nonzero(degrees)  # only the turned joints change
+        if len(rows):
+            joints = np.array([self.joints.index(j) for j in interpenetration.LIMB_JOINTS])[limbs]
+            quats[rows, joints] = matrix_to_quat(torch.from_numpy(cleared[rows, joints])).to(quats)
+        return Poses(poses.codes, quats), torch.from_numpy(degrees).float()
 
     def _pose_labels(self, seeds: list[int], per_seed: list[list[str] | None]
                      ) -> torch.Tensor | None:

@@ -93,6 +93,8 @@ def draw(humans: HumanModel, jobs: list[SampleJob]) -> list[Drawn]:
         per_seed = [None if job.categories is None else list(job.categories)
                     for job in jobs for _ in range(job.count)]
         poses = humans.sample_poses(seeds, truncation, per_seed=per_seed)
+    if what == "human":  # each pose on its own body: no arm or leg sunk into it
+        poses, _ = humans.clear_of_bodies(shapes, poses)
     drawn, start = [], 0
     for job in jobs:
         drawn.append(Drawn(_rows(shapes, start, start + job.count),
