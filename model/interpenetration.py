@@ -5,8 +5,8 @@ body (issue 24; `clear_limbs`, served through `HumanModel.clear_of_bodies`).
 The capsules of `model.plausibility` stand for a part's average thickness on the mean body, so
 on a heavy body a hanging forearm passes them while it lies inside the belly: anny's own
 detector (faces of one bone group crossing another's) found 47% of the heaviest third of served
-humans with more than 0.5% of their faces crossing. Here each body's torso and thighs are
-described by their radius profiles: around the part's rest axis, in slices 2 cm high and 32
+humans with more than 0.5% of their faces crossing. Here each body's torso, thighs and upper
+arms are described by their radius profiles: around the part's rest axis, in slices 2 cm high and 32
 angular sectors, the largest distance of the part's vertices from the axis. Each slice moves
 rigidly with the canonical joint that owns most of its vertices (the spine bends), and a sample
 of the arm's surface points moves with its own joints. A point that comes to lie deeper than
@@ -36,7 +36,6 @@ DEPTH_M = 0.0
 MIN_POINTS = 2
 GROUP_POINTS = 64  # surface points sampled of each upper arm, forearm and leg
 TORSO = ("root", "spine05", "spine03", "spine01")
-ARM = ("upperarm01", "lowerarm01", "wrist")
 LEG = ("upperleg01", "lowerleg01")
 SHOULDER_CLEARANCE_M = 0.08  # arm points this close to the shoulder joint always touch the torso
 # The joint each limb turns at when it is cleared of the body (`clear_limbs`)
@@ -121,9 +120,10 @@ class BodyProfiles:
     slices: np.ndarray  # (B, K, S) int64 canonical owner of each slice (-1: none)
     radii: np.ndarray  # (B, K, S, SECTORS) largest radius in each sector
 
-    def rows(self, index: np.ndarray) -> "BodyProfiles":
-        return BodyProfiles(*(a[index] for a in (self.joint_heads, self.points, self.tested,
-                                                 self.frames, self.slices, self.radii)))
+    @cached_property
+    def widest(self) -> np.ndarray:
+        """(B, K, S) each slice's largest radius: a point beyond it is outside."""
+        return np.ascontiguousarray(self.radii.max(-1))
 
 
 def body_profiles(layout: PartLayout, canonical_heads: torch.Tensor, vertices: torch.Tensor,
@@ -153,18 +153,17 @@ def body_profiles(layout: PartLayout, canonical_heads: torch.Tensor, vertices: t
 
 
 def sunk_points(rotations: np.ndarray, layout: PartLayout, profiles: BodyProfiles,
-                parents: list[int], depth: float = DEPTH_M, bodies: np.ndarray | None = None,
-                stop_after: int | None = None) -> np.ndarray:
-    """(B, P) tested arm and leg points deeper than `depth` inside the torso or a thigh: pose b
-    on body `bodies[b]` of the profiles (body b when None); a pose's search ends after
-    `stop_after` such points (all points when None)."""
+                parents: list[int], depth: float = DEPTH_M, bodies: np.ndarray | None = None
+                ) -> np.ndarray:
+    """(B, P) tested arm and leg points deeper than `depth` inside the torso, a thigh or the
+    other upper arm: pose b on body `bodies[b]` of the profiles (body b when None)."""
     bodies = np.arange(len(rotations)) if bodies is None else np.asarray(bodies, np.int64)
     inside = np.zeros((len(rotations), profiles.points.shape[1]), dtype=bool)
     _sunk(np.ascontiguousarray(rotations, dtype=np.float64), bodies,
           np.asarray(parents, np.int64), profiles.joint_heads, profiles.points,
           profiles.tested, layout.point_owners.astype(np.int64), layout.point_parts,
-          layout.part_joints, profiles.frames, profiles.slices, profiles.radii, depth,
-          stop_after or profiles.points.shape[1], inside)
+          layout.part_joints, profiles.frames, profiles.slices, profiles.radii, profiles.widest,
+          depth, inside)
     return inside
 
 
@@ -244,10 +243,6 @@ def clear_limbs(rotations: np.ndarray, layout: PartLayout, profiles: BodyProfile
     degrees[rows] = turns[best]
     return turned(rotations, axes, degrees), degrees
 
-@_jit
-def _dot(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
 
 @_jit
 def _profile(vertices, part, owners, frames, slices, radii):
@@ -284,17 +279,12 @@ def _profile(vertices, part, owners, frames, slices, radii):
 
 @_jit
 def _sunk(rotations, bodies, parents, joint_heads, points, tested, point_owners, point_parts,
-          part_joints, frames, slices, radii, depth, stop_after, inside):
+          part_joints, frames, slices, radii, widest, depth, inside):
     joints = rotations.shape[1]
     world = np.empty((joints, 3, 3))
     heads = np.empty((joints, 3))
     posed = np.empty(3)
     sector_width = 2 * np.pi / radii.shape[3]
-    widest = np.empty(radii.shape[:3])
-    for b in range(radii.shape[0]):  # per slice: a point beyond its widest sector is outside
-        for k in range(radii.shape[1]):
-            for s in range(radii.shape[2]):
-                widest[b, k, s] = radii[b, k, s].max()
     for row in range(rotations.shape[0]):
         b = bodies[row]
         for c in range(joints):
@@ -312,10 +302,7 @@ def _sunk(rotations, bodies, parents, joint_heads, points, tested, point_owners,
                     world[c, a, d] = (world[p, a, 0] * rotations[row, c, 0, d]
                                       + world[p, a, 1] * rotations[row, c, 1, d]
                                       + world[p, a, 2] * rotations[row, c, 2, d])
-        found_points = 0
         for i in range(points.shape[1]):
-            if found_points >= stop_after:
-                break
             if not tested[b, i]:
                 continue
             o = point_owners[i]
@@ -354,4 +341,3 @@ def _sunk(rotations, bodies, parents, joint_heads, points, tested, point_owners,
                         found = True
                         break
             inside[row, i] = found
-            found_points += found
