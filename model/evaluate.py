@@ -11,6 +11,8 @@ model/realism.py). The shape-distribution metrics are means over --draws indepen
 (the real row: disjoint sets of training bodies), with their standard deviations: one set's
 real-vs-real ceiling moves by several hundredths with the pick. The report directory gets report.md,
 metrics.json, contact sheets, histograms and the shape feature space (shape_features.safetensors).
+`--pose-categories` scores the poses per category alone; `--build-sheets N` only draws, per pose
+category, N served humans on each of light, average and heavy adults.
 
 This module holds the command and the run; the scores are model/scores.py's, the pictures and
 tables model/report.py's.
@@ -40,6 +42,7 @@ from model.io import write_json
 from model.networks import ModelConfig
 from model.plausibility import bundle_check
 from model.report import (
+    build_contact_sheets,
     category_contact_sheet,
     contact_sheets,
     histograms,
@@ -204,8 +207,22 @@ def main(argv=None) -> int:
                         help="only the poses per category on held-out clips (reconstruction, "
                              "coverage and recall, plausibility): poses_by_category.md")
     parser.add_argument("--pose-samples", type=int, default=POSE_SAMPLES)
+    parser.add_argument("--build-sheets", type=int, metavar="N",
+                        help="only the contact sheets of served humans per pose category on "
+                             "light, average and heavy adults, N a build: "
+                             "samples_<category>_by_build.png")
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.build_sheets is not None:
+        if args.build_sheets < 1:
+            parser.error("--build-sheets must be at least 1")
+        try:
+            written = build_contact_sheets(args.bundle, args.out, args.build_sheets, args.seed)
+        except (ValueError, FileNotFoundError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        print("\n".join(f"wrote {path}" for path in written))
+        return 0
     if args.pose_categories:
         try:
             return run_pose_categories(args)

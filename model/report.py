@@ -2,12 +2,15 @@
 shape spread plot, the Markdown tables of report.md and the pose-category report.
 """
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from model.bundle import load_bundle
+from model.conditions import DEFAULT_BODY, BodyRequest, matching_rows, table_values
 from model.rig import place_on_ground
 from model.scores import (
     FEATURE_VERTEX_STRIDE,
@@ -279,3 +282,61 @@ def category_contact_sheet(bundle_dir: Path, out: Path, per_row: int = 8, seed: 
                   title="samples per pose category on the mean body, bundle "
                         f"{humans.bundle.bundle_id}")
     return out
+
+
+BUILDS = ("light", "average", "heavy")  # the adult bodies' BMI terciles, as bench/penetration.py
+
+
+def build_requests(humans) -> dict[str, BodyRequest]:
+    """A body request per build: BMI within the lightest, middle and heaviest third of the
+    bundle's adult bodies."""
+    table = humans.condition_table
+    bmi = table_values(table[matching_rows(table, DEFAULT_BODY)])["bmi"]
+    edges = [float(bmi.min()), *bmi.quantile(torch.tensor([1 / 3, 2 / 3],
+                                                          dtype=bmi.dtype)).tolist(),
+             float(bmi.max())]
+    return {name: BodyRequest(bmi=(low, high))
+            for name, low, high in zip(BUILDS, edges, edges[1:], strict=False)}
+
+
+def served_humans(humans, seeds: list[int], category: str, bodies: list[BodyRequest]):
+    """The seeds' humans as /v1/sample serves them with that category and a body request each:
+    the body drawn to its request, the pose of the category, cleared of its body.
+    (Shapes, Poses)."""
+    shapes = humans.sample_shapes(seeds, bodies=bodies)
+    poses = humans.sample_poses(seeds, categories=[category])
+    return shapes, humans.clear_of_bodies(shapes, poses)[0]
+
+
+def build_contact_sheets(bundle_dir: Path, out: Path, per_build: int = 4, seed: int = 0,
+                         categories: list[str] | None = None) -> list[Path]:
+    """One PNG per pose category (`samples_<category>_by_build.png`): a row per build (light,
+    average, heavy adults), `per_build` served humans each, women and men by turns, the same
+    seeds in every row."""
+    from model.data.preview import contact_sheet
+    from model.humans import HumanModel
+
+    humans = HumanModel(load_bundle(bundle_dir))
+    if not (humans.conditional and humans.body_conditioned):
+        raise ValueError(f"{bundle_dir}: a bundle without pose categories or body conditions")
+    requests, seeds = build_requests(humans), list(range(seed, seed + per_build))
+    written = []
+    for name in tqdm(categories or humans.categories.names, desc="build sheets", unit="category"):
+        bodies, titles = [], []
+        for build, body in requests.items():
+            asked = [replace(body, sex=("female", "male")[i % 2]) for i in range(per_build)]
+            with torch.no_grad():
+                shapes, poses = served_humans(humans, seeds, name, asked)
+                bodies.append(humans.pose_vertices(shapes, poses))
+            bmi = shapes.measurements["mass_kg"] / shapes.measurements["height_m"].square()
+            titles += [f"{build} {request.sex}, BMI {value:.1f}"
+                       for request, value in zip(asked, bmi.tolist(), strict=True)]
+        path = out / f"samples_{name}_by_build.png"
+        low, high = requests["light"].bmi[1], requests["heavy"].bmi[0]
+        contact_sheet(torch.cat(bodies).numpy(), humans.faces.numpy(), titles, path,
+                      columns=per_build,
+                      title=f"{name}, served (seeds {seeds[0]}-{seeds[-1]}), "
+                            f"{humans.bundle.bundle_id}"
+                            f"\nrows: light (BMI < {low:.1f}), average, heavy (> {high:.1f})")
+        written.append(path)
+    return written

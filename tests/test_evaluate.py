@@ -7,8 +7,13 @@ import torch
 from safetensors.torch import load_file
 
 from model.baselines import LinearGaussian, kl_divergence
+from model.bundle import load_bundle
 from model.evaluate import main as evaluate_cli
+from model.humans import HumanModel
+from model.report import build_contact_sheets, build_requests, served_humans
 from model.scores import average_draws
+
+from helpers import DEFAULT_BUNDLE
 
 METHODS = {"codes gaussian", "training data", "dspp", "pca", "geometry", "vae"}
 
@@ -111,3 +116,33 @@ def test_shape_metrics_are_averaged_over_draws_with_their_spread():
     assert result["shapes"]["ks_height"] == pytest.approx(0.06)
     assert result["shapes"]["asymmetry_mm"] == 9.0 and "asymmetry_mm_sd" not in result["shapes"]
     assert result["shapes"]["draws"] == 2
+
+
+def test_build_sheets_draw_served_humans_on_the_three_thirds_of_adult_bodies(tmp_path):
+    humans = HumanModel(load_bundle(DEFAULT_BUNDLE))
+    requests = build_requests(humans)
+    assert list(requests) == ["light", "average", "heavy"]
+    light, average, heavy = (requests[name].bmi for name in ("light", "average", "heavy"))
+    assert light[0] < light[1] == average[0] < average[1] == heavy[0] < heavy[1]
+    seeds = [0, 1, 2]
+    with torch.no_grad():
+        drawn = humans.sample_poses(seeds, categories=["walk"])
+        for build, body in requests.items():
+            shapes, poses = served_humans(humans, seeds, "walk", [body] * len(seeds))
+            bmi = shapes.measurements["mass_kg"] / shapes.measurements["height_m"].square()
+            assert ((bmi >= body.bmi[0]) & (bmi <= body.bmi[1])).all(), (build, bmi)
+            assert torch.equal(poses.quats, humans.clear_of_bodies(shapes, drawn)[0].quats)
+    written = build_contact_sheets(DEFAULT_BUNDLE, tmp_path, per_build=1, categories=["walk"])
+    assert written == [tmp_path / "samples_walk_by_build.png"]
+    assert written[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_build_sheets_refuse_a_missing_bundle_and_a_count_below_one(tmp_path, capsys):
+    assert evaluate_cli(["--bundle", str(tmp_path / "missing"), "--out", str(tmp_path / "r"),
+                         "--build-sheets", "2"]) == 2
+    assert "missing" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        evaluate_cli(["--out", str(tmp_path / "r"), "--build-sheets", "0"])
+    assert error.value.code == 2
+    assert "--build-sheets must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
