@@ -31,21 +31,20 @@ import torch.nn.functional as F
 from model import realism
 from model import scores as evaluation
 from model.bundle import load_bundle
+from model.calibration import calibrate_noise_scale, calibration_noise
 from model.networks import DSPP
 from model.rotations import quat_to_matrix
 from model.train import (
     GeneratorAverage,
     TrainConfig,
     TrainingData,
-    calibrate_noise_scale,
-    calibration_noise,
     discriminator_loss,
     learning_rate_factor,
 )
 
 # Each row adds its change to the row above: (name, model switches, train settings).
 # Rows with `calibrated` sample the row above's generator at the noise scale training
-# calibrates on the training codes (model/train.py calibrate_noise_scale), without retraining.
+# calibrates on the training codes (model/calibration.py calibrate_noise_scale), without retraining.
 OFF = {"generator_skip": False, "minibatch_std": False}
 VARIANTS = [
     ("paper: MLPs, constant lr", OFF, {"ema_decay": 0.0, "r1_gamma": 0.0, "lr_final": 1.0}),

@@ -198,7 +198,7 @@ class Generator(nn.Module):
     output, so that any Gaussian over the codes (one per category) is one layer away and the
     MLP shapes what is not Gaussian. The noise is multiplied by `noise_scale` first: 1 while
     training; a bundle's shape generator gets the factor training calibrated (its asset
-    `shape_noise_scale`, model/train.py `calibrate_noise_scale`)."""
+    `shape_noise_scale`, model/calibration.py `calibrate_noise_scale`)."""
 
     def __init__(self, noise: int, code: int, hidden: int, skip: bool = False,
                  classes: int = 0, embedding: int = 8, noise_scale: float = 1.0,

@@ -300,7 +300,7 @@ def test_data_parallel_with_two_gloo_processes(tiny_data, tmp_path):
 
 
 def test_the_noise_scale_gives_the_generated_codes_the_real_codes_volume():
-    from model.train import calibrate_noise_scale
+    from model.calibration import calibrate_noise_scale
 
     noise = torch.randn(8000, 4, generator=torch.Generator().manual_seed(0))
     real = 1.1 * torch.randn(8000, 4, generator=torch.Generator().manual_seed(1))
