@@ -233,10 +233,17 @@ POSE_CATEGORY_COLUMNS = [
     ("penetration", "penetration", 3), ("train_penetration", "training penetration", 3),
     ("unchecked_beyond_limits", "unchecked: beyond limits", 3),
     ("unchecked_penetration", "unchecked: penetration", 3)]
+POSE_SOURCE_COLUMNS = [
+    ("train_clips", "training clips", 0), ("train_poses", "training poses", 0),
+    ("test_clips", "test clips", 0), ("test_poses", "test poses", 0),
+    ("coverage", "coverage (prior)", 3), ("recall", "recall (prior)", 3),
+    ("coverage_train", "coverage (training data)", 3),
+    ("recall_train", "recall (training data)", 3)]
 
 
 def pose_category_report(result: dict) -> str:
-    """Markdown: the overall numbers and one row per category (blank where not measured)."""
+    """Markdown: the overall numbers, one row per category (blank where not measured) and one
+    per source."""
     o = result["overall"]
     lines = [f"# Poses by category: {result['bundle_id']}", "",
              f"Pose set `{result['poses']}`; {result['samples']:,} samples per set, k = "
@@ -260,6 +267,15 @@ def pose_category_report(result: dict) -> str:
     for name, row in result["categories"].items():
         cells = [("" if key not in row else f"{row[key]:,.{digits}f}") for key, _, digits in used]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if result.get("sources"):
+        lines += ["", "By source (the whole prior's samples and the training poses, as above, "
+                  "against each source's held-out poses):", "",
+                  "| source | " + " | ".join(label for _, label, _ in POSE_SOURCE_COLUMNS) + " |",
+                  "| --- |" + " ---: |" * len(POSE_SOURCE_COLUMNS)]
+        for name, row in result["sources"].items():
+            cells = [("" if key not in row else f"{row[key]:,.{digits}f}")
+                     for key, _, digits in POSE_SOURCE_COLUMNS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

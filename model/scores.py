@@ -372,7 +372,9 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     bundle with categories also by `samples` samples of that category alone, with their share
     beyond the category's learned rotation limits and their capsule penetration next to the
     category's training rate. As a ceiling, as many random training poses as samples stand in
-    for the samples ("training data" columns)."""
+    for the samples ("training data" columns). Per source of the pose set (`sources`): its
+    training and test clips and poses, and the coverage and recall of its test poses by the
+    whole prior's samples and by the ceiling's training poses."""
     from model.data.poses import PoseData
 
     bundle = load_bundle(bundle_dir)
@@ -484,6 +486,19 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     overall["coverage"], overall["recall"] = coverage_recall(held_features, mixture_features, k)
     overall["coverage_train"], overall["recall_train"] = coverage_recall(
         held_features, ceiling_features, k)
+    by_source = {}
+    for name in sorted(set(poses.source.tolist())):
+        train, held = (index[poses.source[index] == name] for index in (train_index, test_index))
+        row = {"train_clips": len(set(poses.clip[train])), "train_poses": len(train),
+               "test_clips": len(set(poses.clip[held])), "test_poses": len(held)}
+        if len(held) > HELD_OUT_CAP:
+            held = np.sort(rng.choice(held, HELD_OUT_CAP, replace=False))
+        if len(held) > k:
+            real_features = space.features(space.posed_heads(rotations[held]))
+            row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
+            row["coverage_train"], row["recall_train"] = coverage_recall(
+                real_features, ceiling_features, k)
+        by_source[name or "unknown"] = row
     return {"bundle": str(bundle_dir), "bundle_id": bundle.bundle_id, "poses": str(poses.root),
             "conditional": conditional, "samples": samples, "k": k, "seed": seed,
-            "overall": overall, "categories": rows}
+            "overall": overall, "categories": rows, "sources": by_source}

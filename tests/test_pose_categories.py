@@ -159,3 +159,13 @@ def test_per_category_evaluation_runs(conditional_bundle, tiny_data, tmp_path):
     report = (out / "poses_by_category.md").read_text()
     assert "| walk |" in report and "coverage (category)" in report
     assert (out / "samples_by_category.png").stat().st_size > 10_000
+    # every pose counts for one source: the source rows add up to the splits
+    import json
+
+    from model.data.poses import PoseData
+
+    sources = json.loads((out / "poses_by_category.json").read_text())["sources"]
+    poses = PoseData(tiny_data / "poses")
+    assert sum(row["train_poses"] for row in sources.values()) == len(poses.split("train"))
+    assert sum(row["test_poses"] for row in sources.values()) == len(poses.split("test"))
+    assert "| source | training clips |" in report

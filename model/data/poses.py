@@ -385,6 +385,11 @@ class PoseData:
         self.category = (arrays["category"] if "category" in arrays
                          else np.zeros(len(self.quats), dtype=np.int64))
         self.everyday = list(self.meta.get("everyday", []))
+        # Each pose's source (`source_group`); "" for data sets from before sources were kept.
+        clips, inverse = np.unique(self.clip, return_inverse=True)
+        info = self.meta.get("clip_info", {})
+        self.source = np.array([source_group(info.get(clip, {}).get("source", ""))
+                                for clip in clips.tolist()], dtype=str)[inverse]
 
     def split(self, name: str) -> np.ndarray:
         return self._splits[name]
