@@ -45,8 +45,9 @@ def main() -> int:
     rng = np.random.default_rng(0)
     train, test = poses.split("train"), poses.split("test")
     rotations = quat_to_matrix(torch.from_numpy(poses.quats))
+    # a bundle's categories that the pose set lacks (an older bundle's) are not drawn
     frames = np.array([(poses.category[train] == poses.category_names.index(name)).sum()
-                       for name in names], dtype=float)
+                       if name in poses.category_names else 0 for name in names], dtype=float)
     labels = torch.from_numpy(rng.choice(len(names), SAMPLES, p=frames / frames.sum()))
     held = np.sort(rng.choice(test, min(len(test), HELD_OUT_CAP * 4), replace=False))
     held_features = space.features(space.posed_heads(rotations[held]))
