@@ -433,13 +433,25 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
         "unchecked_penetration": space.capsules.penetrating(space.posed_heads(unchecked))
         .double().mean().item(),
     }
+
+    def capped(held: np.ndarray) -> np.ndarray:
+        """At most HELD_OUT_CAP of the held-out poses, drawn at random, to bound the k-NN cost."""
+        return held if len(held) <= HELD_OUT_CAP else np.sort(
+            rng.choice(held, HELD_OUT_CAP, replace=False))
+
+    def scored(real_features: torch.Tensor) -> dict[str, float]:
+        """Coverage and recall of held-out poses by the prior's samples and by the ceiling."""
+        coverage, recall = coverage_recall(real_features, mixture_features, k)
+        coverage_train, recall_train = coverage_recall(real_features, ceiling_features, k)
+        return {"coverage": coverage, "recall": recall, "coverage_train": coverage_train,
+                "recall_train": recall_train}
+
     rows = {}
     for c, name in enumerate(names):
         held = test_index[category[test_index] == c]
         row = {"test_clips": len(set(poses.clip[held])), "test_poses": len(held),
                "train_poses": int(train_frames[c])}
-        if len(held) > HELD_OUT_CAP:
-            held = np.sort(rng.choice(held, HELD_OUT_CAP, replace=False))
+        held = capped(held)
         if len(held) > k:
             real = rotations[held]
             with torch.no_grad():
@@ -449,9 +461,7 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
             row["rec_deg"] = geodesic_deg(decoded, real).mean().item()
             row["rec_mm"] = ((space.posed_heads(decoded) - real_heads)[:, space.feature_bones]
                              .norm(dim=-1).mean().item() * 1000.0)
-            row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
-            row["coverage_train"], row["recall_train"] = coverage_recall(
-                real_features, ceiling_features, k)
+            row.update(scored(real_features))
         if conditional and name in bundle_names:
             own = draw(samples, bundle_names.index(name))
             own_heads = space.posed_heads(own)
@@ -483,21 +493,15 @@ def pose_category_evaluation(bundle_dir: Path, poses_dir: Path | None = None,
     held = test_index if len(test_index) <= HELD_OUT_CAP * 4 else np.sort(
         rng.choice(test_index, HELD_OUT_CAP * 4, replace=False))
     held_features = space.features(space.posed_heads(rotations[held]))
-    overall["coverage"], overall["recall"] = coverage_recall(held_features, mixture_features, k)
-    overall["coverage_train"], overall["recall_train"] = coverage_recall(
-        held_features, ceiling_features, k)
+    overall.update(scored(held_features))
     by_source = {}
     for name in sorted(set(poses.source.tolist())):
         train, held = (index[poses.source[index] == name] for index in (train_index, test_index))
         row = {"train_clips": len(set(poses.clip[train])), "train_poses": len(train),
                "test_clips": len(set(poses.clip[held])), "test_poses": len(held)}
-        if len(held) > HELD_OUT_CAP:
-            held = np.sort(rng.choice(held, HELD_OUT_CAP, replace=False))
+        held = capped(held)
         if len(held) > k:
-            real_features = space.features(space.posed_heads(rotations[held]))
-            row["coverage"], row["recall"] = coverage_recall(real_features, mixture_features, k)
-            row["coverage_train"], row["recall_train"] = coverage_recall(
-                real_features, ceiling_features, k)
+            row.update(scored(space.features(space.posed_heads(rotations[held]))))
         by_source[name or "unknown"] = row
     return {"bundle": str(bundle_dir), "bundle_id": bundle.bundle_id, "poses": str(poses.root),
             "conditional": conditional, "samples": samples, "k": k, "seed": seed,
