@@ -8,6 +8,7 @@ import struct
 from types import SimpleNamespace
 
 import numpy as np
+import orjson
 import pytest
 import scipy.sparse
 import torch
@@ -45,6 +46,7 @@ from service.gltf import (
 )
 from service.gltf.lod import TRIANGLE_SHARES, levels
 from service.gltf.posing import _footprint
+from service.gltf.skeleton import body_rig, skeleton_texts
 from service.gltf.vrm import encode_vrm, vrm_bone
 
 from gltf_validator import summary, validate_glb  # from tests/, which pytest puts on sys.path
@@ -214,6 +216,36 @@ def test_axes_matrix_is_a_proper_rotation():
     # A quarter turn about Anny's up axis is a quarter turn about glTF's up axis.
     half = np.sqrt(0.5)
     assert np.allclose(quats_to_gltf(np.array([half, 0, 0, half])), [0, half, 0, half])
+
+
+def test_bone_nodes_written_in_bulk_are_the_json_of_their_node_dicts():
+    """service.gltf.skeleton writes a batch's bone nodes from its arrays: the bytes must be
+    orjson's of the node dicts (name, translation, rotation of the turned bones of a posed body,
+    children), whatever the numbers (signed zeros, tiny and large exponents) and names."""
+    parents = np.array([-1, 0, 1, 1, 0])
+    names = ["root", 'sp"ine', "arm.L", "arm.R", "leg\u00e9"]
+    skin = SimpleNamespace(names=names, humanoid=[{"node": "root", "humanoid": "Hips"}],
+                           bones=np.arange(5), root=0, body_rigs={},
+                           children=[np.flatnonzero(parents == j).tolist() for j in range(5)])
+    rng = np.random.default_rng(0)
+    translations = rng.normal(size=(3, 5, 3)) * 10.0 ** rng.integers(-12, 4, (3, 5, 3))
+    translations[0, 0] = [0.0, -0.0, 1e-5]
+    rotated = [1, 3]
+    rotations = rng.normal(size=(3, 2, 4))
+    posed = [True, False, True]
+    rigs = [body_rig(skin, f"h{i}_", i * 7) for i in range(3)]
+    texts = skeleton_texts(rigs, translations, rotated, rotations, posed)
+    for i, (rig, text) in enumerate(zip(rigs, texts, strict=True)):
+        nodes = [{"name": f"h{i}_{name}", "translation": tuple(translations[i, j].tolist())}
+                 for j, name in enumerate(names)]
+        if posed[i]:
+            for k, j in enumerate(rotated):
+                nodes[j]["rotation"] = tuple(rotations[i, k].tolist())
+        for j, children in enumerate(skin.children):
+            if children:
+                nodes[j]["children"] = tuple(i * 7 + 1 + c for c in children)
+        assert b"[" + text + b"]" == orjson.dumps(nodes)
+        assert rig.joints == tuple(range(i * 7 + 1, i * 7 + 6))
 
 
 def test_container_layout(template, bodies):

@@ -142,8 +142,7 @@ class _Builder:
             gltf["extensionsUsed"] = sorted(self.extensions | self.optional_extensions)
         if self.extensions:
             gltf["extensionsRequired"] = sorted(self.extensions)
-        # orjson: twenty times faster than json.dumps on the 104 skeleton nodes
-        text = orjson.dumps(gltf, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
+        text = json_bytes(gltf)
         text += b" " * (-len(text) % 4)
         total = 12 + 8 + len(text) + 8 + self.length
         return b"".join([struct.pack("<III", _MAGIC, _VERSION, total),
@@ -151,7 +150,57 @@ class _Builder:
                          struct.pack("<II", self.length, _CHUNK_BIN), *self.chunks])
 
 
+class Nodes:
+    """A file's node array in glTF order: node dicts (`append`; `nodes[i]` reads one back to
+    change it) and runs of nodes already written as JSON text (`extend_text`: the bones of a
+    skeleton, `service.gltf.skeleton`), each run known by its nodes' names."""
+
+    def __init__(self):
+        self._parts: list[dict | bytes] = []
+        self._dicts: dict[int, dict] = {}
+        self._names: list[tuple[int, list[str]]] = []  # (first node, names) of each run
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __getitem__(self, index: int) -> dict:
+        return self._dicts[index]
+
+    def append(self, node: dict) -> int:
+        self._parts.append(node)
+        self._dicts[self._count] = node
+        self._count += 1
+        return self._count - 1
+
+    def extend_text(self, text: bytes, names: list[str]) -> None:
+        """A run of `len(names)` nodes whose JSON objects, comma-separated, are `text`."""
+        self._parts.append(text)
+        self._names.append((self._count, names))
+        self._count += len(names)
+
+    def index(self) -> dict[str, int]:
+        """Every node's index by its name."""
+        index = {node["name"]: i for i, node in self._dicts.items() if "name" in node}
+        for first, names in self._names:
+            index.update(zip(names, range(first, first + len(names)), strict=True))
+        return index
+
+    def fragment(self) -> orjson.Fragment:
+        """The node array as JSON, for `json_bytes` to write as it is."""
+        return orjson.Fragment(b"[" + b",".join(
+            part if isinstance(part, bytes) else json_bytes(part) for part in self._parts) + b"]")
+
+
+def json_bytes(value) -> bytes:
+    """orjson (twenty times faster than json.dumps on a file's skeleton nodes), numpy arrays
+    written natively."""
+    return orjson.dumps(value, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
 def _json_default(value):
+    if isinstance(value, Nodes):
+        return value.fragment()
     if hasattr(value, "tolist"):  # torch tensors (orjson writes numpy values itself)
         return value.tolist()
     raise TypeError(f"extras value of type {type(value).__name__} is not JSON serialisable")

@@ -1,7 +1,6 @@
 """The three encoders: humans (skinned meshes posed by their skeleton nodes), rest shapes, and
 morph-target sequences (interpolation)."""
 
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,6 +11,7 @@ from service.gltf.container import (
     _ARRAY_BUFFER,
     _ELEMENT_ARRAY_BUFFER,
     _LOD,
+    Nodes,
     _Builder,
     _check,
     _check_count,
@@ -27,6 +27,7 @@ from service.gltf.posing import (
     posed_footprints,
     quat_matrices,
 )
+from service.gltf.skeleton import body_rig, skeleton_texts
 from service.gltf.template import (
     DEFAULT_OPTIONS,
     TEMPLATE_INDEX,
@@ -126,7 +127,7 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
                                                     options.bind, at_bind)
     offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
-    # the skeletons' numbers for the whole batch at once, one conversion to lists each
+    # the skeletons' numbers for the whole batch at once (their nodes: service.gltf.skeleton)
     bone_heads = heads[:, skin.bones]
     frames = None
     if options.bone_axes == "limb":
@@ -137,7 +138,6 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         translations = bone_heads - bone_heads[:, np.maximum(skin.parents, 0)]
         translations[:, skin.root] = bone_heads[:, skin.root]
         rotated = skin.canonical.tolist()
-    translations, rotations = _tuples(translations), _tuples(quats[:, rotated])
     inverse_binds = inverse_bind_matrices(bone_heads, frames)  # (B, bones, 4, 4)
     always_rotated = options.bind != "a" or options.bone_axes != "world"
     # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
@@ -148,17 +148,20 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
     # lods[0] is level 0 when a file holds several: the others are its subsets
     rests = [rest] + [lod.select(rest) for lod in lods[1:]]
     normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]
-    nodes, meshes, skins, scene = [], [], [], []
-    for i, body in enumerate(bodies):
-        rig = _body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", len(nodes))
+    body_nodes = 1 + len(skin.bones) + len(lods)  # its holder, bones and a mesh node a level
+    rigs = [body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", i * body_nodes)
+            for i in range(len(bodies))]
+    bone_texts = skeleton_texts(rigs, translations, rotated, quats[:, rotated],
+                                [always_rotated or body.pose_quats is not None for body in bodies])
+    nodes, meshes, skins, scene = Nodes(), [], [], []
+    for i, (body, rig, bone_text) in enumerate(zip(bodies, rigs, bone_texts, strict=True)):
         skin_extras = {"humanoid_bones": rig.humanoid, "weights": skin.fit, **bind_extras}
         holder = {"name": f"human_{i}_rig", "translation": placements[i],
                   "children": rig.holder_children}
         if headings[i]:
             holder["rotation"] = heading_quaternion(headings[i])
         nodes.append(holder)
-        posed = always_rotated or body.pose_quats is not None
-        nodes += _skeleton_nodes(rig, translations[i], rotated, rotations[i] if posed else None)
+        nodes.extend_text(bone_text, rig.names)
         level_nodes = []
         for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
                                                           strict=True):
@@ -218,49 +221,6 @@ def _tuples(array: np.ndarray) -> list:
     objects took 174 ms)."""
     row = np.dtype([(str(k), array.dtype) for k in range(array.shape[-1])])
     return np.ascontiguousarray(array).view(row)[..., 0].tolist()
-
-
-@dataclass
-class _BodyRig:
-    """What one body's rig nodes share with the same body of every other file: its holder node
-    index, the node names and humanoid rows (with the body's prefix), the joints' node indices,
-    and (bone, children's node indices) for every bone with children. Tuples: see `_tuples`."""
-
-    holder: int
-    holder_children: tuple[int]
-    names: list[str]
-    humanoid: list[dict]
-    joints: tuple[int, ...]
-    children: list[tuple[int, tuple[int, ...]]]
-
-
-def _body_rig(skin: Skin, prefix: str, holder: int) -> _BodyRig:
-    """The `_BodyRig` of the body whose holder node is `holder`, cached on the skin (a file of
-    n bodies reuses those of the files before it)."""
-    key = (prefix, holder)
-    if key not in skin.body_rigs:
-        base = holder + 1  # the body's bones follow its holder node
-        skin.body_rigs[key] = _BodyRig(
-            holder, (base + skin.root,), [prefix + name for name in skin.names],
-            [{**row, "node": prefix + row["node"]} for row in skin.humanoid],
-            tuple(range(base, base + len(skin.bones))),
-            [(j, tuple(base + c for c in children)) for j, children in enumerate(skin.children)
-             if children])
-    return skin.body_rigs[key]
-
-
-def _skeleton_nodes(rig: _BodyRig, translations: list, rotated: list[int],
-                    rotations: list | None) -> list[dict]:
-    """One body's bone nodes; `rotations` are those of the bones at positions `rotated` (None:
-    no node turns)."""
-    nodes = [{"name": name, "translation": translation}
-             for name, translation in zip(rig.names, translations, strict=True)]
-    if rotations is not None:
-        for j, rotation in zip(rotated, rotations, strict=True):
-            nodes[j]["rotation"] = rotation
-    for j, children in rig.children:
-        nodes[j]["children"] = children
-    return nodes
 
 
 def _inverse_binds(inverse_bind: np.ndarray, dequantize: np.ndarray | None) -> np.ndarray:

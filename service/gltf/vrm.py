@@ -46,7 +46,7 @@ def encode_vrm(template: GlbTemplate, body: HumanGeometry, name: str,
     detail and bone frames; bind and layout are VRM's."""
     builder, gltf = human_document(template, [body], replace(options, bind="t", layout="row"),
                                    at_bind=True)
-    index = {node["name"]: i for i, node in enumerate(gltf["nodes"])}
+    index = gltf["nodes"].index()
     rows = gltf["skins"][0]["extras"]["humanoid_bones"]
     gltf["extensions"] = {VRM: {
         "specVersion": "1.0",
