@@ -53,15 +53,19 @@ FPS = 10.0  # keyframes per second of a morph sequence
 def _stack(bodies: list[HumanGeometry], name: str, shape: tuple,
            rows: np.ndarray | None = None) -> np.ndarray:
     """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`;
-    with `rows` (a level's kept vertices), only those rows, which alone are checked finite."""
+    with `rows` (a level's kept vertices), only those rows, which alone are checked finite (for
+    the whole batch at once: body by body, the checks took a tenth of a lod=2 crowd's time)."""
     if any(getattr(body, name) is None for body in bodies):
         raise ValueError("a human needs its rest bone heads")
     what = "vertices" if name == "rest_vertices" else name
-    arrays = [_numpy(getattr(body, name)) for body in bodies]
-    if rows is not None:
-        arrays = [np.take(_check_shape(array, shape, what), rows, axis=0) for array in arrays]
-        shape = (len(rows), *shape[1:])
-    return np.stack([_check(array, shape, what) for array in arrays])
+    arrays = [_check_shape(_numpy(getattr(body, name)), shape, what) for body in bodies]
+    if rows is None:
+        stacked = np.stack(arrays)
+    else:
+        stacked = np.empty((len(arrays), len(rows), *shape[1:]), np.result_type(*arrays))
+        for array, out in zip(arrays, stacked, strict=True):
+            np.take(array.astype(stacked.dtype, copy=False), rows, axis=0, out=out)
+    return _check(stacked, stacked.shape, what)
 
 
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod,
@@ -147,7 +151,8 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
                            options.compress, skin) for lod in lods]
     # lods[0] is level 0 when a file holds several: the others are its subsets
     rests = [rest] + [lod.select(rest) for lod in lods[1:]]
-    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]
+    gathered = [writer.bodies(level_rest, lod.normals(level_rest))  # [level][body]
+                for lod, writer, level_rest in zip(lods, writers, rests, strict=True)]
     body_nodes = 1 + len(skin.bones) + len(lods)  # its holder, bones and a mesh node a level
     rigs = [body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", i * body_nodes)
             for i in range(len(bodies))]
@@ -163,9 +168,8 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         nodes.append(holder)
         nodes.extend_text(bone_text, rig.names)
         level_nodes = []
-        for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
-                                                          strict=True):
-            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
+        for lod, writer, level_bodies in zip(lods, writers, gathered, strict=True):
+            primitive, dequantize = writer.add(*level_bodies[i])
             skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
                           "inverseBindMatrices": builder.accessor(
                               _inverse_binds(inverse_binds[i], dequantize)),
@@ -246,14 +250,14 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
                            options.compress, None) for lod in lods]
     level_rests = [rests] + [lod.select(rests) for lod in lods[1:]]
-    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, level_rests, strict=True)]
+    gathered = [writer.bodies(level_rest, lod.normals(level_rest))  # [level][body]
+                for lod, writer, level_rest in zip(lods, writers, level_rests, strict=True)]
     nodes, meshes, scene = [], [], []
     for i, (body, low, (x_offset, z_offset), heading) in enumerate(zip(
             bodies, lowest, offsets, headings, strict=True)):
         level_nodes = []
-        for lod, writer, level_rest, level_normals in zip(lods, writers, level_rests, normals,
-                                                          strict=True):
-            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
+        for lod, writer, level_bodies in zip(lods, writers, gathered, strict=True):
+            primitive, dequantize = writer.add(*level_bodies[i])
             name = _level_name(f"shape_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
             nodes.append(_shape_node(name, len(meshes) - 1, body.extras,

@@ -132,11 +132,11 @@ class VertexOrder:
         self.kept = int(moved[0]) if len(moved) else len(self.vertex)
 
     def gather(self, values: np.ndarray) -> np.ndarray:
-        """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
-        run in template order is copied whole (indexing every row took 0.18 ms a body, this
-        0.012)."""
-        moved = np.take(values, self.vertex[self.kept:], axis=0)
-        return np.concatenate([values[:self.kept], moved]) if self.kept else moved
+        """(B, V, ...) values per template vertex of a batch of bodies -> per glTF vertex,
+        `values[:, vertex]`; the leading run in template order is copied whole (indexing every
+        row took 0.18 ms a body, this 0.012)."""
+        moved = np.take(values, self.vertex[self.kept:], axis=1)
+        return np.concatenate([values[:, :self.kept], moved], axis=1) if self.kept else moved
 
 
 def split_seams(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> VertexOrder:
