@@ -6,11 +6,12 @@ Per level: triangles and glTF vertices of one body; the mean and max symmetric s
 (mm, 10,000 points each way) against lod 0 of the same body, on 20 held-out bodies (seeds
 9000-9019, which no test uses) at rest and in their sampled pose (posing is per vertex, so a
 level's posed body is the posed lod-0 body's kept vertices); then a count=64 crowd of humans as
-one GLB per level: its bytes and median encode time, wall and CPU (lod 0, the baseline, in the
-same run, the levels taking turns), and the same for lod=all.
+one GLB per level: its bytes, median encode time, wall and CPU, and page faults (lod 0, the
+baseline, in the same run, the levels taking turns), and the same for lod=all.
 """
 
 import argparse
+import resource
 import statistics
 import sys
 import time
@@ -24,6 +25,7 @@ sys.path.insert(0, str(Path.cwd() / "tests"))
 from service.formats import human_geometries
 from service.gltf import GlbOptions, encode_humans
 from service.gltf.lod import levels
+from service.limits import MALLOC_TRIM
 from service.settings import Settings
 from service.state import ServiceState
 
@@ -54,24 +56,33 @@ def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]
 
 
 def crowd_rows(state: ServiceState, repeats: int) -> dict:
-    """Per `lod` option: bytes, median encode wall seconds and median process CPU seconds (all
-    threads: steadier than wall time on a shared host) of a count=64 GLB of humans. The options
-    take turns within each round, so that the host's drift touches them all alike."""
+    """Per `lod` option: bytes, median encode wall seconds, median process CPU seconds (all
+    threads: steadier than wall time on a shared host) and median minor page faults of a
+    count=64 GLB of humans. The options take turns within each round, so that the host's drift
+    touches them all alike. Each encode starts from a trimmed heap, as one does in the service
+    (`service.limits`: an idle worker hands its freed memory back after 64 bodies or more), so
+    it pays the page faults of the fresh memory it touches there too (without the trim, the
+    allocator's state decided: the same lod 0 encode took 39 ms without faults and 77 ms with
+    10,700)."""
     humans = state.humans
     shapes = humans.decode_shapes(humans.shape_codes_from_seeds(CROWD_SEEDS))
     poses = humans.decode_poses(humans.pose_codes_from_seeds(CROWD_SEEDS))
     bodies = human_geometries(shapes, poses, CROWD_SEEDS)
     options = {lod: GlbOptions(lod=lod) for lod in LOD_OPTIONS}
     sizes = {lod: len(encode_humans(state.glb, bodies, options[lod])) for lod in LOD_OPTIONS}
-    wall, cpu = {lod: [] for lod in LOD_OPTIONS}, {lod: [] for lod in LOD_OPTIONS}
+    wall, cpu, faults = ({lod: [] for lod in LOD_OPTIONS} for _ in range(3))
     for _ in range(repeats):
         for lod in LOD_OPTIONS:
+            if MALLOC_TRIM is not None:  # as the idle service trims after 64 bodies or more
+                MALLOC_TRIM(0)
+            start_faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             start, start_cpu = time.perf_counter(), time.process_time()
             encode_humans(state.glb, bodies, options[lod])
             wall[lod].append(time.perf_counter() - start)
             cpu[lod].append(time.process_time() - start_cpu)
-    return {lod: (sizes[lod], statistics.median(wall[lod]), statistics.median(cpu[lod]))
-            for lod in LOD_OPTIONS}
+            faults[lod].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start_faults)
+    return {lod: (sizes[lod], statistics.median(wall[lod]), statistics.median(cpu[lod]),
+                  statistics.median(faults[lod])) for lod in LOD_OPTIONS}
 
 
 def loaded_state(bundle: Path) -> ServiceState:
@@ -91,15 +102,15 @@ def main() -> int:
     args = parser.parse_args()
     state = loaded_state(args.bundle)
     errors, crowds = error_rows(state), crowd_rows(state, args.repeats)
-    base_bytes, base_seconds, base_cpu = crowds[0]
+    base_bytes, base_seconds, base_cpu, _ = crowds[0]
     print(f"bundle {state.bundle.bundle_id}; errors over {len(SEEDS)} bodies (seeds "
           f"{SEEDS[0]}-{SEEDS[-1]}): mean of the means, max of the maxima; crowd: count=64, "
           f"median of {args.repeats} encodes, wall and process CPU")
     print("| lod | triangles | vertices | rest mean / max mm | posed mean / max mm "
-          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 | CPU ms | vs lod 0 |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 | CPU ms | vs lod 0 | page faults |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for lod in LOD_OPTIONS:
-        size, seconds, cpu = crowds[lod]
+        size, seconds, cpu, faults = crowds[lod]
         if lod == "all":
             shape, rest, posed = "every level", "", ""
         else:
@@ -111,7 +122,7 @@ def main() -> int:
                 posed = "{:.2f} / {:.1f}".format(*errors[lod]["posed"])
         print(f"| {lod} | {shape} | {rest} | {posed} | {size / 1e6:.2f} | "
               f"{size / base_bytes:.1%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.1%} | "
-              f"{cpu * 1e3:.1f} | {cpu / base_cpu:.1%} |")
+              f"{cpu * 1e3:.1f} | {cpu / base_cpu:.1%} | {faults:.0f} |")
     return 0
 
 

@@ -256,6 +256,20 @@ def gltf_axes(points, out):
 
 
 @_jit
+def gltf_axes_rows(points, rows, out):
+    """The `rows` (U,) of (V, 3) Anny-axes points into (U, 3) float32 `out` in glTF axes, as
+    `gltf_axes`, in one pass; False if a value of `out` is not finite."""
+    finite = True
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        out[i, 0] = points[r, 0]
+        out[i, 1] = points[r, 2]
+        out[i, 2] = -points[r, 1]
+        finite &= np.isfinite(out[i, 0]) & np.isfinite(out[i, 1]) & np.isfinite(out[i, 2])
+    return finite
+
+
+@_jit
 def posed_footprints(vertices, indptr, indices, weights, affine, footprints, lowest, unsure):
     """The footprints [x_min, x_max, z_min, z_max] (B, 4) and lowest y (B,) of the bodies that
     `skin_points` poses (same arguments), without writing the posed vertices: a vertex's 12

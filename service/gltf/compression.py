@@ -112,23 +112,10 @@ class _Primitives:
             cache[key] = joints.astype(joint_dtype), weights
         return cache[key]
 
-    def bodies(self, rests: np.ndarray, normals: np.ndarray) -> list[tuple]:
-        """`add`'s arguments for each of a batch of bodies from their (B, V, 3) glTF-axes rest
-        vertices and normals (in template order): their glTF vertices' positions and normals
-        and, for float positions, the bounds, gathered for the whole batch (body by body they
-        were a tenth of a lod=2 crowd's encode time)."""
-        positions, normals = self.order.gather(rests), self.order.gather(normals)
-        bounds = [None] * len(positions)
-        if self.compress == "none":  # per component, over contiguous planes, as `accessor`
-            planes = np.ascontiguousarray(positions.transpose(0, 2, 1))
-            bounds = zip(planes.min(2).tolist(), planes.max(2).tolist(), strict=True)
-        return list(zip(positions, normals, bounds, strict=True))
-
-    def add(self, positions: np.ndarray, normals: np.ndarray, bounds: tuple[list, list] | None
-            ) -> tuple[dict, np.ndarray | None]:
-        """One body's primitive from its (N, 3) glTF vertices' positions and normals and, for
-        float positions, their (min, max) (`bodies`), with the dequantization matrix its
-        positions need (None if float)."""
+    def add(self, rest: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray | None]:
+        """The primitive of one body from its (V, 3) glTF-axes rest vertices and normals (in
+        template order), and the dequantization matrix its positions need (None if float)."""
+        positions, normals = self.order.gather(rest), self.order.gather(normals)
         if self.compress == "draco":
             return self._draco(positions, normals), None
         builder = self.builder
@@ -148,7 +135,7 @@ class _Primitives:
                 normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
                                           normalized=True)
         else:
-            position = builder.accessor(positions, _ARRAY_BUFFER, bounds=bounds)
+            position = builder.accessor(positions, _ARRAY_BUFFER, bounds=True)
             normal = builder.accessor(normals, _ARRAY_BUFFER)
         attributes = {"POSITION": position, "NORMAL": normal, **self.shared["attributes"]}
         return {"attributes": attributes, "indices": self.shared["indices"],

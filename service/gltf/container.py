@@ -98,13 +98,11 @@ class _Builder:
         self.views.append(view)
         return len(self.views) - 1
 
-    def accessor(self, array: np.ndarray, target: int | None = None,
-                 bounds: bool | tuple[list, list] = False, view: int | None = None,
-                 width: int | None = None, normalized: bool = False,
-                 filter: str | None = None) -> int:
+    def accessor(self, array: np.ndarray, target: int | None = None, bounds: bool = False,
+                 view: int | None = None, width: int | None = None,
+                 normalized: bool = False, filter: str | None = None) -> int:
         """An accessor over `array` (N, k) or (N,), in a new view unless one is given; `width`
-        below k reads the first `width` components of padded rows (the view's byteStride).
-        `bounds`: True computes its min and max, a (min, max) pair gives them."""
+        below k reads the first `width` components of padded rows (the view's byteStride)."""
         stored = math.prod(array.shape[1:])
         width = width or stored
         if view is None:
@@ -114,9 +112,7 @@ class _Builder:
                     "count": len(array), "type": _TYPES[width]}
         if normalized:
             accessor["normalized"] = True
-        if isinstance(bounds, tuple):
-            accessor["min"], accessor["max"] = bounds
-        elif bounds:  # per component, over contiguous planes: reducing axis 0 of (N, 3) is slow
+        if bounds:  # per component, over contiguous planes: reducing axis 0 of (N, 3) is slow
             planes = np.ascontiguousarray(array.reshape(len(array), stored).T[:width])
             accessor["min"] = planes.min(1).tolist()
             accessor["max"] = planes.max(1).tolist()

@@ -4,6 +4,7 @@ morph-target sequences (interpolation)."""
 
 import numpy as np
 
+from model import kernels
 from model.rig import CANONICAL_JOINTS
 from service.gltf.bind import gltf_quats, inverse_bind_matrices, limb_frames, limb_nodes, t_bind
 from service.gltf.compression import _Primitives
@@ -50,22 +51,28 @@ SPACING_M = 0.8  # distance between neighbours of a morph-free file of rest shap
 FPS = 10.0  # keyframes per second of a morph sequence
 
 
-def _stack(bodies: list[HumanGeometry], name: str, shape: tuple,
-           rows: np.ndarray | None = None) -> np.ndarray:
-    """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`;
-    with `rows` (a level's kept vertices), only those rows, which alone are checked finite (for
-    the whole batch at once: body by body, the checks took a tenth of a lod=2 crowd's time)."""
+def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
+    """One (B, ...) float array of the bodies' `name` arrays, each checked against `shape`,
+    all checked finite at once."""
     if any(getattr(body, name) is None for body in bodies):
         raise ValueError("a human needs its rest bone heads")
-    what = "vertices" if name == "rest_vertices" else name
-    arrays = [_check_shape(_numpy(getattr(body, name)), shape, what) for body in bodies]
-    if rows is None:
-        stacked = np.stack(arrays)
-    else:
-        stacked = np.empty((len(arrays), len(rows), *shape[1:]), np.result_type(*arrays))
-        for array, out in zip(arrays, stacked, strict=True):
-            np.take(array.astype(stacked.dtype, copy=False), rows, axis=0, out=out)
-    return _check(stacked, stacked.shape, what)
+    stacked = np.stack([_check_shape(_numpy(getattr(body, name)), shape, name)
+                        for body in bodies])
+    return _check(stacked, stacked.shape, name)
+
+
+def _rest_vertices(template: GlbTemplate, bodies: list[HumanGeometry], lod: Lod) -> np.ndarray:
+    """(B, U, 3) float32 glTF-axes rest vertices of the level's kept rows, checked finite: a
+    kernel call a body (`model.kernels.gltf_axes_rows`; as numpy's take, stack, check and axis
+    swap they took a seventh of a lod=2 crowd's encode time)."""
+    shape = (template.vertex_count, 3)
+    rows = template.all_vertices if lod.kept is None else lod.kept
+    out = np.empty((len(bodies), len(rows), 3), np.float32)
+    for body, body_out in zip(bodies, out, strict=True):
+        vertices = _check_shape(_numpy(body.rest_vertices), shape, "vertices")
+        if not kernels.gltf_axes_rows(vertices, rows, body_out):
+            raise ValueError("vertices: NaN or infinite values")
+    return out
 
 
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod,
@@ -78,7 +85,7 @@ def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: 
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
-    rest = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3), lod.kept))
+    rest = _rest_vertices(template, bodies, lod)
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
     quats[..., 3] = 1.0
@@ -143,6 +150,7 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         translations[:, skin.root] = bone_heads[:, skin.root]
         rotated = skin.canonical.tolist()
     inverse_binds = inverse_bind_matrices(bone_heads, frames)  # (B, bones, 4, 4)
+    float_binds = _columns(inverse_binds)  # those of float positions, for the batch at once
     always_rotated = options.bind != "a" or options.bone_axes != "world"
     # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
     bind_extras = {"bind": "t"} if options.bind == "t" else {}
@@ -151,8 +159,7 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
                            options.compress, skin) for lod in lods]
     # lods[0] is level 0 when a file holds several: the others are its subsets
     rests = [rest] + [lod.select(rest) for lod in lods[1:]]
-    gathered = [writer.bodies(level_rest, lod.normals(level_rest))  # [level][body]
-                for lod, writer, level_rest in zip(lods, writers, rests, strict=True)]
+    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]
     body_nodes = 1 + len(skin.bones) + len(lods)  # its holder, bones and a mesh node a level
     rigs = [body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", i * body_nodes)
             for i in range(len(bodies))]
@@ -168,11 +175,13 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         nodes.append(holder)
         nodes.extend_text(bone_text, rig.names)
         level_nodes = []
-        for lod, writer, level_bodies in zip(lods, writers, gathered, strict=True):
-            primitive, dequantize = writer.add(*level_bodies[i])
+        for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
+                                                          strict=True):
+            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
             skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
                           "inverseBindMatrices": builder.accessor(
-                              _inverse_binds(inverse_binds[i], dequantize)),
+                              float_binds[i] if dequantize is None
+                              else _columns(inverse_binds[i] @ dequantize)),
                           "extras": skin_extras})
             name = _level_name(f"human_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
@@ -227,12 +236,12 @@ def _tuples(array: np.ndarray) -> list:
     return np.ascontiguousarray(array).view(row)[..., 0].tolist()
 
 
-def _inverse_binds(inverse_bind: np.ndarray, dequantize: np.ndarray | None) -> np.ndarray:
-    """(bones, 16) float32 column-major inverse bind matrices: one body's (bones, 4, 4)
-    `inverse_bind_matrices` after the dequantization of quantized positions if any."""
-    if dequantize is not None:  # quantized positions: the skin applies their dequantization
-        inverse_bind = inverse_bind @ dequantize
-    return inverse_bind.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)  # columns
+def _columns(inverse_binds: np.ndarray) -> np.ndarray:
+    """(..., bones, 4, 4) inverse bind matrices -> (..., bones, 16) float32 column-major, as a
+    skin stores them. A body of quantized positions needs its own after their dequantization
+    (`inverse_binds @ dequantize`: the skin applies it)."""
+    return np.swapaxes(inverse_binds, -1, -2).reshape(*inverse_binds.shape[:-2], 16).astype(
+        np.float32)
 
 
 def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
@@ -242,22 +251,21 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     `lod=all`, each level of a body is a node of its own, linked as humans' are."""
     _check_count(bodies)
     lods = levels(template, options.lod)
-    rests = to_gltf_axes(_stack(bodies, "rest_vertices", (template.vertex_count, 3),
-                                lods[0].kept))
+    rests = _rest_vertices(template, bodies, lods[0])
     footprints, lowest = zip(*map(_footprint, rests), strict=True)
     offsets, headings = place_bodies(np.stack(footprints), options.layout, _seeds(bodies))
     builder = _Builder(meshopt=options.compress == "meshopt")
     writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
                            options.compress, None) for lod in lods]
     level_rests = [rests] + [lod.select(rests) for lod in lods[1:]]
-    gathered = [writer.bodies(level_rest, lod.normals(level_rest))  # [level][body]
-                for lod, writer, level_rest in zip(lods, writers, level_rests, strict=True)]
+    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, level_rests, strict=True)]
     nodes, meshes, scene = [], [], []
     for i, (body, low, (x_offset, z_offset), heading) in enumerate(zip(
             bodies, lowest, offsets, headings, strict=True)):
         level_nodes = []
-        for lod, writer, level_bodies in zip(lods, writers, gathered, strict=True):
-            primitive, dequantize = writer.add(*level_bodies[i])
+        for lod, writer, level_rest, level_normals in zip(lods, writers, level_rests, normals,
+                                                          strict=True):
+            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
             name = _level_name(f"shape_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
             nodes.append(_shape_node(name, len(meshes) - 1, body.extras,

@@ -132,11 +132,11 @@ class VertexOrder:
         self.kept = int(moved[0]) if len(moved) else len(self.vertex)
 
     def gather(self, values: np.ndarray) -> np.ndarray:
-        """(B, V, ...) values per template vertex of a batch of bodies -> per glTF vertex,
-        `values[:, vertex]`; the leading run in template order is copied whole (indexing every
-        row took 0.18 ms a body, this 0.012)."""
-        moved = np.take(values, self.vertex[self.kept:], axis=1)
-        return np.concatenate([values[:, :self.kept], moved], axis=1) if self.kept else moved
+        """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
+        run in template order is copied whole (indexing every row took 0.18 ms a body, this
+        0.012)."""
+        moved = np.take(values, self.vertex[self.kept:], axis=0)
+        return np.concatenate([values[:self.kept], moved]) if self.kept else moved
 
 
 def split_seams(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> VertexOrder:
@@ -213,6 +213,7 @@ class GlbTemplate:
         self.bone_names = [str(name) for name in bone_names]
         self.parents = _numpy(bone_parents).astype(np.int64)
         self.vertex_count = len(skin_indices)
+        self.all_vertices = np.arange(self.vertex_count)  # the rows of level 0
         self.bone_count = len(self.bone_names)
         self.face_count = len(faces)
         self.skin_indices, self.skin_weights = skin_indices, skin_weights
