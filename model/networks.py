@@ -59,6 +59,21 @@ class ModelConfig:
 LEGACY_SWITCHES = {"shape_linear_path": False, "generator_skip": False, "minibatch_std": False}
 
 
+def aligned_rows(x: torch.Tensor, floats: int = 16) -> torch.Tensor:
+    """(B, k) -> the same values, each row starting on a 64-byte boundary (a view into rows
+    padded to a multiple of `floats`). MKL on an AMD EPYC (AVX-512) multiplies a row that is
+    not 16-byte aligned in another order: with k = 37 (the conditioned shape generator's
+    input), row 1 of a 2-row block came out 1e-7 off the same row at position 0, and a body
+    drawn in a batch differed from the body alone (tests/test_batching.py). Aligned rows take
+    the path row 0 always took."""
+    width = -(-x.shape[1] // floats) * floats
+    if width == x.shape[1]:
+        return x
+    padded = x.new_zeros((len(x), width))
+    padded[:, :x.shape[1]] = x
+    return padded[:, :x.shape[1]]
+
+
 def mlp(sizes: list[int], spectral: bool = False) -> nn.Sequential:
     """Linear layers with PReLU between them, or, for discriminators, spectral norm and leaky
     ReLU. The paper's plain ReLU let the code discriminators die here: after 20k steps 91% of
@@ -217,7 +232,7 @@ class Generator(nn.Module):
         if self.noise_scale != 1.0:
             z = z * self.noise_scale
         x = self.label(z, labels)
-        x = torch.cat([x, check_conditions(conditions, self.conditions, x)], dim=1)
+        x = aligned_rows(torch.cat([x, check_conditions(conditions, self.conditions, x)], dim=1))
         out = self.net(x)
         return out if self.skip is None else out + self.skip(x)
 

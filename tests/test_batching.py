@@ -17,6 +17,7 @@ from prometheus_client import REGISTRY
 from model.bundle import load_bundle
 from model.errors import OutOfRange
 from model.humans import ROWS, HumanModel
+from model.networks import aligned_rows
 from service.app import create_app
 from service.batching import Batcher
 from service.generate import SampleJob, draw, encode, run_sample
@@ -64,6 +65,19 @@ def test_every_sample_is_the_same_alone_and_in_mixed_batches_of_every_size(model
         for m, share in zip(members, shares, strict=True):
             for expected, got in zip(alone[m], arrays(share), strict=True):
                 assert torch.equal(expected, got), f"request {m} differs in a batch of {size}"
+
+
+@pytest.mark.parametrize("width", [5, 37, 48])
+def test_aligned_rows_keep_the_values_and_start_each_row_on_64_bytes(width):
+    """The shape generator's 37-wide input: on an AMD EPYC, MKL gave a row that is not 16-byte
+    aligned other bits than the same row at position 0 (model.networks.aligned_rows)."""
+    x = torch.randn(ROWS * 3, width)
+    rows = aligned_rows(x)
+    assert torch.equal(rows, x)
+    assert all(row.data_ptr() % 64 == 0 for row in rows)
+    weight = torch.randn(256, width)
+    swapped = aligned_rows(torch.stack([x[1], x[0]]))
+    assert torch.equal((aligned_rows(x[:2]) @ weight.T)[1], (swapped @ weight.T)[0])
 
 
 def test_a_sample_of_a_bulk_request_is_the_sample_alone(model):
