@@ -7,10 +7,13 @@ Per level: triangles and glTF vertices of one body; the mean and max symmetric s
 9000-9019, which no test uses) at rest and in their sampled pose (posing is per vertex, so a
 level's posed body is the posed lod-0 body's kept vertices); then a count=64 crowd of humans as
 one GLB per level: its bytes, median encode time, wall and CPU, and page faults (lod 0, the
-baseline, in the same run, the levels taking turns), and the same for lod=all.
+baseline, in the same run, the levels taking turns), from a trimmed heap and from one that keeps
+what was freed (`crowd_rows`), and the same for lod=all.
 """
 
 import argparse
+import ctypes
+import ctypes.util
 import resource
 import statistics
 import sys
@@ -55,25 +58,29 @@ def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]
     return rows
 
 
-def crowd_rows(state: ServiceState, repeats: int) -> dict:
+def crowd_rows(state: ServiceState, repeats: int, heap: str) -> dict:
     """Per `lod` option: bytes, median encode wall seconds, median process CPU seconds (all
     threads: steadier than wall time on a shared host) and median minor page faults of a
     count=64 GLB of humans. The options take turns within each round, so that the host's drift
-    touches them all alike. Each encode starts from a trimmed heap, as one does in the service
-    (`service.limits`: an idle worker hands its freed memory back after 64 bodies or more), so
-    it pays the page faults of the fresh memory it touches there too (without the trim, the
-    allocator's state decided: the same lod 0 encode took 39 ms without faults and 77 ms with
-    10,700)."""
+    touches them all alike.
+
+    `heap` "trimmed": each encode starts from a trimmed heap, as in an idle worker
+    (`service.limits` hands freed memory back after 64 bodies or more), and pays the page faults
+    of the fresh memory it touches. "kept": glibc keeps what is freed (`keep_freed_memory`), the
+    best case of a busy worker: no page faults. Left to glibc's own thresholds, the same lod 0
+    encode took 39 ms in one run and 77 ms with 10,700 page faults in the next."""
     humans = state.humans
     shapes = humans.decode_shapes(humans.shape_codes_from_seeds(CROWD_SEEDS))
     poses = humans.decode_poses(humans.pose_codes_from_seeds(CROWD_SEEDS))
     bodies = human_geometries(shapes, poses, CROWD_SEEDS)
     options = {lod: GlbOptions(lod=lod) for lod in LOD_OPTIONS}
+    if heap == "kept":
+        keep_freed_memory()
     sizes = {lod: len(encode_humans(state.glb, bodies, options[lod])) for lod in LOD_OPTIONS}
     wall, cpu, faults = ({lod: [] for lod in LOD_OPTIONS} for _ in range(3))
     for _ in range(repeats):
         for lod in LOD_OPTIONS:
-            if MALLOC_TRIM is not None:  # as the idle service trims after 64 bodies or more
+            if heap == "trimmed":
                 MALLOC_TRIM(0)
             start_faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             start, start_cpu = time.perf_counter(), time.process_time()
@@ -83,6 +90,15 @@ def crowd_rows(state: ServiceState, repeats: int) -> dict:
             faults[lod].append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start_faults)
     return {lod: (sizes[lod], statistics.median(wall[lod]), statistics.median(cpu[lod]),
                   statistics.median(faults[lod])) for lod in LOD_OPTIONS}
+
+
+def keep_freed_memory() -> None:
+    """glibc's trim and mmap thresholds raised to 1 GB and 256 MB (fixed, no longer adapting):
+    freed memory stays in the heap for the next encode."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    trim_threshold, mmap_threshold = -1, -3  # malloc.h's M_TRIM_THRESHOLD, M_MMAP_THRESHOLD
+    if not (libc.mallopt(trim_threshold, 1 << 30) and libc.mallopt(mmap_threshold, 1 << 28)):
+        raise SystemExit("mallopt refused the thresholds")
 
 
 def loaded_state(bundle: Path) -> ServiceState:
@@ -101,16 +117,20 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=9, help="encodes per level, timed")
     args = parser.parse_args()
     state = loaded_state(args.bundle)
-    errors, crowds = error_rows(state), crowd_rows(state, args.repeats)
-    base_bytes, base_seconds, base_cpu, _ = crowds[0]
+    if MALLOC_TRIM is None:
+        raise SystemExit("this benchmark needs glibc (malloc_trim, mallopt)")
+    errors = error_rows(state)
+    crowds = {heap: crowd_rows(state, args.repeats, heap) for heap in ("trimmed", "kept")}
+    base = {heap: rows[0] for heap, rows in crowds.items()}
     print(f"bundle {state.bundle.bundle_id}; errors over {len(SEEDS)} bodies (seeds "
           f"{SEEDS[0]}-{SEEDS[-1]}): mean of the means, max of the maxima; crowd: count=64, "
-          f"median of {args.repeats} encodes, wall and process CPU")
+          f"median of {args.repeats} encodes; wall ms (share of lod 0's), page faults, and "
+          "process CPU ms, from a trimmed heap (an idle worker) and from a heap that keeps "
+          "what was freed (a busy one at best)")
     print("| lod | triangles | vertices | rest mean / max mm | posed mean / max mm "
-          "| count=64 MB | vs lod 0 | encode ms | vs lod 0 | CPU ms | vs lod 0 | page faults |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| count=64 MB | vs lod 0 | trimmed: wall | faults | CPU | kept: wall | faults | CPU |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for lod in LOD_OPTIONS:
-        size, seconds, cpu, faults = crowds[lod]
         if lod == "all":
             shape, rest, posed = "every level", "", ""
         else:
@@ -120,9 +140,15 @@ def main() -> int:
             if lod:
                 rest = "{:.2f} / {:.1f}".format(*errors[lod]["rest"])
                 posed = "{:.2f} / {:.1f}".format(*errors[lod]["posed"])
+        size = crowds["trimmed"][lod][0]
+        cells = []
+        for heap, rows in crowds.items():
+            _, seconds, cpu, faults = rows[lod]
+            _, base_seconds, base_cpu, _ = base[heap]
+            cells.append(f"{seconds * 1e3:.1f} ({seconds / base_seconds:.0%}) | {faults:.0f} | "
+                         f"{cpu * 1e3:.1f} ({cpu / base_cpu:.0%})")
         print(f"| {lod} | {shape} | {rest} | {posed} | {size / 1e6:.2f} | "
-              f"{size / base_bytes:.1%} | {seconds * 1e3:.1f} | {seconds / base_seconds:.1%} | "
-              f"{cpu * 1e3:.1f} | {cpu / base_cpu:.1%} | {faults:.0f} |")
+              f"{size / base['trimmed'][0]:.1%} | " + " | ".join(cells) + " |")
     return 0
 
 
