@@ -1,11 +1,11 @@
 """The bone nodes of a file of humans, written as JSON for the whole batch at once.
 
 Every human carries one node per exported bone: 104 for the full skeleton, 6,656 in a count=64
-file. Built as dicts of tuples and then written by orjson, they took a third of a lod=2 crowd's
-encode time, a cost no level of detail shrinks. Here the numbers of all bodies are written by one
-orjson call per kind (translations, rotations) and set between each body's constant text (names,
-children), which is cached per body position in the file. The bytes are those the dicts gave:
-orjson writes a numpy float64 as it writes a Python float.
+file. Built as dicts of tuples and then written by orjson, they took a quarter to a third of a
+lod=2 crowd's encode time, a cost no level of detail shrinks. Here the numbers of all bodies are
+written by one orjson call per kind (translations, rotations) and set between each body's
+constant text (names, children), which is cached per body position in the file. The bytes are
+those the dicts gave: orjson writes a numpy float64 as it writes a Python float.
 """
 
 from dataclasses import dataclass, field
