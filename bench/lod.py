@@ -12,8 +12,6 @@ what was freed (`crowd_rows`), and the same for lod=all.
 """
 
 import argparse
-import ctypes
-import ctypes.util
 import resource
 import statistics
 import sys
@@ -28,7 +26,7 @@ sys.path.insert(0, str(Path.cwd() / "tests"))
 from service.formats import human_geometries
 from service.gltf import GlbOptions, encode_humans
 from service.gltf.lod import levels
-from service.limits import MALLOC_TRIM
+from service.limits import GLIBC, MALLOC_TRIM
 from service.settings import Settings
 from service.state import ServiceState
 
@@ -95,9 +93,8 @@ def crowd_rows(state: ServiceState, repeats: int, heap: str) -> dict:
 def keep_freed_memory() -> None:
     """glibc's trim and mmap thresholds raised to 1 GB and 256 MB (fixed, no longer adapting):
     freed memory stays in the heap for the next encode."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     trim_threshold, mmap_threshold = -1, -3  # malloc.h's M_TRIM_THRESHOLD, M_MMAP_THRESHOLD
-    if not (libc.mallopt(trim_threshold, 1 << 30) and libc.mallopt(mmap_threshold, 1 << 28)):
+    if not (GLIBC.mallopt(trim_threshold, 1 << 30) and GLIBC.mallopt(mmap_threshold, 1 << 28)):
         raise SystemExit("mallopt refused the thresholds")
 
 
@@ -117,7 +114,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=9, help="encodes per level, timed")
     args = parser.parse_args()
     state = loaded_state(args.bundle)
-    if MALLOC_TRIM is None:
+    if GLIBC is None:
         raise SystemExit("this benchmark needs glibc (malloc_trim, mallopt)")
     errors = error_rows(state)
     crowds = {heap: crowd_rows(state, args.repeats, heap) for heap in ("trimmed", "kept")}

@@ -17,15 +17,17 @@ from service.metrics import BODIES_IN_FLIGHT, BODIES_LIMIT, BODIES_WAITING, OVER
 TRIM_AFTER_BODIES = 64
 
 
-def _malloc_trim():
-    """glibc's malloc_trim, or None elsewhere."""
+def _glibc():
+    """glibc (its malloc_trim and mallopt), or None elsewhere."""
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-    except (OSError, AttributeError):
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
         return None
+    return libc if hasattr(libc, "malloc_trim") and hasattr(libc, "mallopt") else None
 
 
-MALLOC_TRIM = _malloc_trim()
+GLIBC = _glibc()
+MALLOC_TRIM = None if GLIBC is None else GLIBC.malloc_trim
 
 
 class Overloaded(Exception):

@@ -1,7 +1,6 @@
 """The three encoders: humans (skinned meshes posed by their skeleton nodes), rest shapes, and
 morph-target sequences (interpolation)."""
 
-
 import numpy as np
 
 from model import kernels
@@ -66,7 +65,7 @@ def _rest_vertices(template: GlbTemplate, bodies: list[HumanGeometry], lod: Lod)
     kernel call a body (`model.kernels.gltf_axes_rows`; as numpy's take, stack, check and axis
     swap they took a seventh of a lod=2 crowd's encode time)."""
     shape = (template.vertex_count, 3)
-    rows = template.all_vertices if lod.kept is None else lod.kept
+    rows = np.arange(template.vertex_count) if lod.kept is None else lod.kept
     out = np.empty((len(bodies), len(rows), 3), np.float32)
     for body, body_out in zip(bodies, out, strict=True):
         vertices = _check_shape(_numpy(body.rest_vertices), shape, "vertices")
@@ -150,13 +149,14 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         translations[:, skin.root] = bone_heads[:, skin.root]
         rotated = skin.canonical.tolist()
     inverse_binds = inverse_bind_matrices(bone_heads, frames)  # (B, bones, 4, 4)
-    float_binds = _columns(inverse_binds)  # those of float positions, for the batch at once
     always_rotated = options.bind != "a" or options.bone_axes != "world"
     # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
     bind_extras = {"bind": "t"} if options.bind == "t" else {}
     builder = _Builder(meshopt=options.compress == "meshopt")
     writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
                            options.compress, skin) for lod in lods]
+    # float positions' bind matrices, for the batch at once (quantized ones: body by body)
+    float_binds = None if writers[0].quantized else _columns(inverse_binds)
     # lods[0] is level 0 when a file holds several: the others are its subsets
     rests = [rest] + [lod.select(rest) for lod in lods[1:]]
     normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]

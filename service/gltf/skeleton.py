@@ -55,12 +55,13 @@ def skeleton_texts(rigs: list[BodyRig], translations: np.ndarray, rotated: list[
     bones = translations.shape[1]
     translation_rows = _rows(translations.reshape(-1, 3))
     rotation_rows = _rows(rotations.reshape(-1, 4))
-    turned, texts = len(rotated), []
+    rotated, texts = tuple(rotated), []
+    turned = len(rotated)
     for i, (rig, body_posed) in enumerate(zip(rigs, posed, strict=True)):
         numbers = translation_rows[i * bones:(i + 1) * bones]
         if body_posed:
             numbers += rotation_rows[i * turned:(i + 1) * turned]
-        constants, order = _pieces(rig, tuple(rotated) if body_posed else ())
+        constants, order = _pieces(rig, rotated if body_posed else ())
         text = [b""] * (len(constants) + len(order))
         text[0::2] = constants
         text[1::2] = map(numbers.__getitem__, order)

@@ -213,7 +213,6 @@ class GlbTemplate:
         self.bone_names = [str(name) for name in bone_names]
         self.parents = _numpy(bone_parents).astype(np.int64)
         self.vertex_count = len(skin_indices)
-        self.all_vertices = np.arange(self.vertex_count)  # the rows of level 0
         self.bone_count = len(self.bone_names)
         self.face_count = len(faces)
         self.skin_indices, self.skin_weights = skin_indices, skin_weights
