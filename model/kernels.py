@@ -373,3 +373,62 @@ def matrix_to_quat(matrices, out):
         for k in range(4):
             out[n, k] = sign * (q[k] / length)
     return out
+
+
+JSON_DECIMALS = 8  # the places of `json_template`'s numbers
+_JSON_UNIT = np.uint64(10**JSON_DECIMALS)
+_TEN, _ZERO = np.uint64(10), np.uint64(48)  # unsigned: numba then divides by a multiplication
+
+
+@_jit
+def json_template(text, ends, gaps, widths, rows, out, at):
+    """A JSON text filled in: the constant pieces of uint8 `text` (piece k ends at `ends[k]`),
+    after piece k the first `widths[k]` numbers of `rows[gaps[k]]`, comma-separated in fixed
+    decimals (`_fixed_decimal`), written into uint8 `out` from position `at`; returns the
+    position after the last piece. The numbers must be below 1e9 in magnitude."""
+    start = 0
+    for k in range(gaps.shape[0]):
+        out[at:at + ends[k] - start] = text[start:ends[k]]
+        at += ends[k] - start
+        start = ends[k]
+        row = rows[gaps[k]]
+        for w in range(widths[k]):
+            if w:
+                out[at] = 44  # ,
+                at += 1
+            at = _fixed_decimal(row[w], out, at)
+    end = ends[gaps.shape[0]]
+    out[at:at + end - start] = text[start:end]
+    return at + end - start
+
+
+@_jit
+def _fixed_decimal(x, out, at):
+    """`x` rounded to `JSON_DECIMALS` places as a JSON number into `out` at `at`: sign, whole
+    digits, and a fraction without trailing zeros, if any (-1e-10 -> 0, 0.25, -12.5); returns
+    the position after it."""
+    scaled = np.rint(x * 10.0**JSON_DECIMALS)
+    if scaled < 0:
+        out[at] = 45  # -
+        at += 1
+        scaled = -scaled
+    n = np.uint64(scaled)
+    whole = n // _JSON_UNIT
+    fraction = n - whole * _JSON_UNIT
+    digits, rest = 1, whole // _TEN
+    while rest:
+        rest //= _TEN
+        digits += 1
+    for d in range(digits - 1, -1, -1):
+        out[at + d] = _ZERO + whole % _TEN
+        whole //= _TEN
+    at += digits
+    if fraction:
+        out[at] = 46  # .
+        for d in range(JSON_DECIMALS, 0, -1):
+            out[at + d] = _ZERO + fraction % _TEN
+            fraction //= _TEN
+        at += JSON_DECIMALS + 1
+        while out[at - 1] == 48:  # trailing zeros
+            at -= 1
+    return at

@@ -219,9 +219,10 @@ def test_axes_matrix_is_a_proper_rotation():
 
 
 def test_bone_nodes_written_in_bulk_are_the_json_of_their_node_dicts():
-    """service.gltf.skeleton writes a batch's bone nodes from its arrays: the bytes must be
-    orjson's of the node dicts (name, translation, rotation of the turned bones of a posed body,
-    children), whatever the numbers (signed zeros, tiny and large exponents) and names."""
+    """service.gltf.skeleton writes a batch's bone nodes from its arrays: the text must read
+    back as the node dicts (name, translation, rotation of the turned bones of a posed body,
+    children), their numbers rounded to 8 decimals, whatever the numbers (signed zeros, tiny
+    and large ones, halves) and names."""
     parents = np.array([-1, 0, 1, 1, 0])
     names = ["root", 'sp"ine', "arm.L", "arm.R", "leg\u00e9"]
     skin = SimpleNamespace(names=names, humanoid=[{"node": "root", "humanoid": "Hips"}],
@@ -230,22 +231,34 @@ def test_bone_nodes_written_in_bulk_are_the_json_of_their_node_dicts():
     rng = np.random.default_rng(0)
     translations = rng.normal(size=(3, 5, 3)) * 10.0 ** rng.integers(-12, 4, (3, 5, 3))
     translations[0, 0] = [0.0, -0.0, 1e-5]
+    translations[1, 0] = [-2.5e-9, 123456789.5, -0.125]
     rotated = [1, 3]
     rotations = rng.normal(size=(3, 2, 4))
     posed = [True, False, True]
     rigs = [body_rig(skin, f"h{i}_", i * 7) for i in range(3)]
     texts = skeleton_texts(rigs, translations, rotated, rotations, posed)
     for i, (rig, text) in enumerate(zip(rigs, texts, strict=True)):
-        nodes = [{"name": f"h{i}_{name}", "translation": tuple(translations[i, j].tolist())}
+        nodes = [{"name": f"h{i}_{name}", "translation": translations[i, j]}
                  for j, name in enumerate(names)]
         if posed[i]:
             for k, j in enumerate(rotated):
-                nodes[j]["rotation"] = tuple(rotations[i, k].tolist())
+                nodes[j]["rotation"] = rotations[i, k]
         for j, children in enumerate(skin.children):
             if children:
-                nodes[j]["children"] = tuple(i * 7 + 1 + c for c in children)
-        assert b"[" + text + b"]" == orjson.dumps(nodes)
+                nodes[j]["children"] = [i * 7 + 1 + c for c in children]
+        read = orjson.loads(b"[" + text + b"]")
+        assert [list(node) for node in read] == [list(node) for node in nodes]  # keys, in order
+        for node, expected in zip(read, nodes, strict=True):
+            assert node["name"] == expected["name"] and node.get("children") == expected.get(
+                "children")
+            for key in ("translation", "rotation"):
+                if key in expected:
+                    assert np.allclose(node[key], np.round(expected[key], 8), rtol=1e-15,
+                                       atol=1e-17), (node, key)
         assert rig.joints == tuple(range(i * 7 + 1, i * 7 + 6))
+    assert b"123456789.5," in texts[1] and b'"translation":[0,0,0.00001]' in texts[0]
+    with pytest.raises(ValueError, match="below 1e"):
+        skeleton_texts(rigs[:1], np.full((1, 5, 3), 2e9), rotated, rotations[:1], posed[:1])
 
 
 def test_container_layout(template, bodies):

@@ -1,11 +1,11 @@
-"""The bone nodes of a file of humans, written as JSON for the whole batch at once.
+"""The bone nodes of a file of humans, written as JSON text for the whole batch at once.
 
 Every human carries one node per exported bone: 104 for the full skeleton, 6,656 in a count=64
-file. Built as dicts of tuples and then written by orjson, they took a quarter to a third of a
-lod=2 crowd's encode time, a cost no level of detail shrinks. Here the numbers of all bodies are
-written by one orjson call per kind (translations, rotations) and set between each body's
-constant text (names, children), which is cached per body position in the file. The bytes are
-those the dicts gave: orjson writes a numpy float64 as it writes a Python float.
+file, a cost no level of detail shrinks. Built as dicts of tuples and written by orjson, they
+took a quarter to a third of a lod=2 crowd's encode time; as orjson's text of the batch's
+numbers split and set between each body's constant text, a sixth. Here a kernel fills each
+body's constant text (names, children; cached per body position in the file) with its numbers
+in fixed decimals (`model.kernels.json_template`).
 """
 
 from dataclasses import dataclass, field
@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import orjson
 
+from model import kernels
 from service.gltf.template import Skin
+
+# Bone translations (m) and rotations (unit quaternions) are written to 1e-8 (kernels.
+# JSON_DECIMALS): finer than the float32 engines keep them in (6e-8 at 1 m), in half the text of
+# float64's shortest form.
+LARGEST = 1e9  # a number's whole part takes at most 9 digits
+NUMBER_LENGTH = 1 + 9 + 1 + kernels.JSON_DECIMALS + 1  # sign, whole part, point, fraction, comma
 
 
 @dataclass
@@ -21,7 +28,7 @@ class BodyRig:
     """What one body's rig nodes share with the same body of every other file: its holder node
     index, the bone node names and humanoid rows (with the body's prefix), the joints' node
     indices, (bone, children's node indices) for every bone with children, and the constant
-    JSON text of its bone nodes (`_pieces`)."""
+    JSON text of its bone nodes (`_template`)."""
 
     holder: int
     holder_children: tuple[int]
@@ -29,7 +36,7 @@ class BodyRig:
     humanoid: list[dict]
     joints: tuple[int, ...]
     children: list[tuple[int, tuple[int, ...]]]
-    pieces: dict = field(default_factory=dict, repr=False)
+    templates: dict = field(default_factory=dict, repr=False)
 
 
 def body_rig(skin: Skin, prefix: str, holder: int) -> BodyRig:
@@ -51,52 +58,64 @@ def skeleton_texts(rigs: list[BodyRig], translations: np.ndarray, rotated: list[
                    rotations: np.ndarray, posed: list[bool]) -> list[bytes]:
     """Per body, its bone nodes as comma-separated JSON objects: name, `translations` (B, n, 3)
     and, for a `posed` body, the `rotations` (B, len(rotated), 4) of the bones at positions
-    `rotated`, then the children."""
-    bones = translations.shape[1]
-    translation_rows = _rows(translations.reshape(-1, 3))
-    rotation_rows = _rows(rotations.reshape(-1, 4))
-    rotated, texts = tuple(rotated), []
-    turned = len(rotated)
-    for i, (rig, body_posed) in enumerate(zip(rigs, posed, strict=True)):
-        numbers = translation_rows[i * bones:(i + 1) * bones]
-        if body_posed:
-            numbers += rotation_rows[i * turned:(i + 1) * turned]
-        constants, order = _pieces(rig, rotated if body_posed else ())
-        text = [b""] * (len(constants) + len(order))
-        text[0::2] = constants
-        text[1::2] = map(numbers.__getitem__, order)
-        texts.append(b"".join(text))
-    return texts
+    `rotated`, then the children; the numbers in `kernels.JSON_DECIMALS`
+    fixed decimals."""
+    bones, rotated = translations.shape[1], tuple(rotated)
+    rows = np.zeros((len(rigs), bones + len(rotated), 4))
+    rows[:, :bones, :3] = translations
+    rows[:, bones:] = rotations
+    if not np.abs(rows).max(initial=0.0) < LARGEST:
+        raise ValueError(f"bone translations and rotations must lie below {LARGEST:g}")
+    templates = [_template(rig, rotated if body_posed else ())
+                 for rig, body_posed in zip(rigs, posed, strict=True)]
+    out = np.empty(sum(template.longest for template in templates), np.uint8)
+    ends, at = [], 0
+    for template, body_rows in zip(templates, rows, strict=True):
+        at = kernels.json_template(template.text, template.ends, template.gaps, template.widths,
+                                   body_rows, out, at)
+        ends.append(at)
+    text = out[:at].tobytes()
+    return [text[start:end] for start, end in zip([0, *ends[:-1]], ends, strict=True)]
 
 
-def _rows(array: np.ndarray) -> list[bytes]:
-    """Each row of a (N, k) float array as JSON numbers without the brackets, b"x,y,z"."""
-    if not len(array):
-        return []
-    text = orjson.dumps(np.ascontiguousarray(array, dtype=np.float64),
-                        option=orjson.OPT_SERIALIZE_NUMPY)
-    return text[2:-2].split(b"],[")
+@dataclass
+class _Template:
+    """A body's bone nodes as constant text with gaps for numbers (`model.kernels.
+    json_template`): the pieces' `text` and `ends`, after piece k the first `widths[k]` numbers
+    of the body's row `gaps[k]`; `longest` bounds the filled text."""
+
+    text: np.ndarray
+    ends: np.ndarray
+    gaps: np.ndarray
+    widths: np.ndarray
+    longest: int
 
 
-def _pieces(rig: BodyRig, rotated: tuple[int, ...]) -> tuple[list[bytes], list[int]]:
-    """The constant text around the numbers of the rig's bone nodes when the bones at positions
-    `rotated` carry a rotation, and which number goes into each gap: translation j is number j,
-    the rotation of `rotated[k]` number n + k."""
-    if rotated not in rig.pieces:
-        rotation_number = {j: len(rig.names) + k for k, j in enumerate(rotated)}
+def _template(rig: BodyRig, rotated: tuple[int, ...]) -> _Template:
+    """The `_Template` of the rig's bone nodes when the bones at positions `rotated` carry a
+    rotation: translation j is row j of the body's numbers, the rotation of `rotated[k]` row
+    n + k (n bones)."""
+    if rotated not in rig.templates:
+        rotation_row = {j: len(rig.names) + k for k, j in enumerate(rotated)}
         children = dict(rig.children)
-        constants, order, text = [], [], b""
+        pieces, gaps, widths, text = [], [], [], b""
         for j, name in enumerate(rig.names):
-            text += (b"," if j else b"") + b'{"name":' + orjson.dumps(name) + b',"translation":['
-            constants.append(text)
-            order.append(j)
+            pieces.append(text + (b"," if j else b"") + b'{"name":' + orjson.dumps(name)
+                          + b',"translation":[')
+            gaps.append(j)
+            widths.append(3)
             text = b"]"
-            if j in rotation_number:
-                constants.append(text + b',"rotation":[')
-                order.append(rotation_number[j])
+            if j in rotation_row:
+                pieces.append(text + b',"rotation":[')
+                gaps.append(rotation_row[j])
+                widths.append(4)
             if j in children:
                 text += b',"children":' + orjson.dumps(children[j])
             text += b"}"
-        constants.append(text)
-        rig.pieces[rotated] = constants, order
-    return rig.pieces[rotated]
+        pieces.append(text)
+        joined = b"".join(pieces)
+        rig.templates[rotated] = _Template(
+            np.frombuffer(joined, np.uint8), np.cumsum([len(piece) for piece in pieces]),
+            np.array(gaps, np.int64), np.array(widths, np.int64),
+            len(joined) + sum(widths) * NUMBER_LENGTH)
+    return rig.templates[rotated]
