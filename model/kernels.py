@@ -1,7 +1,9 @@
 """Compiled CPU kernels (numba) for the per-body work of decoding and encoding bodies: enclosed
 volume, vertex normals, linear-blend skinning and the posed footprints of a GLB's layout, the glTF
-axis swap, and per pose the plausibility check of samples, the decoded rotations (6D to matrix to
-quaternion) and the Euler angles of pose JSON. No HTTP, no torch.
+axis swap and the bounds of its positions, and per pose the plausibility check of samples, the
+decoded rotations (6D to matrix to quaternion), the Euler angles of pose JSON and, for a GLB's
+skeletons, their forward kinematics in float64 and the JSON text of their nodes. No HTTP, no
+torch.
 
 Each kernel computes a body with one fixed sequence of float operations, whatever else is in
 the batch (no library choosing its kernel by the batch's shape), so a body's bits are the same
@@ -42,12 +44,13 @@ def enclosed_volume(vertices, faces, out):
 
 
 @_jit
-def vertex_normals(vertices, faces, degenerate, out):
-    """Area-weighted unit normals of (B, V, 3) float32 meshes into (B, V, 3) float32 `out`:
-    face normals in float32, summed onto their corners in float64 in face order, normalised in
-    float64; a vertex without area gets `degenerate` (3,). (A vertex's few float32 terms sum
-    exactly in float64, so this gives the bits of np.bincount's corner-by-corner order, and
-    one pass over the faces instead of four: 0.22 against 0.30 ms a body at batch 64.)"""
+def vertex_normals(vertices, faces, rows, degenerate, out):
+    """Area-weighted unit normals of (B, V, 3) float32 meshes into (B, N, 3) float32 `out`, row
+    n the normal of vertex `rows[n]` (N, a vertex may be written to several rows): face normals
+    in float32, summed onto their corners in float64 in face order, normalised in float64; a
+    vertex without area gets `degenerate` (3,). (A vertex's few float32 terms sum exactly in
+    float64, so this gives the bits of np.bincount's corner-by-corner order, and one pass over
+    the faces instead of four: 0.22 against 0.30 ms a body at batch 64.)"""
     count = vertices.shape[1]
     sums = np.empty((count, 3))
     for b in range(vertices.shape[0]):
@@ -62,12 +65,13 @@ def vertex_normals(vertices, faces, degenerate, out):
                 sums[corner, 0] += nx
                 sums[corner, 1] += ny
                 sums[corner, 2] += nz
-        for i in range(count):
+        for n in range(rows.shape[0]):
+            i = rows[n]
             length = np.sqrt(sums[i, 0] * sums[i, 0] + sums[i, 1] * sums[i, 1]
                              + sums[i, 2] * sums[i, 2])
             inverse = 1.0 / length if length > 1e-30 else 0.0
             for a in range(3):
-                out[b, i, a] = sums[i, a] * inverse if length > 1e-30 else degenerate[a]
+                out[b, n, a] = sums[i, a] * inverse if length > 1e-30 else degenerate[a]
     return out
 
 
@@ -270,6 +274,26 @@ def gltf_axes_rows(points, rows, out):
 
 
 @_jit
+def bounds(points, low, high):
+    """Per body of (B, N, 3) points, the smallest and largest of each coordinate into (B, 3)
+    `low` and `high`, in one pass (numpy reduces axis 1 fast only over a transposed copy, whose
+    fresh pages cost more than the reduction on a trimmed heap)."""
+    for b in range(points.shape[0]):
+        p = points[b]
+        x_low = x_high = p[0, 0]
+        y_low = y_high = p[0, 1]
+        z_low = z_high = p[0, 2]
+        for i in range(1, p.shape[0]):
+            x, y, z = p[i, 0], p[i, 1], p[i, 2]
+            x_low, x_high = min(x_low, x), max(x_high, x)
+            y_low, y_high = min(y_low, y), max(y_high, y)
+            z_low, z_high = min(z_low, z), max(z_high, z)
+        low[b, 0], low[b, 1], low[b, 2] = x_low, y_low, z_low
+        high[b, 0], high[b, 1], high[b, 2] = x_high, y_high, z_high
+    return low, high
+
+
+@_jit
 def posed_footprints(vertices, indptr, indices, weights, affine, footprints, lowest, unsure):
     """The footprints [x_min, x_max, z_min, z_max] (B, 4) and lowest y (B,) of the bodies that
     `skin_points` poses (same arguments), without writing the posed vertices: a vertex's 12
@@ -372,6 +396,53 @@ def matrix_to_quat(matrices, out):
         sign = -one if q[0] / length < 0 else one
         for k in range(4):
             out[n, k] = sign * (q[k] / length)
+    return out
+
+
+@_jit
+def canonical_transforms(heads, rotations, parents, world, shift):
+    """The forward kinematics of `model.rig.canonical_transforms` in its order of operations,
+    body by body: (B, C, 3) rest heads, (B, C, 3, 3) local rotations and the (C,) canonical
+    parents (-1 for the root, parents first) -> world rotations `world` (B, C, 3, 3) and
+    shifts `shift` (B, C, 3)."""
+    posed = np.empty((parents.shape[0], 3))
+    for b in range(heads.shape[0]):
+        h, r, w = heads[b], rotations[b], world[b]
+        for c in range(parents.shape[0]):
+            p = parents[c]
+            if p < 0:
+                w[c] = r[c]
+                posed[c] = h[c]
+                continue
+            for i in range(3):
+                for j in range(3):
+                    w[c, i, j] = (w[p, i, 0] * r[c, 0, j] + w[p, i, 1] * r[c, 1, j]
+                                  + w[p, i, 2] * r[c, 2, j])
+                posed[c, i] = posed[p, i] + (w[p, i, 0] * (h[c, 0] - h[p, 0])
+                                             + w[p, i, 1] * (h[c, 1] - h[p, 1])
+                                             + w[p, i, 2] * (h[c, 2] - h[p, 2]))
+        for c in range(parents.shape[0]):
+            for i in range(3):
+                shift[b, c, i] = posed[c, i] - (w[c, i, 0] * h[c, 0] + w[c, i, 1] * h[c, 1]
+                                                + w[c, i, 2] * h[c, 2])
+    return world, shift
+
+
+@_jit
+def quat_to_matrix(q, out):
+    """(N, 4) float64 unit quaternions (w, x, y, z) -> (N, 3, 3) rotation matrices `out`, in
+    the operations of `model.rotations.quat_to_matrix`."""
+    for n in range(q.shape[0]):
+        w, x, y, z = q[n, 0], q[n, 1], q[n, 2], q[n, 3]
+        out[n, 0, 0] = 1 - 2 * (y * y + z * z)
+        out[n, 0, 1] = 2 * (x * y - w * z)
+        out[n, 0, 2] = 2 * (x * z + w * y)
+        out[n, 1, 0] = 2 * (x * y + w * z)
+        out[n, 1, 1] = 1 - 2 * (x * x + z * z)
+        out[n, 1, 2] = 2 * (y * z - w * x)
+        out[n, 2, 0] = 2 * (x * z - w * y)
+        out[n, 2, 1] = 2 * (y * z + w * x)
+        out[n, 2, 2] = 1 - 2 * (x * x + y * y)
     return out
 
 

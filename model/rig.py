@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from model.rotations import quat_to_matrix, rotation_between
+from model import kernels
+from model.rotations import compiled64, quat_to_matrix, rotation_between
 
 ROOT = "root"
 CANONICAL_JOINTS = [
@@ -161,7 +162,17 @@ def canonical_transforms(heads: torch.Tensor, rotations: torch.Tensor,
     """Forward kinematics of the canonical joints, the one home of this math (JSON and GLB
     humans, the fit, the skin refit): (B, C, 3) rest heads and (B, C, 3, 3) local rotations ->
     world rotations (B, C, 3, 3) and shifts (B, C, 3), a rest point x of joint c's bones going
-    to R_c x + s_c. Differentiable; the shifts are linear in the heads."""
+    to R_c x + s_c. Differentiable; the shifts are linear in the heads. In float64 without
+    autograd on the CPU, a compiled kernel (`model.rotations.compiled64`: 0.1 against 1.2 ms
+    for a count=64 file's skeletons, a cost no level of detail shrinks)."""
+    if compiled64(heads, rotations):
+        world_rot = np.empty(rotations.shape[:2] + (3, 3))
+        shift = np.empty(heads.shape[:2] + (3,))
+        kernels.canonical_transforms(
+            heads.detach().contiguous().numpy(),
+            rotations.detach().expand(len(heads), -1, 3, 3).contiguous().numpy(),
+            np.asarray(canonical_parent, dtype=np.int64), world_rot, shift)
+        return torch.from_numpy(world_rot), torch.from_numpy(shift)
     world: list[torch.Tensor] = []
     posed: list[torch.Tensor] = []
     for c, p in enumerate(canonical_parent):  # parents first

@@ -31,6 +31,15 @@ def _compiled(x: torch.Tensor) -> bool:
             and not (torch.is_grad_enabled() and x.requires_grad))
 
 
+def compiled64(*tensors: torch.Tensor) -> bool:
+    """Whether float64 math takes its compiled kernel (`model.kernels`): every tensor float64 on
+    the CPU with no gradient to keep, as when the GLB encoder poses its skeletons. The kernels
+    do the torch ops' operations in their order, row by row, and agree with them to float64
+    rounding (torch's batched products may sum in another order)."""
+    return all(x.device.type == "cpu" and x.dtype == torch.float64
+               and not (torch.is_grad_enabled() and x.requires_grad) for x in tensors)
+
+
 def wxyz_to_xyzw(q: torch.Tensor) -> torch.Tensor:
     return q[..., [1, 2, 3, 0]]
 
@@ -79,7 +88,13 @@ def _matrix(*entries: torch.Tensor) -> torch.Tensor:
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
+    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices; in float64
+    without autograd on the CPU, a compiled kernel (`compiled64`: 0.03 against 0.4 ms for a
+    count=64 file's poses)."""
+    if compiled64(q):
+        flat = q.detach().reshape(-1, 4).contiguous().numpy()
+        matrices = kernels.quat_to_matrix(flat, np.empty((len(flat), 3, 3)))
+        return torch.from_numpy(matrices).reshape(*q.shape[:-1], 3, 3)
     w, x, y, z = q.unbind(-1)
     return _matrix(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
                    2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),

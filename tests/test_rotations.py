@@ -170,3 +170,36 @@ def test_the_compiled_kernels_agree_with_the_torch_ops_and_are_taken_without_aut
     with torch.no_grad():
         same_rotation(R.matrix_to_quat(R.quat_to_matrix(q)), q, 1e-5)
         assert torch.equal(R.matrix_to_quat(torch.eye(3)[None]), torch.tensor([[1.0, 0, 0, 0]]))
+
+
+def test_float64_kernels_give_the_torch_ops_bits_and_are_taken_without_autograd():
+    """The GLB encoder's float64 math (quaternions to matrices, the canonical joints' forward
+    kinematics) takes compiled kernels without autograd; they give the bits of the torch ops,
+    which training's autograd and float32 still run."""
+    from model.rig import canonical_transforms
+
+    generator = torch.Generator().manual_seed(3)
+    q = random_quats(635, torch.float64).reshape(64, 10, 4)  # 5 special ones, then 635
+    heads = torch.randn(64, 10, 3, dtype=torch.float64, generator=generator)
+    parents = [-1, 0, 1, 1, 0, 4, 5, 2, 7, 3]
+    assert R.compiled64(q, heads)
+    traced = heads.clone().requires_grad_()
+    assert not R.compiled64(traced) and not R.compiled64(q.float())
+    rotations = R.quat_to_matrix(q)
+    w, x, y, z = q.unbind(-1)
+    torch_rotations = R._matrix(
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    assert torch.equal(rotations, torch_rotations)
+    world, shift = canonical_transforms(heads, rotations, parents)
+    torch_world, torch_shift = canonical_transforms(traced, rotations, parents)
+    assert torch_shift.requires_grad  # the torch ops ran
+    assert torch.allclose(world, torch_world, rtol=0, atol=1e-14)
+    assert torch.allclose(shift, torch_shift.detach(), rtol=0, atol=1e-14)
+    # a joint's world rotation is its parent's times its own; a rest pose leaves points alone
+    assert torch.allclose(world[:, 6], world[:, 5] @ rotations[:, 6], atol=1e-14)
+    rest_world, rest_shift = canonical_transforms(heads, torch.eye(3, dtype=torch.float64)
+                                                  .expand(64, 10, 3, 3), parents)
+    assert torch.equal(rest_world, torch.eye(3, dtype=torch.float64).expand(64, 10, 3, 3))
+    assert rest_shift.abs().max() < 1e-15
