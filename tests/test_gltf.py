@@ -14,6 +14,7 @@ import scipy.sparse
 import torch
 
 from model import kernels
+from model.geometry import vertex_normals as model_vertex_normals
 from model.rig import CANONICAL_JOINTS, Rig
 from model.skinning import (
     HUMANOID_BONES,
@@ -1113,6 +1114,22 @@ def test_levels_are_a_vertex_subset_with_new_faces_and_the_same_uvs(template, ti
         assert np.array_equal(lod.kept[lod.faces], corners)  # normals over the file's triangles
         (same,) = levels(again, level)
         assert np.array_equal(same.kept, lod.kept) and np.array_equal(same.faces, lod.faces)
+
+
+@pytest.mark.parametrize("compress", ["none", "meshopt"])
+def test_a_files_normals_in_its_vertex_order_are_those_of_the_rows(template, bodies, compress):
+    """Every level's per-body arrays are in the glTF vertex order its file writes (meshopt's
+    own for meshopt), seam copies included: its normals have the bits of the normals of the
+    level's rows over its triangles, each seam copy the normal of the vertex it copies."""
+    rest = np.stack([to_gltf_axes(body.rest_vertices) for body in bodies])
+    for lod in levels(template, "all"):
+        order = lod.vertex_order(template, compress)
+        rows = rest if lod.kept is None else rest[:, lod.kept]
+        in_order = rest[:, order.template_vertex]
+        assert np.array_equal(rows[:, order.vertex], in_order)
+        assert np.array_equal(lod.normals(in_order, order),
+                              model_vertex_normals(rows, lod.faces)[:, order.vertex]), lod.level
+        assert np.array_equal(order.vertex[order.first_copy], np.arange(rows.shape[1]))
 
 
 @pytest.mark.parametrize("lod", [1, 2, 3])

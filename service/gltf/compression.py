@@ -112,34 +112,42 @@ class _Primitives:
             cache[key] = joints.astype(joint_dtype), weights
         return cache[key]
 
-    def add(self, rest: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray | None]:
-        """The primitive of one body from its (V, 3) glTF-axes rest vertices and normals (in
-        template order), and the dequantization matrix its positions need (None if float)."""
-        positions, normals = self.order.gather(rest), self.order.gather(normals)
+    def add_all(self, positions: np.ndarray, normals: np.ndarray
+                ) -> list[tuple[dict, np.ndarray | None]]:
+        """The primitive of each body of (B, N, 3) glTF-axes positions and normals in the
+        file's vertex order, and the dequantization matrix its positions need (None if float).
+        Float positions and normals of all bodies go into one chunk each."""
         if self.compress == "draco":
-            return self._draco(positions, normals), None
-        builder = self.builder
-        dequantize = None
+            return [(self._draco(*body), None) for body in zip(positions, normals, strict=True)]
         if self.quantized:
-            quantized, dequantize = quantize_positions(positions)
-            position = builder.accessor(quantized, _ARRAY_BUFFER, bounds=True, width=3)
-            if self.compress == "meshopt":  # octahedral 8-bit normals: 44 -> 30 kB a body
-                import meshopt
+            return [self._quantized(*body) for body in zip(positions, normals, strict=True)]
+        position = self.builder.batch_accessors(positions, _ARRAY_BUFFER, bounds=True)
+        normal = self.builder.batch_accessors(normals, _ARRAY_BUFFER)
+        return [(self._primitive(*body), None) for body in zip(position, normal, strict=True)]
 
-                padded = np.zeros((len(normals), 4), dtype=np.float32)
-                padded[:, :3] = normals
-                octahedral = meshopt.encode_filter_oct(padded, 4, 8).view(np.int8)
-                normal = builder.accessor(octahedral, _ARRAY_BUFFER, width=3, normalized=True,
-                                          filter="OCTAHEDRAL")
-            else:
-                normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
-                                          normalized=True)
+    def _primitive(self, position: int, normal: int) -> dict:
+        return {"attributes": {"POSITION": position, "NORMAL": normal,
+                               **self.shared["attributes"]},
+                "indices": self.shared["indices"], "material": 0}
+
+    def _quantized(self, positions: np.ndarray, normals: np.ndarray) -> tuple[dict, np.ndarray]:
+        """One body's primitive of quantized positions and normals (meshopt's: octahedral),
+        and the dequantization matrix of its positions."""
+        builder = self.builder
+        quantized, dequantize = quantize_positions(positions)
+        position = builder.accessor(quantized, _ARRAY_BUFFER, bounds=True, width=3)
+        if self.compress == "meshopt":  # octahedral 8-bit normals: 44 -> 30 kB a body
+            import meshopt
+
+            padded = np.zeros((len(normals), 4), dtype=np.float32)
+            padded[:, :3] = normals
+            octahedral = meshopt.encode_filter_oct(padded, 4, 8).view(np.int8)
+            normal = builder.accessor(octahedral, _ARRAY_BUFFER, width=3, normalized=True,
+                                      filter="OCTAHEDRAL")
         else:
-            position = builder.accessor(positions, _ARRAY_BUFFER, bounds=True)
-            normal = builder.accessor(normals, _ARRAY_BUFFER)
-        attributes = {"POSITION": position, "NORMAL": normal, **self.shared["attributes"]}
-        return {"attributes": attributes, "indices": self.shared["indices"],
-                "material": 0}, dequantize
+            normal = builder.accessor(quantize_normals(normals), _ARRAY_BUFFER, width=3,
+                                      normalized=True)
+        return self._primitive(position, normal), dequantize
 
     def _draco(self, positions: np.ndarray, normals: np.ndarray) -> dict:
         """One KHR_draco_mesh_compression primitive (DracoPy: 14-bit positions, 10-bit normals,

@@ -7,6 +7,8 @@ import struct
 import numpy as np
 import orjson
 
+from model import kernels
+
 GENERATOR = "dspp-humans"
 
 
@@ -118,6 +120,32 @@ class _Builder:
             accessor["max"] = planes.max(1).tolist()
         self.accessors.append(accessor)
         return len(self.accessors) - 1
+
+    def batch_accessors(self, arrays: np.ndarray, target: int | None = None,
+                        bounds: bool = False) -> list[int]:
+        """An accessor and view per body of (B, N, k) `arrays`, the views over one chunk
+        holding them all (a file's bodies at once: one body's accessor cost a fifth of a lod=2
+        crowd's per-body time). As `accessor`'s for each body's (N, k); `bounds` for positions,
+        (B, N, 3) (a NaN is no bound: the encoders check their arrays finite)."""
+        arrays = np.ascontiguousarray(arrays)
+        count, rows = arrays.shape[:2]
+        stored = math.prod(arrays.shape[2:])
+        size = arrays[0].nbytes if count else 0
+        start = self._append(memoryview(arrays).cast("B"))
+        view = {"buffer": 0, "byteLength": size} | ({} if target is None else {"target": target})
+        kind = {"componentType": _COMPONENT_TYPES[arrays.dtype], "count": rows,
+                "type": _TYPES[stored]}
+        first = len(self.accessors)
+        self.views += [{**view, "byteOffset": start + i * size} for i in range(count)]
+        self.accessors += [{"bufferView": len(self.views) - count + i, **kind}
+                           for i in range(count)]
+        if bounds and count:  # of (B, N, 3) positions
+            low, high = kernels.bounds(arrays, np.empty((count, 3), arrays.dtype),
+                                       np.empty((count, 3), arrays.dtype))
+            for accessor, body_low, body_high in zip(self.accessors[first:], low.tolist(),
+                                                     high.tolist(), strict=True):
+                accessor["min"], accessor["max"] = body_low, body_high
+        return list(range(first, len(self.accessors)))
 
     def plain_accessor(self, dtype, count: int, width: int, normalized: bool = False,
                        bounds: np.ndarray | None = None) -> int:

@@ -3,7 +3,7 @@ morph-target sequences (interpolation)."""
 
 import numpy as np
 
-from model import kernels
+from model import bulk, kernels
 from model.rig import CANONICAL_JOINTS
 from service.gltf.bind import gltf_quats, inverse_bind_matrices, limb_frames, limb_nodes, t_bind
 from service.gltf.compression import _Primitives
@@ -35,6 +35,7 @@ from service.gltf.template import (
     GlbTemplate,
     HumanGeometry,
     Skin,
+    VertexOrder,
     _index_array,
     quats_to_gltf,
     to_gltf_axes,
@@ -60,42 +61,56 @@ def _stack(bodies: list[HumanGeometry], name: str, shape: tuple) -> np.ndarray:
     return _check(stacked, stacked.shape, name)
 
 
-def _rest_vertices(template: GlbTemplate, bodies: list[HumanGeometry], lod: Lod) -> np.ndarray:
-    """(B, U, 3) float32 glTF-axes rest vertices of the level's kept rows, checked finite: a
-    kernel call a body (`model.kernels.gltf_axes_rows`; as numpy's take, stack, check and axis
-    swap they took a seventh of a lod=2 crowd's encode time)."""
+def _rest_vertices(template: GlbTemplate, bodies: list[HumanGeometry], order: VertexOrder
+                   ) -> np.ndarray:
+    """(B, N, 3) float32 glTF-axes rest vertices of the glTF vertices of `order` (seam copies
+    included: the arrays a file writes), checked finite: a kernel call a body
+    (`model.kernels.gltf_axes_rows`; as numpy's take, stack, check and axis swap they took a
+    seventh of a lod=2 crowd's encode time), a bulk batch split over the cores."""
     shape = (template.vertex_count, 3)
-    rows = np.arange(template.vertex_count) if lod.kept is None else lod.kept
+    rows = order.template_vertex
+    arrays = [_check_shape(_numpy(body.rest_vertices), shape, "vertices") for body in bodies]
     out = np.empty((len(bodies), len(rows), 3), np.float32)
-    for body, body_out in zip(bodies, out, strict=True):
-        vertices = _check_shape(_numpy(body.rest_vertices), shape, "vertices")
-        if not kernels.gltf_axes_rows(vertices, rows, body_out):
-            raise ValueError("vertices: NaN or infinite values")
+    finite = np.empty(len(bodies), np.bool_)
+
+    def gather(start: int, stop: int) -> None:
+        for i in range(start, stop):
+            finite[i] = kernels.gltf_axes_rows(arrays[i], rows, out[i])
+
+    bulk.run(gather, len(bodies))
+    if not finite.all():
+        raise ValueError("vertices: NaN or infinite values")
     return out
 
 
+def _level_rests(rest: np.ndarray, orders: list[VertexOrder]) -> list[np.ndarray]:
+    """Per level of a file, the (B, N, 3) bodies in its vertex order, from `rest` in the first
+    (finest, all of the template's vertices) level's order."""
+    return [rest] + [np.take(rest, orders[0].first_copy[order.template_vertex], axis=1)
+                     for order in orders[1:]]
+
+
 def _poses(template: GlbTemplate, skin: Skin, bodies: list[HumanGeometry], lod: Lod,
-           bind: str = "a", at_bind: bool = False):
-    """For the whole batch: glTF-axes bind vertices (B, U, 3) of the level's kept rows, bind
-    heads (B, J, 3), per-exported-bone quaternions (B, bones, 4) from the bind pose, and the
-    posed bodies' footprints (B, 4) and lowest y (B,) over the level's vertices. The bind pose
-    is the rest (`a`) or the T-pose (`t`, `service.gltf.bind.t_bind`); `at_bind` shows the
-    bodies in it, whatever their poses.
+           order: VertexOrder, bind: str = "a", at_bind: bool = False):
+    """For the whole batch: glTF-axes bind vertices (B, N, 3) of the level's glTF vertices in
+    `order`, bind heads (B, J, 3), per-exported-bone quaternions (B, bones, 4) from the bind
+    pose, and the posed bodies' footprints (B, 4) and lowest y (B,) over those vertices. The
+    bind pose is the rest (`a`) or the T-pose (`t`, `service.gltf.bind.t_bind`); `at_bind`
+    shows the bodies in it, whatever their poses.
 
     The bones' transforms are computed for the batch at once, the footprints body by body
     (`posed_footprints`)."""
-    rest = _rest_vertices(template, bodies, lod)
+    rest = _rest_vertices(template, bodies, order)
     heads = to_gltf_axes(_stack(bodies, "bone_heads", (template.bone_count, 3))).astype(np.float64)
     quats = np.zeros((len(bodies), len(skin.bones), 4))
     quats[..., 3] = 1.0
     with_pose = [i for i, body in enumerate(bodies) if body.pose_quats is not None]
     if with_pose:
-        poses = np.stack([_check(bodies[i].pose_quats, (len(CANONICAL_JOINTS), 4), "pose_quats")
-                          for i in with_pose])
+        poses = _stack([bodies[i] for i in with_pose], "pose_quats", (len(CANONICAL_JOINTS), 4))
         quats[np.ix_(with_pose, skin.canonical)] = quats_to_gltf(poses)
     rotations = quat_matrices(quats[:, skin.canonical].reshape(-1, 4)).reshape(
         len(bodies), -1, 3, 3)
-    weights = lod.skin_matrix(skin)
+    weights = lod.skin_matrix(skin, order)
     if bind == "t":
         rest, heads, rotations = t_bind(template, weights, rest, heads, rotations)
         quats[:, skin.canonical] = gltf_quats(rotations)
@@ -125,7 +140,9 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
     node holding the root of its own skeleton and the body's place (so Blender makes one
     armature per body). With several bodies, node names get an `h{i}_` prefix. The per-template
     arrays (indices, UVs, template index, joints, weights) are shared by all humans of the file.
-    Rest vertices, bone heads and rotations are converted for all bodies at once; the
+    Rest vertices, bone heads and rotations are converted for all bodies at once, the vertices
+    in the glTF vertex order of the file (seam copies included), so that their positions and
+    normals go into it as they are, each kind one chunk for all bodies; the rest vertices,
     footprints and normals are kernels that walk the bodies one by one, a bulk batch split
     over the cores (`model.bulk`). With `lod=all`, each level of a human is a mesh node of its
     own skin over the same skeleton, linked by MSFT_lod (`_link_levels`).
@@ -133,7 +150,8 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
     _check_count(bodies)
     skin = template.skin(options.influences, options.skeleton)
     lods = levels(template, options.lod)
-    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0],
+    orders = [lod.vertex_order(template, options.compress) for lod in lods]
+    rest, heads, quats, footprints, lowest = _poses(template, skin, bodies, lods[0], orders[0],
                                                     options.bind, at_bind)
     offsets, headings = place_bodies(footprints, options.layout, _seeds(bodies))
     placements = _tuples(np.stack([offsets[:, 0], -lowest, offsets[:, 1]], axis=1))
@@ -150,16 +168,16 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         rotated = skin.canonical.tolist()
     inverse_binds = inverse_bind_matrices(bone_heads, frames)  # (B, bones, 4, 4)
     always_rotated = options.bind != "a" or options.bone_axes != "world"
-    # a T-bound mesh is no rest body: the mesh reader fits it as posed (service/meshes/gltf.py)
-    bind_extras = {"bind": "t"} if options.bind == "t" else {}
     builder = _Builder(meshopt=options.compress == "meshopt")
-    writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
-                           options.compress, skin) for lod in lods]
-    # float positions' bind matrices, for the batch at once (quantized ones: body by body)
-    float_binds = None if writers[0].quantized else _columns(inverse_binds)
+    writers = [_Primitives(template, builder, order, options.compress, skin) for order in orders]
     # lods[0] is level 0 when a file holds several: the others are its subsets
-    rests = [rest] + [lod.select(rest) for lod in lods[1:]]
-    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, rests, strict=True)]
+    primitives = [writer.add_all(level_rest, lod.normals(level_rest, order))
+                  for lod, order, writer, level_rest in zip(
+                      lods, orders, writers, _level_rests(rest, orders), strict=True)]
+    # float positions' bind matrices, for the batch at once, shared by a body's levels
+    # (quantized ones: a body's level by level, `inverse_binds @ dequantize`)
+    float_binds = (None if writers[0].quantized
+                   else builder.batch_accessors(_columns(inverse_binds)))
     body_nodes = 1 + len(skin.bones) + len(lods)  # its holder, bones and a mesh node a level
     rigs = [body_rig(skin, f"h{i}_" if len(bodies) > 1 else "", i * body_nodes)
             for i in range(len(bodies))]
@@ -167,7 +185,8 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
                                 [always_rotated or body.pose_quats is not None for body in bodies])
     nodes, meshes, skins, scene = Nodes(), [], [], []
     for i, (body, rig, bone_text) in enumerate(zip(bodies, rigs, bone_texts, strict=True)):
-        skin_extras = {"humanoid_bones": rig.humanoid, "weights": skin.fit, **bind_extras}
+        # a T-bound mesh is no rest body: the mesh reader fits it as posed (its skin's extras)
+        body_skin = rig.skin(skin.root, skin.fit, options.bind)
         holder = {"name": f"human_{i}_rig", "translation": placements[i],
                   "children": rig.holder_children}
         if headings[i]:
@@ -175,14 +194,10 @@ def human_document(template: GlbTemplate, bodies: list[HumanGeometry],
         nodes.append(holder)
         nodes.extend_text(bone_text, rig.names)
         level_nodes = []
-        for lod, writer, level_rest, level_normals in zip(lods, writers, rests, normals,
-                                                          strict=True):
-            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
-            skins.append({"joints": rig.joints, "skeleton": rig.joints[skin.root],
-                          "inverseBindMatrices": builder.accessor(
-                              float_binds[i] if dequantize is None
-                              else _columns(inverse_binds[i] @ dequantize)),
-                          "extras": skin_extras})
+        for lod, level_primitives in zip(lods, primitives, strict=True):
+            primitive, dequantize = level_primitives[i]
+            skins.append({**body_skin, "inverseBindMatrices": float_binds[i] if dequantize is None
+                          else builder.accessor(_columns(inverse_binds[i] @ dequantize))})
             name = _level_name(f"human_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
             nodes.append({"name": name, "mesh": len(meshes) - 1, "skin": len(skins) - 1,
@@ -251,21 +266,21 @@ def encode_shapes(template: GlbTemplate, bodies: list[HumanGeometry],
     `lod=all`, each level of a body is a node of its own, linked as humans' are."""
     _check_count(bodies)
     lods = levels(template, options.lod)
-    rests = _rest_vertices(template, bodies, lods[0])
+    orders = [lod.vertex_order(template, options.compress) for lod in lods]
+    rests = _rest_vertices(template, bodies, orders[0])
     footprints, lowest = zip(*map(_footprint, rests), strict=True)
     offsets, headings = place_bodies(np.stack(footprints), options.layout, _seeds(bodies))
     builder = _Builder(meshopt=options.compress == "meshopt")
-    writers = [_Primitives(template, builder, lod.vertex_order(template, options.compress),
-                           options.compress, None) for lod in lods]
-    level_rests = [rests] + [lod.select(rests) for lod in lods[1:]]
-    normals = [lod.normals(level_rest) for lod, level_rest in zip(lods, level_rests, strict=True)]
+    writers = [_Primitives(template, builder, order, options.compress, None) for order in orders]
+    primitives = [writer.add_all(level_rest, lod.normals(level_rest, order))
+                  for lod, order, writer, level_rest in zip(
+                      lods, orders, writers, _level_rests(rests, orders), strict=True)]
     nodes, meshes, scene = [], [], []
     for i, (body, low, (x_offset, z_offset), heading) in enumerate(zip(
             bodies, lowest, offsets, headings, strict=True)):
         level_nodes = []
-        for lod, writer, level_rest, level_normals in zip(lods, writers, level_rests, normals,
-                                                          strict=True):
-            primitive, dequantize = writer.add(level_rest[i], level_normals[i])
+        for lod, level_primitives in zip(lods, primitives, strict=True):
+            primitive, dequantize = level_primitives[i]
             name = _level_name(f"shape_{i}", lod, len(lods))
             meshes.append(_mesh(name, primitive, lod, options))
             nodes.append(_shape_node(name, len(meshes) - 1, body.extras,
@@ -308,12 +323,11 @@ def encode_morph_sequence(template: GlbTemplate, frames, extras: dict | None = N
     frames = _numpy(frames)
     if frames.ndim != 3 or len(frames) < 2:
         raise ValueError(f"frames: expected (S >= 2, V, 3), got shape {list(frames.shape)}")
-    frames = to_gltf_axes(level.select(
-        _check(frames, (len(frames), template.vertex_count, 3), "vertices")))
-    frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
-    normals = np.stack([level.normals(frame) for frame in frames])
     order = level.order
-    frames, normals = frames[:, order.vertex], normals[:, order.vertex]
+    frames = to_gltf_axes(np.take(_check(frames, (len(frames), template.vertex_count, 3),
+                                         "vertices"), order.template_vertex, axis=1))
+    frames[..., 1] -= frames[..., 1].min(axis=1, keepdims=True)
+    normals = level.normals(frames, order)
     builder = _Builder()
     attributes = {"POSITION": builder.accessor(frames[0], _ARRAY_BUFFER, bounds=True),
                   "NORMAL": builder.accessor(normals[0], _ARRAY_BUFFER)}

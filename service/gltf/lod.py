@@ -31,27 +31,29 @@ REFERENCE_DECIMALS = 4
 @dataclass
 class Lod:
     """One level: `kept` (U,) ascending template vertices its bodies keep (None: all of them),
-    `faces` (F, 3) int32 triangles over the kept rows (for normals), `order` the glTF
-    vertices over the kept rows."""
+    `faces` (F, 3) int32 triangles over the kept rows, `order` the glTF vertices over the kept
+    rows. A file's per-body arrays of a level are in the glTF vertex order it writes (`order`,
+    or meshopt's, `vertex_order`): the glTF vertices' `template_vertex` rows of the bodies."""
 
     level: int
     kept: np.ndarray | None
     faces: np.ndarray
     order: VertexOrder
     _orders: dict = field(default_factory=dict, repr=False)
+    _faces: dict = field(default_factory=dict, repr=False)
     _skin_matrices: dict = field(default_factory=dict, repr=False)
 
     @property
     def triangle_count(self) -> int:
         return len(self.faces)
 
-    def select(self, values: np.ndarray) -> np.ndarray:
-        """(B, V, ...) per template vertex -> (B, U, ...) the kept rows."""
-        return values if self.kept is None else np.take(values, self.kept, axis=1)
-
-    def normals(self, vertices: np.ndarray) -> np.ndarray:
-        """Unit vertex normals of (B, U, 3) kept rows over the level's triangles."""
-        return vertex_normals(vertices, self.faces)
+    def normals(self, vertices: np.ndarray, order: VertexOrder) -> np.ndarray:
+        """Unit vertex normals of (B, N, 3) bodies in `order` (one of the level's), over the
+        level's triangles laid on the first copy of each vertex; a seam copy gets the normal of
+        the vertex it copies, as it would in row order."""
+        if id(order) not in self._faces:
+            self._faces[id(order)] = order.first_copy[self.faces].astype(np.int32)
+        return vertex_normals(vertices, self._faces[id(order)], rows=order.copy_of)
 
     def vertex_order(self, template: GlbTemplate, compress: str) -> VertexOrder:
         """The level's glTF vertices, reordered for meshopt's codecs when `compress` is
@@ -64,17 +66,19 @@ class Lod:
             self._orders["meshopt"] = meshopt_order(self.order)
         return self._orders["meshopt"]
 
-    def skin_matrix(self, skin: Skin) -> scipy.sparse.csr_matrix:
-        """The skin's (U, J) weights of the kept rows."""
-        if self.kept is None:
-            return skin.skin_matrix
-        if id(skin) not in self._skin_matrices:
-            self._skin_matrices[id(skin)] = skin.skin_matrix[self.kept]
-        return self._skin_matrices[id(skin)]
+    def skin_matrix(self, skin: Skin, order: VertexOrder) -> scipy.sparse.csr_matrix:
+        """The skin's (N, J) weights of the glTF vertices of `order`."""
+        key = (id(skin), id(order))
+        if key not in self._skin_matrices:
+            self._skin_matrices[key] = skin.skin_matrix[order.template_vertex]
+        return self._skin_matrices[key]
 
 
 def full_level(template: GlbTemplate) -> Lod:
-    return Lod(0, None, template.faces, template.order)
+    """Level 0, all of the template (built once)."""
+    if template.full_level is None:
+        template.full_level = Lod(0, None, template.faces, template.order)
+    return template.full_level
 
 
 def build_lods(template: GlbTemplate, reference_vertices) -> None:

@@ -37,6 +37,20 @@ class BodyRig:
     joints: tuple[int, ...]
     children: list[tuple[int, tuple[int, ...]]]
     templates: dict = field(default_factory=dict, repr=False)
+    skins: dict = field(default_factory=dict, repr=False)
+
+    def skin(self, root: int, fit: str, bind: str) -> dict:
+        """The body's skin but for its bind matrices, its JSON written once (`orjson.Fragment`:
+        a count=64 file's skins were a third of its JSON text): joints, skeleton root, and
+        extras naming the humanoid bones, how the weights were fitted (`fit`) and a T `bind`."""
+        key = (root, fit, bind)
+        if key not in self.skins:
+            extras = {"humanoid_bones": self.humanoid, "weights": fit,
+                      **({"bind": "t"} if bind == "t" else {})}
+            self.skins[key] = {"joints": orjson.Fragment(orjson.dumps(self.joints)),
+                               "skeleton": self.joints[root],
+                               "extras": orjson.Fragment(orjson.dumps(extras))}
+        return self.skins[key]
 
 
 def body_rig(skin: Skin, prefix: str, holder: int) -> BodyRig:

@@ -111,11 +111,14 @@ def quats_to_gltf(quats: np.ndarray) -> np.ndarray:
 
 @dataclass
 class VertexOrder:
-    """glTF vertices over the template: `vertex` (N,) the row of each in the per-body arrays
-    `gather` reads, `texcoords` (N, 2) float32 glTF UVs (origin top left) or None, `indices`
-    (3F,) the corners. `source` (U,) is the template vertex of each row, for a level of detail
-    whose bodies keep U of the template's vertices; None: the rows are the template's vertices.
-    `template_vertex` (N,) is the template vertex of each glTF vertex."""
+    """glTF vertices over the template: `vertex` (N,) the row of each (a template vertex, or a
+    level of detail's kept vertex), `texcoords` (N, 2) float32 glTF UVs (origin top left) or
+    None, `indices` (3F,) the corners. `source` (U,) is the template vertex of each row, for a
+    level of detail whose bodies keep U of the template's vertices; None: the rows are the
+    template's vertices.
+    `template_vertex` (N,) is the template vertex of each glTF vertex; `first_copy` (U,) the
+    first glTF vertex of each row and `copy_of` (N,) that of each glTF vertex's row (itself, or
+    the vertex a seam copy copies)."""
 
     vertex: np.ndarray
     texcoords: np.ndarray | None
@@ -123,20 +126,16 @@ class VertexOrder:
     source: np.ndarray | None = None
     template_vertex: np.ndarray = field(init=False)
     template_index: np.ndarray = field(init=False)
-    kept: int = field(init=False)  # the first `kept` glTF vertices are rows 0, 1, ...
+    first_copy: np.ndarray = field(init=False)
+    copy_of: np.ndarray = field(init=False)
 
     def __post_init__(self):
         self.template_vertex = self.vertex if self.source is None else self.source[self.vertex]
         self.template_index = np.ascontiguousarray(self.template_vertex.astype(np.float32))
-        moved = np.flatnonzero(self.vertex != np.arange(len(self.vertex)))
-        self.kept = int(moved[0]) if len(moved) else len(self.vertex)
-
-    def gather(self, values: np.ndarray) -> np.ndarray:
-        """(V, ...) values per template vertex -> per glTF vertex, `values[vertex]`; the leading
-        run in template order is copied whole (indexing every row took 0.18 ms a body, this
-        0.012)."""
-        moved = np.take(values, self.vertex[self.kept:], axis=0)
-        return np.concatenate([values[:self.kept], moved]) if self.kept else moved
+        rows, self.first_copy = np.unique(self.vertex, return_index=True)
+        if not np.array_equal(rows, np.arange(len(rows))):
+            raise ValueError("a vertex order must use every row")
+        self.copy_of = self.first_copy[self.vertex]
 
 
 def split_seams(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> VertexOrder:
@@ -240,6 +239,7 @@ class GlbTemplate:
         self.indices = _index_array(self.order.indices, self.glb_vertex_count)
         self._skins, self._orders, self._shared, self._rigs = {}, {}, {}, None
         self.lods = {}  # the levels of detail 1 to 3 (`service.gltf.lod.build_lods`)
+        self.full_level = None  # level 0 (`service.gltf.lod.full_level`)
         self.default_skin = self.skin(8, "full")
         self.skin_matrix = self.default_skin.skin_matrix
 

@@ -47,7 +47,7 @@ def encode_vrm(template: GlbTemplate, body: HumanGeometry, name: str,
     builder, gltf = human_document(template, [body], replace(options, bind="t", layout="row"),
                                    at_bind=True)
     index = gltf["nodes"].index()
-    rows = gltf["skins"][0]["extras"]["humanoid_bones"]
+    rows = template.skin(options.influences, options.skeleton).humanoid  # one body: no prefix
     gltf["extensions"] = {VRM: {
         "specVersion": "1.0",
         "meta": {"name": name, **META},
