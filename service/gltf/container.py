@@ -171,10 +171,11 @@ class _Builder:
         if self.extensions:
             gltf["extensionsRequired"] = sorted(self.extensions)
         text = json_bytes(gltf)
-        text += b" " * (-len(text) % 4)
-        total = 12 + 8 + len(text) + 8 + self.length
+        padding = b" " * (-len(text) % 4)
+        length = len(text) + len(padding)
+        total = 12 + 8 + length + 8 + self.length
         return b"".join([struct.pack("<III", _MAGIC, _VERSION, total),
-                         struct.pack("<II", len(text), _CHUNK_JSON), text,
+                         struct.pack("<II", length, _CHUNK_JSON), text, padding,
                          struct.pack("<II", self.length, _CHUNK_BIN), *self.chunks])
 
 
@@ -216,8 +217,11 @@ class Nodes:
 
     def fragment(self) -> orjson.Fragment:
         """The node array as JSON, for `json_bytes` to write as it is."""
-        return orjson.Fragment(b"[" + b",".join(
-            part if isinstance(part, bytes) else json_bytes(part) for part in self._parts) + b"]")
+        pieces = [b","] * (2 * len(self._parts) + 1)  # "[", part, ",", part, ..., "]": one copy
+        pieces[1::2] = [part if isinstance(part, bytes) else json_bytes(part)
+                        for part in self._parts]
+        pieces[0], pieces[-1] = b"[", b"]"
+        return orjson.Fragment(b"".join(pieces) if self._parts else b"[]")
 
 
 def json_bytes(value) -> bytes:

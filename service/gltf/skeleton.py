@@ -5,7 +5,8 @@ file, a cost no level of detail shrinks. Built as dicts of tuples and written by
 took a quarter to a third of a lod=2 crowd's encode time; as orjson's text of the batch's
 numbers split and set between each body's constant text, a sixth. Here a kernel fills each
 body's constant text (names, children; cached per body position in the file) with its numbers
-in fixed decimals (`model.kernels.json_template`).
+in fixed decimals (`model.kernels.json_template`), the bodies split over the cores: a count=64
+file's skeletons in 0.5-0.7 ms against 1.8-2.3.
 """
 
 from dataclasses import dataclass, field
@@ -13,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import orjson
 
-from model import kernels
+from model import bulk, kernels
 from service.gltf.template import Skin
 
 # Bone translations (m) and rotations (unit quaternions) are written to 1e-8 (kernels.
@@ -82,14 +83,17 @@ def skeleton_texts(rigs: list[BodyRig], translations: np.ndarray, rotated: list[
         raise ValueError(f"bone translations and rotations must lie below {LARGEST:g}")
     templates = [_template(rig, rotated if body_posed else ())
                  for rig, body_posed in zip(rigs, posed, strict=True)]
-    out = np.empty(sum(template.longest for template in templates), np.uint8)
-    ends, at = [], 0
-    for template, body_rows in zip(templates, rows, strict=True):
-        at = kernels.json_template(template.text, template.ends, template.gaps, template.widths,
-                                   body_rows, out, at)
-        ends.append(at)
-    text = out[:at].tobytes()
-    return [text[start:end] for start, end in zip([0, *ends[:-1]], ends, strict=True)]
+    starts = np.cumsum([0] + [template.longest for template in templates])
+    out, ends = np.empty(starts[-1], np.uint8), np.empty(len(templates), np.int64)
+
+    def fill(first: int, stop: int) -> None:
+        for i in range(first, stop):
+            template = templates[i]
+            ends[i] = kernels.json_template(template.text, template.ends, template.gaps,
+                                            template.widths, rows[i], out, starts[i])
+
+    bulk.run(fill, len(templates))  # the kernel runs without the GIL
+    return [out[start:end].tobytes() for start, end in zip(starts[:-1], ends, strict=True)]
 
 
 @dataclass
