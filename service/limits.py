@@ -15,6 +15,11 @@ from contextlib import asynccontextmanager
 from service.metrics import BODIES_IN_FLIGHT, BODIES_LIMIT, BODIES_WAITING, OVERLOADED
 
 TRIM_AFTER_BODIES = 64
+# Idle this long after bulk work, a worker hands its freed heap back. Not at once: a client
+# sending count=64 files back to back would pay the page faults of fresh memory on every file
+# (bench/lod.py: a lod=0 crowd took 43-51 ms from a trimmed heap against 25-31 ms from a kept
+# one), and 0.25 s keeps that from a client's next request while freeing memory as soon.
+TRIM_IDLE_S = 0.25
 
 
 def _glibc():
@@ -50,6 +55,7 @@ class BodyLimiter:
         self.max_bodies, self.timeout_s = max_bodies, timeout_s
         self.in_flight = 0
         self.since_trim = 0
+        self._trim: asyncio.TimerHandle | None = None
         self.waiters: collections.deque[tuple[int, asyncio.Future]] = collections.deque()
         BODIES_LIMIT.set(max_bodies)
 
@@ -65,6 +71,9 @@ class BodyLimiter:
                 future.set_result(None)
 
     async def acquire(self, bodies: int) -> None:
+        if self._trim is not None:  # work came in: the heap is wanted again
+            self._trim.cancel()
+            self._trim = None
         if not self.waiters and self._fits(bodies):
             self.in_flight += bodies
         else:
@@ -91,13 +100,19 @@ class BodyLimiter:
         self.in_flight -= bodies
         BODIES_IN_FLIGHT.dec(bodies)
         self.since_trim += bodies
-        if self.in_flight == 0 and not self.waiters and self.since_trim >= TRIM_AFTER_BODIES:
-            # Idle after bulk work: hand the freed heap back to the system. glibc keeps it
-            # (its mmap threshold grows after large frees, and each thread has an arena).
+        if (self.in_flight == 0 and not self.waiters and self.since_trim >= TRIM_AFTER_BODIES
+                and self._trim is None):
+            self._trim = asyncio.get_running_loop().call_later(TRIM_IDLE_S, self._trim_heap)
+        self._wake()
+
+    def _trim_heap(self) -> None:
+        """Idle after bulk work: hand the freed heap back to the system. glibc keeps it (its
+        mmap threshold grows after large frees, and each thread has an arena)."""
+        self._trim = None
+        if self.in_flight == 0 and not self.waiters:
             self.since_trim = 0
             if MALLOC_TRIM is not None:
                 MALLOC_TRIM(0)
-        self._wake()
 
     @asynccontextmanager
     async def hold(self, bodies: int):

@@ -170,6 +170,35 @@ def test_the_limiter_counts_bodies_waits_in_order_and_times_out():
     asyncio.run(scenario())
 
 
+def test_an_idle_worker_hands_its_heap_back_only_once_idle_a_while(monkeypatch):
+    """After 64 bodies or more, the heap is trimmed TRIM_IDLE_S after the worker went idle,
+    not at once: a request arriving before then keeps the heap (and its pages) it will use."""
+    from service import limits
+
+    trims = []
+    monkeypatch.setattr(limits, "MALLOC_TRIM", trims.append)
+    monkeypatch.setattr(limits, "TRIM_IDLE_S", 0.05)
+
+    async def scenario():
+        limiter = BodyLimiter(max_bodies=128, timeout_s=0.2)
+        await limiter.acquire(64)
+        limiter.release(64)
+        assert trims == []  # idle, but only just
+        await asyncio.sleep(0.02)
+        await limiter.acquire(64)  # the next request came in time: no trim under it
+        await asyncio.sleep(0.1)
+        assert trims == []
+        limiter.release(64)
+        await asyncio.sleep(0.1)
+        assert trims == [0] and limiter.since_trim == 0
+        await limiter.acquire(8)
+        limiter.release(8)  # fewer than 64 bodies since: nothing to hand back
+        await asyncio.sleep(0.1)
+        assert trims == [0]
+
+    asyncio.run(scenario())
+
+
 @pytest.fixture(scope="module")
 def busy_client():
     """The app with a bound of 64 bodies and a 0.3 s queue timeout."""
