@@ -1,14 +1,15 @@
 """Benchmark: the GLB levels of detail, their surface error and what they save.
 
-    .venv/bin/python bench/lod.py [--bundle checkpoints/default] [--repeats 9]
+    .venv/bin/python bench/lod.py [--bundle checkpoints/default] [--repeats 25] [--cold]
 
 Per level: triangles and glTF vertices of one body; the mean and max symmetric surface distance
 (mm, 10,000 points each way) against lod 0 of the same body, on 20 held-out bodies (seeds
 9000-9019, which no test uses) at rest and in their sampled pose (posing is per vertex, so a
 level's posed body is the posed lod-0 body's kept vertices); then a count=64 crowd of humans as
 one GLB per level: its bytes, median encode time, wall and CPU, and page faults (lod 0, the
-baseline, in the same run, the levels taking turns), from a trimmed heap and from one that keeps
-what was freed (`crowd_rows`), and the same for lod=all.
+baseline, in the same run, the levels taking turns, each timed encode after an untimed one of
+its own level unless `--cold`), from a trimmed heap and from one that keeps what was freed
+(`crowd_rows`), and the same for lod=all.
 """
 
 import argparse
@@ -56,11 +57,14 @@ def error_rows(state: ServiceState) -> dict[int, dict[str, tuple[float, float]]]
     return rows
 
 
-def crowd_rows(state: ServiceState, repeats: int, heap: str) -> dict:
+def crowd_rows(state: ServiceState, repeats: int, heap: str, cold: bool = False) -> dict:
     """Per `lod` option: bytes, median encode wall seconds, median process CPU seconds (all
     threads: steadier than wall time on a shared host) and median minor page faults of a
     count=64 GLB of humans. The options take turns within each round, so that the host's drift
-    touches them all alike.
+    touches them all alike; each timed encode follows an untimed one of the same option, as in
+    a worker serving one kind of request, so that what another level left in the caches is not
+    charged to it. `cold` times the turns as they come (a small level after a large one:
+    lod 2's share of lod 0 then rose from 34-38% to 39-43% on a kept heap).
 
     `heap` "trimmed": each encode starts from a trimmed heap, as in an idle worker
     (`service.limits` hands freed memory back after 64 bodies or more), and pays the page faults
@@ -78,6 +82,8 @@ def crowd_rows(state: ServiceState, repeats: int, heap: str) -> dict:
     wall, cpu, faults = ({lod: [] for lod in LOD_OPTIONS} for _ in range(3))
     for _ in range(repeats):
         for lod in LOD_OPTIONS:
+            if not cold:
+                encode_humans(state.glb, bodies, options[lod])
             if heap == "trimmed":
                 MALLOC_TRIM(0)
             start_faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -111,17 +117,21 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=Path("checkpoints/default"))
-    parser.add_argument("--repeats", type=int, default=9, help="encodes per level, timed")
+    parser.add_argument("--repeats", type=int, default=25, help="encodes per level, timed")
+    parser.add_argument("--cold", action="store_true",
+                        help="no untimed encode of the same level before each timed one")
     args = parser.parse_args()
     state = loaded_state(args.bundle)
     if GLIBC is None:
         raise SystemExit("this benchmark needs glibc (malloc_trim, mallopt)")
     errors = error_rows(state)
-    crowds = {heap: crowd_rows(state, args.repeats, heap) for heap in ("trimmed", "kept")}
+    crowds = {heap: crowd_rows(state, args.repeats, heap, args.cold)
+              for heap in ("trimmed", "kept")}
     base = {heap: rows[0] for heap, rows in crowds.items()}
     print(f"bundle {state.bundle.bundle_id}; errors over {len(SEEDS)} bodies (seeds "
           f"{SEEDS[0]}-{SEEDS[-1]}): mean of the means, max of the maxima; crowd: count=64, "
-          f"median of {args.repeats} encodes; wall ms (share of lod 0's), page faults, and "
+          f"median of {args.repeats} encodes{' (cold)' if args.cold else ''}; wall ms (share "
+          "of lod 0's), page faults, and "
           "process CPU ms, from a trimmed heap (an idle worker) and from a heap that keeps "
           "what was freed (a busy one at best)")
     print("| lod | triangles | vertices | rest mean / max mm | posed mean / max mm "
