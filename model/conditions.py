@@ -24,9 +24,12 @@ SEXES = {"male": (0.0, 0.5), "female": (0.5, 1.0)}
 UNITS = {"sex": "female or male", "age": "years", "height_m": "m", "mass_kg": "kg",
          "bmi": "kg/m^2", "waist_m": "m"}
 MEASURED = ("height_m", "mass_kg", "bmi", "waist_m")
-# A generated body measures close to its conditions, not exactly: rows this far inside an asked
-# range (at most a quarter of its width) are preferred, so that few bodies are drawn again.
-MARGINS = {"height_m": 0.01, "mass_kg": 1.0, "bmi": 0.3, "waist_m": 0.01}
+# A generated body measures close to its conditions, not exactly (0.72 cm, 0.99 kg and 0.71 cm
+# RMS off them; BMI about 0.4): a training body this far outside an asked range may still give a
+# body inside it. Draws pick from the bodies of the range widened by this much and keep those
+# that measure inside it, so the served bodies reach its edges as real ones do; picking from 1 cm
+# inside it left them short there (height KS 0.148 in adults of 1.50-1.60 m, the ceiling 0.067).
+REACH = {"height_m": 0.007, "mass_kg": 1.0, "bmi": 0.4, "waist_m": 0.007}
 
 
 @dataclass(frozen=True)
@@ -118,20 +121,15 @@ def matching_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
     return mask.nonzero()[:, 0]
 
 
-def preferred_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
-    """The rows of `matching_rows` whose measured values lie inside the asked ranges by their
-    MARGINS, when there are any; else all of them."""
+def reaching_rows(table: torch.Tensor, request: BodyRequest) -> torch.Tensor:
+    """The rows whose measured values lie inside the asked ranges widened by REACH: those of
+    `matching_rows` (which refuses a request that no row meets) and the ones just outside."""
     rows = matching_rows(table, request)
     if not request.measured:
         return rows
-    inner = {}
-    for name, (low, high) in request.measured.items():
-        margin = min(MARGINS[name], (high - low) / 4)
-        inner[name] = (low + margin, high - margin)
-    try:
-        return matching_rows(table, BodyRequest(**{**request.asked, **inner}))
-    except BodyConditionError:
-        return rows
+    wider = {name: (low - REACH[name], high + REACH[name])
+             for name, (low, high) in request.measured.items()}
+    return matching_rows(table, BodyRequest(**{**request.asked, **wider}))
 
 
 def measured_values(height_m: torch.Tensor, mass_kg: torch.Tensor, waist_m: torch.Tensor

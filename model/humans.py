@@ -173,7 +173,8 @@ class HumanModel:
         return None if self.condition_table is None else conditions.spans(self.condition_table)
 
     def candidate_rows(self, body: BodyRequest) -> torch.Tensor:
-        """The condition table's rows that meet `body` (checked: BodyConditionError when none)."""
+        """The condition table's rows a draw for `body` picks from (`conditions.reaching_rows`;
+        checked: BodyConditionError when none meets it)."""
         if not self.body_conditioned:
             if body.asked:
                 raise BodyConditionError(f"this bundle ({self.bundle.bundle_id}) was trained "
@@ -181,7 +182,7 @@ class HumanModel:
                                          condition="body")
             return torch.zeros(0, dtype=torch.long)
         if body not in self._candidates:
-            self._candidates[body] = conditions.preferred_rows(self.condition_table, body)
+            self._candidates[body] = conditions.reaching_rows(self.condition_table, body)
         return self._candidates[body]
 
     def _conditions_of(self, seeds: list[int], bodies: list[BodyRequest], rows: torch.Tensor,

@@ -188,9 +188,16 @@ def test_training_measures_bodies_as_the_service_does_with_gradients(tiny_shapes
     assert vertices.grad.abs().sum() > 0
 
 
-def test_rows_inside_a_measured_range_are_preferred_to_rows_at_its_edges():
-    from model.conditions import preferred_rows
+def test_draws_pick_from_the_rows_of_a_measured_range_and_those_just_outside_it():
+    """A generated body lands near its row's measures: rows up to REACH outside an asked range
+    are picked too (the body is kept if it measures inside), so served bodies reach the edges;
+    a range that no row meets is still refused."""
+    from model.conditions import REACH, reaching_rows
 
-    assert preferred_rows(TABLE, BodyRequest(height_m=(1.58, 1.80))).tolist() == [2, 5, 6]
-    assert preferred_rows(TABLE, BodyRequest(height_m=(1.75, 1.80))).tolist() == [3, 5]  # none
-    assert preferred_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5, 6]
+    assert REACH["height_m"] == 0.007
+    assert reaching_rows(TABLE, BodyRequest(height_m=(1.59, 1.79))).tolist() == [2, 5, 6]
+    assert matching_rows(TABLE, BodyRequest(height_m=(1.585, 1.795))).tolist() == [2, 5, 6]
+    assert reaching_rows(TABLE, BodyRequest(height_m=(1.585, 1.795))).tolist() == [2, 3, 4, 5, 6]
+    assert reaching_rows(TABLE, DEFAULT_BODY).tolist() == [2, 3, 4, 5, 6]
+    with pytest.raises(BodyConditionError):  # 1.80 is within reach, but no row meets it
+        reaching_rows(TABLE, BodyRequest(height_m=(1.805, 1.85)))
