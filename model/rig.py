@@ -163,8 +163,8 @@ def canonical_transforms(heads: torch.Tensor, rotations: torch.Tensor,
     humans, the fit, the skin refit): (B, C, 3) rest heads and (B, C, 3, 3) local rotations ->
     world rotations (B, C, 3, 3) and shifts (B, C, 3), a rest point x of joint c's bones going
     to R_c x + s_c. Differentiable; the shifts are linear in the heads. In float64 without
-    autograd on the CPU, a compiled kernel (`model.rotations.compiled64`: 0.1 against 1.2 ms
-    for a count=64 file's skeletons, a cost no level of detail shrinks)."""
+    autograd on the CPU, a compiled kernel (`model.rotations.compiled64`: 0.06 ms against the
+    torch ops' 1.0 for 64 bodies of 20 joints, a cost no level of detail shrinks)."""
     if compiled64(heads, rotations):
         world_rot = np.empty(rotations.shape[:2] + (3, 3))
         shift = np.empty(heads.shape[:2] + (3,))

@@ -89,8 +89,8 @@ def _matrix(*entries: torch.Tensor) -> torch.Tensor:
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices; in float64
-    without autograd on the CPU, a compiled kernel (`compiled64`: 0.03 against 0.4 ms for a
-    count=64 file's poses)."""
+    without autograd on the CPU, a compiled kernel (`compiled64`: 0.016 against 0.25 ms for
+    64 poses of 20 joints)."""
     if compiled64(q):
         flat = q.detach().reshape(-1, 4).contiguous().numpy()
         matrices = kernels.quat_to_matrix(flat, np.empty((len(flat), 3, 3)))

@@ -6,7 +6,7 @@ took a quarter to a third of a lod=2 crowd's encode time; as orjson's text of th
 numbers split and set between each body's constant text, a sixth. Here a kernel fills each
 body's constant text (names, children; cached per body position in the file) with its numbers
 in fixed decimals (`model.kernels.json_template`), the bodies split over the cores: a count=64
-file's skeletons in 0.5-0.7 ms against 1.8-2.3.
+file's skeletons in 0.5-0.7 ms against 1.7-2.3.
 """
 
 from dataclasses import dataclass, field
