@@ -114,7 +114,7 @@ def evaluate(args) -> dict:
                                                                 ("poses", args.poses),
                                                                 ("steps", args.steps)) if v})
     torch.set_num_threads(train_config.threads)
-    data = TrainingData(train_config, model_config.shape_basis)
+    data = TrainingData.of_network(train_config, bundle.model)  # the codes gaussian's codes
     methods = load_methods(args, bundle, data, model_config, train_config)
     ref = Reference(data, settings)
     real = TrainingSet(ref, settings)

@@ -161,6 +161,17 @@ class TrainingData:
         self.fingerprint = {"shapes": self.shapes.meta["fingerprint"],
                             "poses": self.poses.meta["fingerprint"]}
 
+    @classmethod
+    def of_network(cls, config: TrainConfig, net: DSPP) -> "TrainingData":
+        """The data sets as a trained network reads them: in its own PCA basis, not one fitted
+        anew. A data set rebuilt on another machine has other bits, and its PCA came out with
+        71 of the 128 directions' signs flipped, which the frozen encoder reads as other bodies
+        (held-out bodies through the default bundle's auto-encoder: 30.6 mm off, against 1.9)."""
+        data = cls(config, net.config.shape_basis)
+        ae = net.shape_ae
+        data.use_basis(ae.mean, ae.basis, ae.coeff_std)
+        return data
+
     def use_basis(self, mean: torch.Tensor, basis: torch.Tensor, coeff_std: torch.Tensor) -> None:
         """Project the training shapes on a resumed model's own basis. The randomised PCA is
         seeded, but its bits depend on the thread count: resumed with 2 threads instead of 1,

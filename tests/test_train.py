@@ -6,12 +6,14 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
 import model.bundle as bundle_module
 from model.bundle import ASSETS, WEIGHTS, BundleError, load_bundle
+from model.train import TrainingData, load_config
 from model.train import main as train_cli
 
 from helpers import run, write_config
@@ -27,6 +29,19 @@ def trained(tiny_data, tmp_path_factory):
     config = write_config(tmp, tiny_data, steps=60)
     out, run_dir = run(tmp, config, "tiny")
     return tmp, config, out, run_dir
+
+
+def test_training_data_of_a_network_are_in_its_own_basis_not_a_refitted_one(trained):
+    net = load_bundle(trained[2]).model
+    with torch.no_grad():
+        net.shape_ae.basis[::2] *= -1  # as another machine's PCA of a rebuilt data set came out
+    config = load_config(trained[1])[1]
+    data = TrainingData.of_network(config, net)
+    train = data.shapes.split("train")
+    vertices = torch.from_numpy(np.array(data.shapes.vertices[train]))
+    assert torch.allclose(data.shape_coeffs, net.shape_ae.project(vertices), atol=1e-4)
+    refitted = TrainingData(config, net.config.shape_basis)
+    assert not torch.allclose(refitted.shape_coeffs, data.shape_coeffs, atol=1e-2)
 
 
 def test_a_short_run_lowers_the_pose_loss_and_keeps_shapes_at_pca_or_better(trained, tiny_shapes):
