@@ -17,21 +17,27 @@ precision, recall, density and coverage (k = 5) against the test bodies in their
 16 principal directions, and the KS statistics of height, waist and mass, each the mean over
 three sample sets (the real row: the evaluation's three disjoint sets of training bodies); for
 poses, precision to coverage against the test codes in their whitened space; seconds of
-training. `--variants 6,7` trains only those rows.
+training. `--variants 6,7` trains only those rows; `--hidden 512` widens every row's GANs.
+The networks are conditioned as the bundle's are (pose categories, body conditions): real codes
+come with their own, drawn with training's pose weights, and the samples with those of
+training codes drawn at random.
 """
 
 import argparse
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from model import realism
 from model import scores as evaluation
 from model.bundle import load_bundle
 from model.calibration import calibrate_noise_scale, calibration_noise
+from model.conditions import condition_table
 from model.networks import DSPP
 from model.rotations import quat_to_matrix
 from model.train import (
@@ -40,6 +46,7 @@ from model.train import (
     TrainingData,
     discriminator_loss,
     learning_rate_factor,
+    measured_condition_loss,
 )
 
 # Each row adds its change to the row above: (name, model switches, train settings).
@@ -62,18 +69,59 @@ VARIANTS = [
 DRAWS = 3  # sample sets per variant (noise seeds 2, 3, 4), whose metrics are averaged
 
 
+@dataclass
+class RealCodes:
+    """A split's codes and what a conditioned GAN takes beside them: the poses' categories
+    (with training's sampling weights, `pose_balance`) or the bodies' standardised conditions."""
+
+    codes: torch.Tensor
+    labels: torch.Tensor | None = None
+    conditions: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
+
+    def batch(self, size: int, generator: torch.Generator):
+        if self.weights is None:
+            index = torch.randint(len(self.codes), (size,), generator=generator)
+        else:
+            index = torch.multinomial(self.weights, size, replacement=True, generator=generator)
+        return (self.codes[index], *(None if x is None else x[index]
+                                     for x in (self.labels, self.conditions)))
+
+
 @torch.no_grad()
-def codes_of(bundle, data: TrainingData, split: str, domain: str) -> torch.Tensor:
+def codes_of(bundle, data: TrainingData, split: str, domain: str) -> RealCodes:
+    """The split's codes by the bundle's frozen encoder, with the categories or conditions its
+    generator is conditioned on (none for an unconditioned bundle)."""
     net = bundle.model
     if domain == "pose":
-        quats = torch.from_numpy(data.poses.quats[data.poses.split(split)])
-        return net.pose_ae.encode(quat_to_matrix(quats))
-    coeffs = data._project(data.shapes.vertices, data.shapes.split(split)) / data.coeff_std
-    return net.shape_ae.encoder(coeffs)
+        return pose_codes(net, data.poses, split, data.pose_balance)
+    index = data.shapes.split(split)
+    codes = net.shape_ae.encoder(data._project(data.shapes.vertices, index) / data.coeff_std)
+    if not net.config.shape_conditions:
+        return RealCodes(codes)
+    table = torch.from_numpy(condition_table(data.shapes.params)[index])
+    return RealCodes(codes, conditions=net.standardise_conditions(table))
 
 
-def train_gan(codes: torch.Tensor, model_config, config: TrainConfig, domain: str, steps: int):
-    """The GAN half of the training cycle on fixed codes; returns the sampling generator."""
+@torch.no_grad()
+def pose_codes(net: DSPP, poses, split: str, balance: float) -> RealCodes:
+    """The split's pose codes and categories, weighted n_category^-balance as training draws."""
+    index = poses.split(split)
+    codes = torch.cat([net.pose_ae.encode(quat_to_matrix(torch.from_numpy(part)))
+                       for part in np.array_split(poses.quats[index], max(1, len(index) // 8192))])
+    if not net.config.pose_categories:
+        return RealCodes(codes)
+    labels = torch.from_numpy(poses.category[index]).long()
+    counts = torch.bincount(labels, minlength=net.config.pose_categories)
+    weights = counts.double().clamp_min(1).pow(-balance)[labels]
+    return RealCodes(codes, labels=labels, weights=weights)
+
+
+def train_gan(reals: RealCodes, model_config, config: TrainConfig, domain: str, steps: int,
+              frozen=None, data: TrainingData | None = None):
+    """The GAN half of the training cycle on fixed codes; returns the sampling generator. A
+    conditioned shape GAN also takes training's measured-condition loss, through the `frozen`
+    bundle network's decoder (about 70 ms a step)."""
     torch.manual_seed(config.seed)
     model = DSPP(model_config)
     gen, disc = (model.shape_gen, model.shape_disc) if domain == "shape" else (
@@ -84,20 +132,26 @@ def train_gan(codes: torch.Tensor, model_config, config: TrainConfig, domain: st
     opt_g = torch.optim.Adam(gen.parameters(), lr=config.gan_lr, betas=betas)
     average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
     generator = torch.Generator().manual_seed(config.seed)
-    for step in range(steps):
+    measured = (domain == "shape" and reals.conditions is not None and frozen is not None
+                and config.condition_loss_weight > 0)
+    for step in tqdm(range(steps), desc="gan", unit="step", leave=False):
         for optimiser in (opt_d, opt_g):
             for group in optimiser.param_groups:
                 group["lr"] = config.gan_lr * learning_rate_factor(step, steps, config.lr_final)
-        real = codes[torch.randint(len(codes), (config.batch_size,), generator=generator)]
+        real, labels, conditions = reals.batch(config.batch_size, generator)
         z = torch.randn(config.batch_size, noise, generator=generator)
         disc.observe(real)
         with torch.no_grad():
-            fake = gen(z)
-        loss = discriminator_loss(disc, real, fake, config.r1_gamma)
+            fake = gen(z, labels, conditions)
+        loss = discriminator_loss(disc, real, fake, config.r1_gamma, labels, conditions)
         opt_d.zero_grad(set_to_none=True)
         loss.backward()
         opt_d.step()
-        loss = F.softplus(-disc(gen(z))).mean()
+        fake = gen(z, labels, conditions)
+        loss = F.softplus(-disc(fake, labels, conditions)).mean()
+        if measured:
+            loss = loss + config.condition_loss_weight * measured_condition_loss(
+                frozen, fake, conditions, data)
         opt_g.zero_grad(set_to_none=True)
         loss.backward()
         opt_g.step()
@@ -106,6 +160,13 @@ def train_gan(codes: torch.Tensor, model_config, config: TrainConfig, domain: st
     if average is None:
         return gen
     return average.shape if domain == "shape" else average.pose
+
+
+def sampling_inputs(reals: RealCodes, count: int, seed: int) -> tuple:
+    """Categories or conditions for `count` samples, drawn from the training split's (the
+    categories in proportion to its poses, not its weights)."""
+    pick = torch.randint(len(reals.codes), (count,), generator=torch.Generator().manual_seed(seed))
+    return tuple(None if x is None else x[pick] for x in (reals.labels, reals.conditions))
 
 
 def code_scores(fake: torch.Tensor, train: torch.Tensor, real: torch.Tensor, k: int) -> dict:
@@ -148,6 +209,7 @@ def main(argv=None) -> None:
     parser.add_argument("--k", type=int, default=5)
     parser.add_argument("--variants", help="comma-separated row numbers (1 = the paper's); "
                                            "default all")
+    parser.add_argument("--hidden", type=int, help="the GANs' width (default: the bundle's)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -156,9 +218,9 @@ def main(argv=None) -> None:
     config = TrainConfig(**bundle.manifest["training"]["config"]["train"])
     config = replace(config, **{k: v for k, v in (("shapes", args.shapes),
                                                   ("poses", args.poses)) if v})
-    data = TrainingData(config, model_config.shape_basis)
-    train_codes = codes_of(bundle, data, "train", args.domain)
-    test_codes = codes_of(bundle, data, "test", args.domain)
+    data = TrainingData.of_network(config, bundle.model)
+    train_reals = codes_of(bundle, data, "train", args.domain)
+    train_codes, test_codes = train_reals.codes, codes_of(bundle, data, "test", args.domain).codes
     shapes = args.domain == "shape"
     settings = evaluation.Settings(samples=args.samples, k=args.k, draws=DRAWS)
     ref = evaluation.Reference(data, settings) if shapes else None
@@ -187,6 +249,13 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     rows["Gaussian of the codes"] = (scores([gaussian.sample((args.samples,))
                                              for _ in range(DRAWS)]), 0.0)
+    shipped = bundle.model.shape_gen if shapes else bundle.model.pose_gen  # its noise scale
+    width = model_config.shape_noise if shapes else model_config.pose_noise
+    with torch.no_grad():
+        own = [shipped(torch.randn(args.samples, width,
+                                   generator=torch.Generator().manual_seed(2 + d)),
+                       *sampling_inputs(train_reals, args.samples, 2 + d)) for d in range(DRAWS)]
+    rows["the bundle's own generator (trained with its auto-encoder)"] = (scores(own), 0.0)
     wanted = range(len(VARIANTS)) if not args.variants else [
         int(i) - 1 for i in args.variants.split(",")]
     trained = {}  # a row's generator, by its switches and settings (calibrated rows reuse it)
@@ -195,21 +264,25 @@ def main(argv=None) -> None:
         settings_ = dict(settings_)
         calibrated = settings_.pop("calibrated", False)
         started = time.time()
-        variant_model = replace(model_config, **switches)
+        variant_model = replace(model_config, **switches,
+                                hidden=args.hidden or model_config.hidden)
         key = repr((switches, settings_))
         if key not in trained:
-            trained[key] = train_gan(train_codes, variant_model, replace(config, **settings_),
-                                     args.domain, args.steps)
+            trained[key] = train_gan(train_reals, variant_model, replace(config, **settings_),
+                                     args.domain, args.steps, bundle.model, data)
         gen = trained[key]
         noise = variant_model.shape_noise if shapes else variant_model.pose_noise
         scale = 1.0
-        if calibrated:
-            scale = calibrate_noise_scale(gen, train_codes,
-                                          calibration_noise(len(train_codes), noise))
+        if calibrated:  # as training calibrates: each training code's own label or conditions
+            scale = calibrate_noise_scale(
+                lambda z, gen=gen: gen(z, train_reals.labels, train_reals.conditions),
+                train_codes,
+                calibration_noise(len(train_codes), noise))
             name = f"{name}, x{scale:.4f}"
         with torch.no_grad():
             fakes = [gen(scale * torch.randn(args.samples, noise,
-                                             generator=torch.Generator().manual_seed(2 + d)))
+                                             generator=torch.Generator().manual_seed(2 + d)),
+                         *sampling_inputs(train_reals, args.samples, 2 + d))
                      for d in range(DRAWS)]
         seconds = time.time() - started
         rows[name] = (scores(fakes), seconds)

@@ -1,7 +1,7 @@
 """Benchmark: where the pose prior loses held-out coverage (issue 24's coverage target).
 
     .venv/bin/python bench/pose_coverage.py [--bundle checkpoints/default] [--poses data/poses]
-        [--scales 0.85,1,1.2,1.4]
+        [--scales 0.85,1,1.2,1.4] [--bandwidths 0.1,0.2,0.3] [--refit 256x64,512x256]
 
 Coverage and recall (k = 5, joint positions on the mean body, as `python -m model.evaluate
 --pose-categories` scores them) of 8,000 held-out poses, by 10,000 poses of each row: as many
@@ -10,10 +10,22 @@ auto-encoder (what the latent space keeps of them), the generator's first draws 
 noise scales (categories drawn in proportion to the training frames, as the evaluation does),
 and the served draws (plausibility-checked, noise scale 1). Needs the pose data set
 (`python -m model.data poses`).
+
+Two kinds of rows say what a better prior in the same latent space could reach:
+- `--bandwidths`: the training poses' codes, each moved by Gaussian noise of h times the codes'
+  spread (per dimension) and decoded: a kernel density estimate, no network, whose coverage
+  shows how close to the real codes samples must land (h = 0 is the auto-encoder row).
+- `--refit WIDTHxBATCH,...`: a fresh pose GAN of that width trained at that batch size on the
+  bundle's frozen codes (`bench/latent_gan.py`'s GAN half of training, the bundle's settings
+  otherwise, `--refit-steps`, the shipped 16,000 by default: about 2.5 minutes for 256x64 on
+  this machine's one core, 12 for 512x256), its first draws at noise x1. Needs the bundle's own
+  pose set.
 """
 
 import argparse
 import sys
+import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +33,15 @@ import torch
 
 sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
 
+from latent_gan import pose_codes, train_gan  # beside this script
+
 from model.baselines import GanPrior
 from model.bundle import load_bundle
 from model.data.poses import PoseData
 from model.plausibility import bundle_check
 from model.rotations import quat_to_matrix
 from model.scores import HELD_OUT_CAP, PoseSpace, coverage_recall
+from model.train import TrainConfig
 
 SAMPLES = 10_000
 
@@ -38,6 +53,11 @@ def main() -> int:
     parser.add_argument("--poses", type=Path, default=Path("data/poses"))
     parser.add_argument("--scales", default="0.85,1,1.2,1.4",
                         help="noise scales of the generator's first draws")
+    parser.add_argument("--bandwidths", default="0.1,0.2,0.3",
+                        help="noise on the training codes, in their spread (empty: no rows)")
+    parser.add_argument("--refit", default="", help="pose GANs to train on the frozen codes, "
+                                                     "WIDTHxBATCH, comma-separated")
+    parser.add_argument("--refit-steps", type=int, default=16_000)
     args = parser.parse_args()
     bundle, poses = load_bundle(args.bundle), PoseData(args.poses)
     space = PoseSpace(bundle)
@@ -75,7 +95,37 @@ def main() -> int:
         codes = GanPrior("dspp", net, check).pose_codes(SAMPLES, torch.Generator().manual_seed(0),
                                                         labels)
         scored("served (checked), noise x1", net.pose_ae.decode(codes))
+        ceiling_codes = torch.cat([net.pose_ae.encode(batch) for batch in ceiling.split(2048)])
+        spread = pose_codes(net, poses, "train", 0.0).codes.std(0)
+        noise = torch.Generator().manual_seed(1)
+        for h in [float(value) for value in args.bandwidths.split(",") if value]:
+            moved = ceiling_codes + h * spread * torch.randn(ceiling_codes.shape, generator=noise)
+            scored(f"training codes + noise x{h:g} of their spread", net.pose_ae.decode(moved))
+    for width, batch in (map(int, spec.split("x")) for spec in args.refit.split(",") if spec):
+        scored(f"a pose GAN of width {width} refitted at batch {batch}, noise x1",
+               refitted_draws(bundle, poses, width, batch, args.refit_steps, labels))
     return 0
+
+
+def refitted_draws(bundle, poses: PoseData, width: int, batch: int, steps: int,
+                   labels: torch.Tensor) -> torch.Tensor:
+    """The first draws (noise seed 0, as the rows above) of a pose GAN trained on the bundle's
+    frozen codes; the pose set must be the bundle's own, whose labels its categories are."""
+    net = bundle.model
+    if list(poses.category_names) != list(PoseSpace(bundle).humans.categories.names):
+        raise SystemExit("--refit needs the bundle's own pose set: its categories differ")
+    config = TrainConfig(**{**bundle.manifest["training"]["config"]["train"],
+                            "batch_size": batch})
+    reals = pose_codes(net, poses, "train", config.pose_balance)
+    torch.set_num_threads(1)  # small MLPs, as training runs them
+    started = time.time()
+    gen = train_gan(reals, replace(net.config, hidden=width), config, "pose", steps)
+    print(f"  (width {width}, batch {batch}: {steps:,} steps in {time.time() - started:.0f} s)",
+          flush=True)
+    with torch.no_grad():
+        z = torch.randn(len(labels), net.config.pose_noise,
+                        generator=torch.Generator().manual_seed(0))
+        return net.pose_ae.decode(gen(z, labels))
 
 
 if __name__ == "__main__":
