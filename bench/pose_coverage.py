@@ -17,8 +17,8 @@ Two kinds of rows say what a better prior in the same latent space could reach:
   shows how close to the real codes samples must land (h = 0 is the auto-encoder row).
 - `--refit WIDTHxBATCH,...`: a fresh pose GAN of that width trained at that batch size on the
   bundle's frozen codes (`bench/latent_gan.py`'s GAN half of training, the bundle's settings
-  otherwise, `--refit-steps`, the shipped 16,000 by default: about 2.5 minutes for 256x64 on
-  this machine's one core, 12 for 512x256), its first draws at noise x1. Needs the bundle's own
+  otherwise, `--refit-steps`, the shipped 16,000 by default: 205 s for 256x64 here, 1,299 s for
+  512x256 beside another job), its first draws at noise x1. Needs the bundle's own
   pose set.
 """
 
@@ -83,8 +83,8 @@ def main() -> int:
     print("| poses | coverage | recall |\n| --- | ---: | ---: |")
     with torch.no_grad():
         scored("training poses (ceiling)", ceiling)
-        scored("training poses through the auto-encoder", torch.cat(
-            [net.pose_ae.decode(net.pose_ae.encode(batch)) for batch in ceiling.split(2048)]))
+        ceiling_codes = torch.cat([net.pose_ae.encode(batch) for batch in ceiling.split(2048)])
+        scored("training poses through the auto-encoder", net.pose_ae.decode(ceiling_codes))
         check = bundle_check(bundle)
         for scale in [float(value) for value in args.scales.split(",")]:
             net.pose_gen.noise_scale = scale
@@ -95,28 +95,31 @@ def main() -> int:
         codes = GanPrior("dspp", net, check).pose_codes(SAMPLES, torch.Generator().manual_seed(0),
                                                         labels)
         scored("served (checked), noise x1", net.pose_ae.decode(codes))
-        ceiling_codes = torch.cat([net.pose_ae.encode(batch) for batch in ceiling.split(2048)])
-        spread = pose_codes(net, poses, "train", 0.0).codes.std(0)
+        bandwidths = [float(value) for value in args.bandwidths.split(",") if value]
+        refits = [tuple(map(int, spec.split("x"))) for spec in args.refit.split(",") if spec]
+        config = TrainConfig(**bundle.manifest["training"]["config"]["train"])
+        # every training pose's code, encoded once for both kinds of rows
+        reals = pose_codes(net, poses, "train", config.pose_balance) if bandwidths or refits \
+            else None
         noise = torch.Generator().manual_seed(1)
-        for h in [float(value) for value in args.bandwidths.split(",") if value]:
+        for h in bandwidths:
+            spread = reals.codes.std(0)
             moved = ceiling_codes + h * spread * torch.randn(ceiling_codes.shape, generator=noise)
             scored(f"training codes + noise x{h:g} of their spread", net.pose_ae.decode(moved))
-    for width, batch in (map(int, spec.split("x")) for spec in args.refit.split(",") if spec):
+    for width, batch in refits:
+        if list(poses.category_names) != list(names):
+            raise SystemExit("--refit needs the bundle's own pose set: its categories differ")
         scored(f"a pose GAN of width {width} refitted at batch {batch}, noise x1",
-               refitted_draws(bundle, poses, width, batch, args.refit_steps, labels))
+               refitted_draws(net, reals, replace(config, batch_size=batch), width,
+                              args.refit_steps, labels))
     return 0
 
 
-def refitted_draws(bundle, poses: PoseData, width: int, batch: int, steps: int,
+def refitted_draws(net, reals, config: TrainConfig, width: int, steps: int,
                    labels: torch.Tensor) -> torch.Tensor:
-    """The first draws (noise seed 0, as the rows above) of a pose GAN trained on the bundle's
-    frozen codes; the pose set must be the bundle's own, whose labels its categories are."""
-    net = bundle.model
-    if list(poses.category_names) != list(PoseSpace(bundle).humans.categories.names):
-        raise SystemExit("--refit needs the bundle's own pose set: its categories differ")
-    config = TrainConfig(**{**bundle.manifest["training"]["config"]["train"],
-                            "batch_size": batch})
-    reals = pose_codes(net, poses, "train", config.pose_balance)
+    """The first draws (noise seed 0, as the rows above) of a pose GAN of `width` trained on
+    the bundle's frozen codes `reals` (of its own pose set, whose labels its categories are)."""
+    batch = config.batch_size
     torch.set_num_threads(1)  # small MLPs, as training runs them
     started = time.time()
     gen = train_gan(reals, replace(net.config, hidden=width), config, "pose", steps)
