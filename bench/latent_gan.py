@@ -25,29 +25,16 @@ training codes drawn at random.
 
 import argparse
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
-import torch.nn.functional as F
-from tqdm import tqdm
 
 from model import realism
 from model import scores as evaluation
 from model.bundle import load_bundle
 from model.calibration import calibrate_noise_scale, calibration_noise
-from model.conditions import condition_table
-from model.networks import DSPP
-from model.rotations import quat_to_matrix
-from model.train import (
-    GeneratorAverage,
-    TrainConfig,
-    TrainingData,
-    discriminator_loss,
-    learning_rate_factor,
-    measured_condition_loss,
-)
+from model.train import RealCodes, TrainConfig, TrainingData, domain_codes, fit_prior
 
 # Each row adds its change to the row above: (name, model switches, train settings).
 # Rows with `calibrated` sample the row above's generator at the noise scale training
@@ -67,99 +54,6 @@ VARIANTS = [
      {"ema_decay": 0.999, "r1_gamma": 1.0, "lr_final": 0.05, "calibrated": True}),
 ]
 DRAWS = 3  # sample sets per variant (noise seeds 2, 3, 4), whose metrics are averaged
-
-
-@dataclass
-class RealCodes:
-    """A split's codes and what a conditioned GAN takes beside them: the poses' categories
-    (with training's sampling weights, `pose_balance`) or the bodies' standardised conditions."""
-
-    codes: torch.Tensor
-    labels: torch.Tensor | None = None
-    conditions: torch.Tensor | None = None
-    weights: torch.Tensor | None = None
-
-    def batch(self, size: int, generator: torch.Generator):
-        if self.weights is None:
-            index = torch.randint(len(self.codes), (size,), generator=generator)
-        else:
-            index = torch.multinomial(self.weights, size, replacement=True, generator=generator)
-        return (self.codes[index], *(None if x is None else x[index]
-                                     for x in (self.labels, self.conditions)))
-
-
-@torch.no_grad()
-def codes_of(bundle, data: TrainingData, split: str, domain: str) -> RealCodes:
-    """The split's codes by the bundle's frozen encoder, with the categories or conditions its
-    generator is conditioned on (none for an unconditioned bundle)."""
-    net = bundle.model
-    if domain == "pose":
-        return pose_codes(net, data.poses, split, data.pose_balance)
-    index = data.shapes.split(split)
-    codes = net.shape_ae.encoder(data._project(data.shapes.vertices, index) / data.coeff_std)
-    if not net.config.shape_conditions:
-        return RealCodes(codes)
-    table = torch.from_numpy(condition_table(data.shapes.params)[index])
-    return RealCodes(codes, conditions=net.standardise_conditions(table))
-
-
-@torch.no_grad()
-def pose_codes(net: DSPP, poses, split: str, balance: float) -> RealCodes:
-    """The split's pose codes and categories, weighted n_category^-balance as training draws."""
-    index = poses.split(split)
-    codes = torch.cat([net.pose_ae.encode(quat_to_matrix(torch.from_numpy(part)))
-                       for part in np.array_split(poses.quats[index], max(1, len(index) // 8192))])
-    if not net.config.pose_categories:
-        return RealCodes(codes)
-    labels = torch.from_numpy(poses.category[index]).long()
-    counts = torch.bincount(labels, minlength=net.config.pose_categories)
-    weights = counts.double().clamp_min(1).pow(-balance)[labels]
-    return RealCodes(codes, labels=labels, weights=weights)
-
-
-def train_gan(reals: RealCodes, model_config, config: TrainConfig, domain: str, steps: int,
-              frozen=None, data: TrainingData | None = None):
-    """The GAN half of the training cycle on fixed codes; returns the sampling generator. A
-    conditioned shape GAN also takes training's measured-condition loss, through the `frozen`
-    bundle network's decoder (about 70 ms a step)."""
-    torch.manual_seed(config.seed)
-    model = DSPP(model_config)
-    gen, disc = (model.shape_gen, model.shape_disc) if domain == "shape" else (
-        model.pose_gen, model.pose_disc)
-    noise = model_config.shape_noise if domain == "shape" else model_config.pose_noise
-    betas = (config.gan_beta1, config.beta2)
-    opt_d = torch.optim.Adam(disc.parameters(), lr=config.gan_lr, betas=betas)
-    opt_g = torch.optim.Adam(gen.parameters(), lr=config.gan_lr, betas=betas)
-    average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
-    generator = torch.Generator().manual_seed(config.seed)
-    measured = (domain == "shape" and reals.conditions is not None and frozen is not None
-                and config.condition_loss_weight > 0)
-    for step in tqdm(range(steps), desc="gan", unit="step", leave=False):
-        for optimiser in (opt_d, opt_g):
-            for group in optimiser.param_groups:
-                group["lr"] = config.gan_lr * learning_rate_factor(step, steps, config.lr_final)
-        real, labels, conditions = reals.batch(config.batch_size, generator)
-        z = torch.randn(config.batch_size, noise, generator=generator)
-        disc.observe(real)
-        with torch.no_grad():
-            fake = gen(z, labels, conditions)
-        loss = discriminator_loss(disc, real, fake, config.r1_gamma, labels, conditions)
-        opt_d.zero_grad(set_to_none=True)
-        loss.backward()
-        opt_d.step()
-        fake = gen(z, labels, conditions)
-        loss = F.softplus(-disc(fake, labels, conditions)).mean()
-        if measured:
-            loss = loss + config.condition_loss_weight * measured_condition_loss(
-                frozen, fake, conditions, data)
-        opt_g.zero_grad(set_to_none=True)
-        loss.backward()
-        opt_g.step()
-        if average is not None:
-            average.update(model)
-    if average is None:
-        return gen
-    return average.shape if domain == "shape" else average.pose
 
 
 def sampling_inputs(reals: RealCodes, count: int, seed: int) -> tuple:
@@ -219,8 +113,9 @@ def main(argv=None) -> None:
     config = replace(config, **{k: v for k, v in (("shapes", args.shapes),
                                                   ("poses", args.poses)) if v})
     data = TrainingData.of_network(config, bundle.model)
-    train_reals = codes_of(bundle, data, "train", args.domain)
-    train_codes, test_codes = train_reals.codes, codes_of(bundle, data, "test", args.domain).codes
+    train_reals = domain_codes(bundle.model, data, "train", args.domain)
+    test_codes = domain_codes(bundle.model, data, "test", args.domain).codes
+    train_codes = train_reals.codes
     shapes = args.domain == "shape"
     settings = evaluation.Settings(samples=args.samples, k=args.k, draws=DRAWS)
     ref = evaluation.Reference(data, settings) if shapes else None
@@ -264,12 +159,12 @@ def main(argv=None) -> None:
         settings_ = dict(settings_)
         calibrated = settings_.pop("calibrated", False)
         started = time.time()
-        variant_model = replace(model_config, **switches,
-                                hidden=args.hidden or model_config.hidden)
+        width = args.hidden or model_config.gan_width(args.domain)
+        variant_model = replace(model_config, **switches, **{f"{args.domain}_gan_hidden": width})
         key = repr((switches, settings_))
         if key not in trained:
-            trained[key] = train_gan(train_reals, variant_model, replace(config, **settings_),
-                                     args.domain, args.steps, bundle.model, data)
+            trained[key] = fit_prior(train_reals, variant_model, replace(config, **settings_),
+                                     args.domain, args.steps, bundle.model, data)[0]
         gen = trained[key]
         noise = variant_model.shape_noise if shapes else variant_model.pose_noise
         scale = 1.0

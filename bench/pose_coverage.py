@@ -16,10 +16,9 @@ Two kinds of rows say what a better prior in the same latent space could reach:
   spread (per dimension) and decoded: a kernel density estimate, no network, whose coverage
   shows how close to the real codes samples must land (h = 0 is the auto-encoder row).
 - `--refit WIDTHxBATCH,...`: a fresh pose GAN of that width trained at that batch size on the
-  bundle's frozen codes (`bench/latent_gan.py`'s GAN half of training, the bundle's settings
-  otherwise, `--refit-steps`, the shipped 16,000 by default: 205 s for 256x64 here, 1,299 s for
-  512x256 beside another job), its first draws at noise x1. Needs the bundle's own
-  pose set.
+  bundle's frozen codes (`model.train.fit_prior`, training's prior stage; the bundle's settings
+  otherwise, `--refit-steps` steps, 16,000 by default: 205 s for 256x64 here, 1,299 s for
+  512x256 beside another job), its first draws at noise x1. Needs the bundle's own pose set.
 """
 
 import argparse
@@ -33,15 +32,13 @@ import torch
 
 sys.path.insert(0, str(Path.cwd()))  # the checkout this is run from, not the installed one
 
-from latent_gan import pose_codes, train_gan  # beside this script
-
 from model.baselines import GanPrior
 from model.bundle import load_bundle
 from model.data.poses import PoseData
 from model.plausibility import bundle_check
 from model.rotations import quat_to_matrix
 from model.scores import HELD_OUT_CAP, PoseSpace, coverage_recall
-from model.train import TrainConfig
+from model.train import TrainConfig, fit_prior, pose_codes
 
 SAMPLES = 10_000
 
@@ -122,7 +119,7 @@ def refitted_draws(net, reals, config: TrainConfig, width: int, steps: int,
     batch = config.batch_size
     torch.set_num_threads(1)  # small MLPs, as training runs them
     started = time.time()
-    gen = train_gan(reals, replace(net.config, hidden=width), config, "pose", steps)
+    gen = fit_prior(reals, replace(net.config, pose_gan_hidden=width), config, "pose", steps)[0]
     print(f"  (width {width}, batch {batch}: {steps:,} steps in {time.time() - started:.0f} s)",
           flush=True)
     with torch.no_grad():

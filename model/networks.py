@@ -28,6 +28,11 @@ class ModelConfig:
     pose_latent: int = 24
     pose_noise: int = 24
     hidden: int = 256
+    # The latent GANs' width, generator and discriminator, per domain (0: `hidden`). The pose
+    # prior needs more than its auto-encoder: held-out coverage 0.077 at 512 against 0.045 at
+    # 256 (docs/evaluation.md, "Poses by category").
+    shape_gan_hidden: int = 512
+    pose_gan_hidden: int = 512
     discriminator: str = "code"  # "code" (DSPP) or "geometry" (the paper's baseline)
     geometry_points: int = 512  # fixed vertices seen by the geometry-space discriminator
     shape_linear_path: bool = True  # the shape AE is PCA plus a learned correction
@@ -47,6 +52,10 @@ class ModelConfig:
     shape_conditions: int = 0
     condition_rows: int = 0  # the training bodies' conditions the draws pick from
 
+    def gan_width(self, domain: str) -> int:
+        """The width of a domain's ("shape" or "pose") generator and discriminator."""
+        return getattr(self, f"{domain}_gan_hidden") or self.hidden
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -56,7 +65,8 @@ class ModelConfig:
         return cls(**{**LEGACY_SWITCHES, **values})
 
 
-LEGACY_SWITCHES = {"shape_linear_path": False, "generator_skip": False, "minibatch_std": False}
+LEGACY_SWITCHES = {"shape_linear_path": False, "generator_skip": False, "minibatch_std": False,
+                   "shape_gan_hidden": 0, "pose_gan_hidden": 0}
 
 
 def aligned_rows(x: torch.Tensor, floats: int = 16) -> torch.Tensor:
@@ -322,7 +332,8 @@ class DSPP(nn.Module):
         c = config
         self.shape_ae = ShapeAutoEncoder(c)
         self.pose_ae = PoseAutoEncoder(c)
-        self.shape_gen = Generator(c.shape_noise, c.shape_latent, c.hidden, c.generator_skip,
+        shape_width, pose_width = c.gan_width("shape"), c.gan_width("pose")
+        self.shape_gen = Generator(c.shape_noise, c.shape_latent, shape_width, c.generator_skip,
                                    conditions=c.shape_conditions)
         if c.shape_conditions:
             # The conditions' training mean and spread: raw values (years, metres, kg) in,
@@ -336,17 +347,17 @@ class DSPP(nn.Module):
             # /v1/reconstruct estimates), fitted on the training codes when the bundle is saved.
             self.phenotype = mlp([c.shape_latent, c.hidden // 2, c.hidden // 2, 2])
         labels = {"classes": c.pose_categories, "embedding": c.category_embedding}
-        self.pose_gen = Generator(c.pose_noise, c.pose_latent, c.hidden, c.generator_skip,
+        self.pose_gen = Generator(c.pose_noise, c.pose_latent, pose_width, c.generator_skip,
                                   **labels)
         if c.pose_categories:
             # Each category's share of the training poses: the labels of draws that name none.
             self.register_buffer("pose_label_prior",
                                  torch.full((c.pose_categories,), 1.0 / c.pose_categories))
         if c.discriminator == "code":
-            self.shape_disc = Discriminator(c.shape_latent, c.hidden,
+            self.shape_disc = Discriminator(c.shape_latent, shape_width,
                                             minibatch_std=c.minibatch_std,
                                             conditions=c.shape_conditions)
-            self.pose_disc = Discriminator(c.pose_latent, c.hidden, minibatch_std=c.minibatch_std,
+            self.pose_disc = Discriminator(c.pose_latent, pose_width, minibatch_std=c.minibatch_std,
                                            classes=c.pose_categories)
         elif c.discriminator == "geometry":
             # The same discriminator in the original spaces: the xyz of a fixed, random subset
@@ -355,9 +366,9 @@ class DSPP(nn.Module):
             points = min(c.geometry_points, c.vertex_count)
             index = torch.randperm(c.vertex_count, generator=torch.Generator().manual_seed(0))
             self.register_buffer("geometry_index", index[:points].sort().values)
-            self.shape_disc = Discriminator(points * 3, c.hidden, minibatch_std=c.minibatch_std,
+            self.shape_disc = Discriminator(points * 3, shape_width, minibatch_std=c.minibatch_std,
                                             conditions=c.shape_conditions)
-            self.pose_disc = Discriminator(c.joint_count * 9, c.hidden,
+            self.pose_disc = Discriminator(c.joint_count * 9, pose_width,
                                            minibatch_std=c.minibatch_std,
                                            classes=c.pose_categories)
         else:

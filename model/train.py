@@ -2,11 +2,16 @@
 
     python -m model.train --config configs/default.toml --out checkpoints/NAME [--resume]
     torchrun --nproc_per_node 2 -m model.train --config ... --out ...   (data-parallel)
+    python -m model.train --config ... --out checkpoints/NEW --priors-from checkpoints/OLD
 
 Each step is the paper's cycle: (1) both auto-encoders on a batch of real shapes and poses,
 (2) both discriminators on the updated real codes and on generated codes, (3) both generators
-with the non-saturating loss -log psi(phi(z)). Run state (step, optimisers, RNG) lives in
-runs/NAME/state.pt, so `--resume` continues where a killed run last saved.
+with the non-saturating loss -log psi(phi(z)). Then, for each domain with `*_prior_steps`, the
+prior stage: a fresh GAN trained on the frozen codes of the finished auto-encoder (its width
+`*_gan_hidden`, its own steps), in place of the jointly trained one. `--priors-from` runs only
+that stage, on a bundle's auto-encoders. Run state (step, optimisers, RNG) lives in
+runs/NAME/state.pt (the prior stage's in runs/NAME/prior_DOMAIN.pt), so `--resume` continues
+where a killed run last saved.
 """
 
 import argparse
@@ -27,7 +32,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from model.bundle import make_assets, save_bundle
+from model.bundle import load_bundle, make_assets, save_bundle
 from model.calibration import (
     LatentMonitor,
     calibrate_noise_scale,
@@ -41,7 +46,7 @@ from model.data.shapes import ShapeData
 from model.device import pick_device
 from model.io import atomic_write
 from model.measure import differentiable_measures
-from model.networks import DSPP, ModelConfig
+from model.networks import DSPP, Discriminator, Generator, ModelConfig
 from model.plausibility import learned_limits
 from model.rotations import geodesic_deg, quat_to_matrix
 
@@ -81,6 +86,13 @@ class TrainConfig:
     # standardised units, times this, joins the shape generator's loss (0: off). The conditions
     # of a training body are its measurements, so a generated body should measure them too.
     condition_loss_weight: float = 10.0
+    # The prior stage, per domain (0: off, the jointly trained GAN is served): a fresh GAN
+    # trained for this many steps on the frozen codes of the finished auto-encoder. The GAN
+    # never shapes the codes, so it may train after them, and longer: the pose prior's held-out
+    # coverage grows with steps and width where the joint cycle's steps are spent on the
+    # auto-encoders (docs/evaluation.md, "Poses by category").
+    shape_prior_steps: int = 16000
+    pose_prior_steps: int = 64000
     save_every: int = 2000
     log_every: int = 50
     pca_bodies: int = 3000
@@ -426,6 +438,165 @@ def train_step(model: DSPP, optimisers: Optimisers, data: TrainingData, config: 
             "g_pose": g_pose.item()}
 
 
+# --- the prior stage: a domain's GAN trained anew on frozen codes ----------------------------
+
+PRIOR_DOMAINS = ("shape", "pose")
+PRIOR_LOG_COLUMNS = ["step", "d", "g"]
+
+
+@dataclass
+class RealCodes:
+    """A split's codes and what a conditioned GAN takes beside them: the poses' categories
+    (with training's sampling weights, `pose_balance`) or the bodies' standardised conditions."""
+
+    codes: torch.Tensor
+    labels: torch.Tensor | None = None
+    conditions: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
+
+    def batch(self, size: int, generator: torch.Generator):
+        if self.weights is None:
+            index = torch.randint(len(self.codes), (size,), generator=generator)
+        else:
+            index = torch.multinomial(self.weights, size, replacement=True, generator=generator)
+        return (self.codes[index], *(None if x is None else x[index]
+                                     for x in (self.labels, self.conditions)))
+
+
+@torch.no_grad()
+def pose_codes(net: DSPP, poses: PoseData, split: str, balance: float) -> RealCodes:
+    """The split's pose codes and categories, weighted n_category^-balance as training draws."""
+    index = poses.split(split)
+    codes = torch.cat([net.pose_ae.encode(quat_to_matrix(torch.from_numpy(part)))
+                       for part in np.array_split(poses.quats[index], max(1, len(index) // 8192))])
+    if not net.config.pose_categories:
+        return RealCodes(codes)
+    labels = torch.from_numpy(poses.category[index]).long()
+    counts = torch.bincount(labels, minlength=net.config.pose_categories)
+    weights = counts.double().clamp_min(1).pow(-balance)[labels]
+    return RealCodes(codes, labels=labels, weights=weights)
+
+
+@torch.no_grad()
+def shape_codes(net: DSPP, data: TrainingData, split: str) -> RealCodes:
+    """The split's body codes (in `data`'s basis, which must be the network's) and their
+    standardised conditions, when the network is conditioned."""
+    index = data.shapes.split(split)
+    codes = net.shape_ae.encoder(data._project(data.shapes.vertices, index) / data.coeff_std)
+    if not net.config.shape_conditions:
+        return RealCodes(codes)
+    table = torch.from_numpy(condition_table(data.shapes.params)[index])
+    return RealCodes(codes, conditions=net.standardise_conditions(table))
+
+
+def domain_codes(net: DSPP, data: TrainingData, split: str, domain: str) -> RealCodes:
+    if domain == "pose":
+        return pose_codes(net, data.poses, split, data.pose_balance)
+    return shape_codes(net, data, split)
+
+
+def fit_prior(reals: RealCodes, model_config: ModelConfig, config: TrainConfig, domain: str,
+              steps: int, frozen: DSPP | None = None, data: TrainingData | None = None,
+              state_path: Path | None = None) -> tuple[Generator, Discriminator, float]:
+    """A fresh generator and discriminator of `model_config`'s width for `domain`, trained on
+    the fixed codes `reals` with the GAN half of the training cycle (its learning rates, R1,
+    moving average); returns the averaged generator. A conditioned shape GAN also takes
+    training's measured-condition loss, through the `frozen` network's decoder (about 70 ms a
+    step). Returns the sampling generator (the averaged one), the discriminator and the
+    seconds trained. With `state_path`, the stage saves there every `save_every` steps and
+    continues from what it finds there."""
+    torch.manual_seed(config.seed)
+    model = DSPP(model_config)
+    gen, disc = (model.shape_gen, model.shape_disc) if domain == "shape" else (
+        model.pose_gen, model.pose_disc)
+    noise = model_config.shape_noise if domain == "shape" else model_config.pose_noise
+    betas = (config.gan_beta1, config.beta2)
+    opt_d = torch.optim.Adam(disc.parameters(), lr=config.gan_lr, betas=betas)
+    opt_g = torch.optim.Adam(gen.parameters(), lr=config.gan_lr, betas=betas)
+    average = GeneratorAverage(model, config.ema_decay) if config.ema_decay > 0 else None
+    generator = torch.Generator().manual_seed(config.seed)
+    measured = (domain == "shape" and reals.conditions is not None and frozen is not None
+                and config.condition_loss_weight > 0)
+    start, seconds = 0, 0.0
+    if state_path is not None and state_path.exists():
+        state = torch.load(state_path, weights_only=False)
+        gen.load_state_dict(state["gen"])
+        disc.load_state_dict(state["disc"])
+        opt_d.load_state_dict(state["opt_d"])
+        opt_g.load_state_dict(state["opt_g"])
+        if average is not None:
+            average.load_state_dict(state["average"])
+        generator.set_state(state["generator"])
+        start, seconds = state["step"], state["seconds"]
+    started = time.time() - seconds
+    log_handle, log = (None, None) if state_path is None else open_log(
+        state_path.with_suffix(".csv"), start, PRIOR_LOG_COLUMNS)
+    bar = tqdm(range(start, steps), initial=start, total=steps, desc=f"{domain} prior",
+               unit="step")
+    for step in bar:
+        for optimiser in (opt_d, opt_g):
+            for group in optimiser.param_groups:
+                group["lr"] = config.gan_lr * learning_rate_factor(step, steps, config.lr_final)
+        real, labels, conditions = reals.batch(config.batch_size, generator)
+        z = torch.randn(config.batch_size, noise, generator=generator)
+        disc.observe(real)
+        with torch.no_grad():
+            fake = gen(z, labels, conditions)
+        d_loss = discriminator_loss(disc, real, fake, config.r1_gamma, labels, conditions)
+        update(opt_d, d_loss)
+        fake = gen(z, labels, conditions)
+        g_loss = F.softplus(-disc(fake, labels, conditions)).mean()
+        if measured:
+            g_loss = g_loss + config.condition_loss_weight * measured_condition_loss(
+                frozen, fake, conditions, data)
+        update(opt_g, g_loss)
+        if average is not None:
+            average.update(model)
+        done = step + 1
+        if done % config.log_every == 0:
+            losses = {"d": round(d_loss.item(), 5), "g": round(g_loss.item(), 5)}
+            bar.set_postfix(losses)
+            if log is not None:
+                log.writerow({"step": done, **losses})
+                log_handle.flush()
+        if state_path is not None and (done % config.save_every == 0 or done == steps):
+            atomic_torch_save({"step": done, "gen": gen.state_dict(), "disc": disc.state_dict(),
+                               "opt_d": opt_d.state_dict(), "opt_g": opt_g.state_dict(),
+                               "average": average.state_dict() if average else None,
+                               "generator": generator.get_state(),
+                               "seconds": time.time() - started}, state_path)
+    bar.close()
+    if log_handle is not None:
+        log_handle.close()
+    if average is not None:
+        gen = average.shape if domain == "shape" else average.pose
+    return gen, disc, time.time() - started
+
+
+def fit_priors(model: DSPP, data: TrainingData, config: TrainConfig, run_dir: Path, device,
+               stage_config: ModelConfig | None = None) -> dict:
+    """The prior stage: each domain with `*_prior_steps` gets a fresh GAN of `stage_config`
+    (default: the model's), trained on the model's frozen training codes, in place of its
+    generator and discriminator. Returns what the manifest records: each domain's steps, width
+    and seconds."""
+    done = {}
+    for domain in PRIOR_DOMAINS:
+        steps = getattr(config, f"{domain}_prior_steps")
+        if not steps:
+            continue
+        model.cpu().eval()
+        gen, disc, seconds = fit_prior(domain_codes(model, data, "train", domain),
+                                       stage_config or model.config, config, domain, steps,
+                                       frozen=model, data=data,
+                                       state_path=run_dir / f"prior_{domain}.pt")
+        setattr(model, f"{domain}_gen", gen.requires_grad_(False))
+        setattr(model, f"{domain}_disc", disc.requires_grad_(False))
+        model.to(device).train()
+        done[domain] = {"steps": steps, "width": model.config.gan_width(domain),
+                        "seconds": round(seconds, 1)}
+    return done
+
+
 # --- evaluation ------------------------------------------------------------------------------
 
 @torch.no_grad()
@@ -506,11 +677,28 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
     when there is an average. A kill inside the bundle's save leaves the previous bundle in
     place (model/bundle.py swaps directories atomically) and the run state at this step, from
     which `--resume` writes the bundle again."""
-    model_config, train_config = configs
     atomic_torch_save({"step": step, "model": model.state_dict(),
                        "average": average.state_dict() if average else None,
                        "optimisers": optimisers.state_dict(), "generator": generator.get_state(),
                        "wall_seconds": wall_seconds, "last": last}, run_dir / "state.pt")
+    return write_bundle(out, run_dir, model, average, data, configs,
+                        training_record(step, wall_seconds, last, configs), device)
+
+
+def training_record(step: int, wall_seconds: float, last: dict, configs) -> dict:
+    """The manifest's `training`: steps, time, the last losses and both configs."""
+    model_config, train_config = configs
+    return {"steps": step, "wall_seconds": round(wall_seconds, 1),
+            "final_losses": {k: round(v, 5) for k, v in last.items()},
+            "config": {"model": model_config.to_dict(), "train": asdict(train_config)}}
+
+
+def write_bundle(out: Path, run_dir: Path, model: DSPP, average: GeneratorAverage | None,
+                 data: TrainingData, configs, training: dict, device) -> dict:
+    """The bundle of `model` (with the averaged generators, when there is an average): the
+    shape noise calibrated and the phenotype head fitted on the training codes, the held-out
+    errors, the latent match, the loss plots and the assets."""
+    model_config, train_config = configs
     with contextlib.ExitStack() as stack:
         raw = stack.enter_context(average.swapped_in(model)) if average else model
         noise = calibration_noise(len(data.shape_coeffs), model_config.shape_noise)
@@ -532,16 +720,14 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
         match = monitor.report(sampler)
         plots = plot_losses(run_dir / "train_log.csv", run_dir)
         info = {
-            "training": {"steps": step, "wall_seconds": round(wall_seconds, 1),
-                         "final_losses": {k: round(v, 5) for k, v in last.items()},
-                         "config": {"model": model_config.to_dict(),
-                                    "train": asdict(train_config)}},
+            "training": training,
             "data": data.fingerprint,
             "pose_categories": data.pose_category_info(),
             "metrics": {"reconstruction": metrics, "latent_match": match,
                         "shape_noise_scale": scale, "shape_latent_match_raw": raw_match,
                         "phenotype_error": phenotype_error},
-            "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots]],
+            "attachments": [str(p) for p in [run_dir / "train_log.csv", *plots,
+                                             *sorted(run_dir.glob("prior_*.csv"))]],
         }
         template = data.shapes.template
         regressor = np.load(Path(train_config.shapes) / "regressor.npy")
@@ -551,13 +737,13 @@ def save(out: Path, run_dir: Path, model: DSPP, optimisers: Optimisers,
         return save_bundle(out, sampler, assets, list(template["bone_names"]), info)
 
 
-def open_log(path: Path, resume_step: int):
+def open_log(path: Path, resume_step: int, columns: list[str] = LOG_COLUMNS):
     """The CSV log, cut back to `resume_step` when resuming."""
     rows = []
     if resume_step and path.exists():
         rows = [r for r in csv.DictReader(path.open()) if int(r["step"]) <= resume_step]
     handle = path.open("w", newline="")
-    writer = csv.DictWriter(handle, fieldnames=LOG_COLUMNS)
+    writer = csv.DictWriter(handle, fieldnames=columns)
     writer.writeheader()
     writer.writerows(rows)
     return handle, writer
@@ -593,6 +779,8 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path = run_dir / "state.pt"
     state_path.with_name(state_path.name + ".tmp").unlink(missing_ok=True)  # from a killed save
+    if not resume:
+        clear_prior_states(run_dir)
     if resume:
         if not state_path.exists():
             raise ValueError(f"--resume: no run state at {state_path}")
@@ -639,12 +827,69 @@ def train(model_config: ModelConfig, config: TrainConfig, out: Path, run_dir: Pa
     bar.close()
     if log_handle is not None:
         log_handle.close()
+    if rank == 0 and any(getattr(config, f"{d}_prior_steps") for d in PRIOR_DOMAINS):
+        if average is not None:  # the averaged generators sample, and the stage replaces them
+            model.shape_gen, model.pose_gen = average.shape, average.pose
+        priors = fit_priors(model, data, config, run_dir, device)
+        training = training_record(step, time.time() - started, last, (model_config, config))
+        return write_bundle(out, run_dir, model, None, data, (model_config, config),
+                            {**training, "priors": priors}, device)
     if rank == 0 and manifest is None:
         # resumed from a run state saved at the last step, whose bundle save may have been
         # killed: write it (the same weights and id if it had landed)
         manifest = save(out, run_dir, model, optimisers, average, generator, step, data,
                         (model_config, config), wall, last, device)
     return manifest
+
+
+def refit_priors(source: Path, model_config: ModelConfig, config: TrainConfig, out: Path,
+                 run_dir: Path, resume: bool = False, device_name: str = "auto") -> dict:
+    """The prior stage alone, on the auto-encoders of the bundle at `source`: its domains with
+    `*_prior_steps` get fresh GANs of `model_config`'s widths; all else is the bundle's. The
+    data sets are read in the bundle's own basis (`TrainingData.of_network`)."""
+    device = pick_device(device_name)
+    torch.set_num_threads(config.threads)
+    bundle = load_bundle(source)
+    old = bundle.model
+    refit = [d for d in PRIOR_DOMAINS if getattr(config, f"{d}_prior_steps")]
+    if not refit:
+        raise ValueError("--priors-from: no domain has prior steps (shape_prior_steps, "
+                         "pose_prior_steps)")
+    # The stage's fresh networks come from a model of every requested width, so that a domain
+    # refitted alone starts from the same weights as when both are; the bundle keeps the widths
+    # of the domains it does not refit.
+    width = {d: f"{d}_gan_hidden" for d in PRIOR_DOMAINS}
+    stage_config = replace(old.config, **{w: getattr(model_config, w) for w in width.values()})
+    new_config = replace(stage_config, **{width[d]: getattr(old.config, width[d])
+                                          for d in PRIOR_DOMAINS if d not in refit})
+    model = DSPP(new_config)
+    kept = {k: v for k, v in old.state_dict().items()
+            if not any(k.startswith((f"{d}_gen.", f"{d}_disc.")) for d in refit)}
+    missing, unexpected = model.load_state_dict(kept, strict=False)
+    assert not unexpected and all(k.startswith(tuple(f"{d}_" for d in refit)) for k in missing)
+    model.shape_gen.noise_scale = 1.0  # calibrated anew when the bundle is written
+    data = TrainingData.of_network(config, model)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        clear_prior_states(run_dir)
+    log = source / "train_log.csv"  # the auto-encoders' losses, for the bundle's plots
+    (run_dir / "train_log.csv").write_bytes(log.read_bytes() if log.exists() else b"")
+    started = time.time()
+    model.to(device)
+    priors = fit_priors(model, data, config, run_dir, device, stage_config)
+    training = dict(bundle.manifest["training"])
+    training["config"] = {"model": new_config.to_dict(), "train": asdict(config)}
+    training["priors"] = {**priors, "from": bundle.manifest["bundle_id"],
+                          "from_data": bundle.manifest.get("data"),
+                          "wall_seconds": round(time.time() - started, 1)}
+    return write_bundle(out, run_dir, model, None, data, (new_config, config), training, device)
+
+
+def clear_prior_states(run_dir: Path) -> None:
+    """A fresh run does not continue an earlier run's prior stage."""
+    for domain in PRIOR_DOMAINS:
+        for suffix in (".pt", ".csv"):
+            (run_dir / f"prior_{domain}{suffix}").unlink(missing_ok=True)
 
 
 def main(argv=None) -> int:
@@ -654,6 +899,11 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="bundle directory to write")
     parser.add_argument("--run-dir", type=Path, help="run state and logs (default runs/NAME)")
     parser.add_argument("--resume", action="store_true", help="continue from the run state")
+    parser.add_argument("--priors-from", type=Path, metavar="BUNDLE",
+                        help="only the prior stage, on this bundle's auto-encoders")
+    parser.add_argument("--shape-prior-steps", type=int, help="the shape prior stage's steps "
+                        "(overrides the config; 0: off)")
+    parser.add_argument("--pose-prior-steps", type=int, help="the pose prior stage's steps")
     parser.add_argument("--steps", type=int)
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--shapes", type=str, help="shape data set (overrides the config)")
@@ -669,7 +919,11 @@ def main(argv=None) -> int:
     try:
         model_config, config = load_config(args.config, vars(args))
         run_dir = args.run_dir or Path("runs") / args.out.name
-        manifest = train(model_config, config, args.out, run_dir, args.resume, args.device)
+        if args.priors_from:
+            manifest = refit_priors(args.priors_from, model_config, config, args.out, run_dir,
+                                    args.resume, args.device)
+        else:
+            manifest = train(model_config, config, args.out, run_dir, args.resume, args.device)
         if manifest is not None:
             metrics = manifest["metrics"]["reconstruction"]["test"]
             print(f"wrote {args.out} ({manifest['bundle_id']}), held-out test errors {metrics}")

@@ -74,11 +74,13 @@ shape_noise = 8
 pose_latent = 6
 pose_noise = 6
 hidden = 32
+shape_gan_hidden = 0
+pose_gan_hidden = 0
 geometry_points = 256
 [train]
 """
 TINY_TRAIN = {"batch_size": 16, "save_every": 20, "log_every": 5, "pca_bodies": 32,
-              "eval_shapes": 8}
+              "eval_shapes": 8, "shape_prior_steps": 0, "pose_prior_steps": 0}
 
 
 def write_config(tmp_path, tiny_data, steps=40, name="tiny.toml", **train):

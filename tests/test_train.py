@@ -127,6 +127,7 @@ def test_bundles_from_before_the_switches_load_with_them_off():
     old = {k: v for k, v in ModelConfig().to_dict().items() if k not in LEGACY_SWITCHES}
     config = ModelConfig.from_dict(old)
     assert not (config.shape_linear_path or config.generator_skip or config.minibatch_std)
+    assert config.gan_width("shape") == config.gan_width("pose") == config.hidden
     assert ModelConfig.from_dict(ModelConfig().to_dict()) == ModelConfig()
 
 
@@ -344,3 +345,81 @@ def test_the_bundle_samples_with_the_calibrated_noise_scale(trained):
     with torch.no_grad():  # the bundle's generator is the averaged one at the scaled noise
         assert torch.equal(bundle.model.shape_gen(z, conditions=conditions),
                            raw.shape_gen(z * scale, conditions=conditions))
+
+
+# --- the prior stage ---------------------------------------------------------------------------
+
+def prior_config(tmp_path, tiny_data, name, steps=20, **train):
+    """A tiny config whose pose GAN is 24 wide (the tiny auto-encoders' 32)."""
+    config = write_config(tmp_path, tiny_data, steps, name, **train)
+    config.write_text(config.read_text().replace("pose_gan_hidden = 0", "pose_gan_hidden = 24"))
+    return config
+
+
+def test_the_prior_stage_gives_a_bundle_a_fresh_gan_of_its_width_and_keeps_the_rest(
+        trained, tiny_data, tmp_path):
+    source = trained[2]
+    config = prior_config(tmp_path, tiny_data, "priors.toml", pose_prior_steps=30)
+    out, run_dir = run(tmp_path, config, "priors", "--priors-from", str(source))
+    old, new = load_bundle(source), load_bundle(out)
+    assert old.model.pose_gen.net[0].out_features == 32
+    assert new.model.pose_gen.net[0].out_features == 24
+    assert new.model.pose_disc.net[0].out_features == 24
+    before, after = load_file(source / WEIGHTS), load_file(out / WEIGHTS)
+    kept = [k for k in before if not k.startswith(("pose_gen.", "pose_disc."))]
+    assert kept and all(torch.equal(before[k], after[k]) for k in kept)
+    priors = new.manifest["training"]["priors"]
+    assert priors["from"] == old.manifest["bundle_id"] and "shape" not in priors
+    assert priors["pose"]["steps"] == 30 and priors["pose"]["width"] == 24
+    assert new.manifest["model"]["pose_gan_hidden"] == 24
+    steps = [int(r["step"]) for r in csv.DictReader((run_dir / "prior_pose.csv").open())]
+    assert steps == list(range(5, 31, 5))
+    labels = torch.zeros(4, dtype=torch.long) if new.model.config.pose_categories else None
+    with torch.no_grad():
+        codes = new.model.pose_gen(torch.randn(4, new.model.config.pose_noise), labels)
+    assert codes.shape == (4, new.model.config.pose_latent) and torch.isfinite(codes).all()
+
+
+def test_a_killed_prior_stage_resumes_to_the_weights_of_a_straight_one(trained, tiny_data,
+                                                                       tmp_path, monkeypatch):
+    import model.train as train_module
+
+    source = str(trained[2])
+    config = prior_config(tmp_path, tiny_data, "resume.toml", pose_prior_steps=40)
+    straight, _ = run(tmp_path, config, "straight", "--priors-from", source)
+    real_update, calls = train_module.update, []
+
+    def dying_update(*args):  # two updates a step: killed in step 25, after the save at 20
+        calls.append(1)
+        if len(calls) > 50:
+            raise KeyboardInterrupt
+        return real_update(*args)
+
+    monkeypatch.setattr(train_module, "update", dying_update)
+    out, run_dir = tmp_path / "resumed", tmp_path / "runs" / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        train_cli(["--config", str(config), "--out", str(out), "--run-dir", str(run_dir),
+                   "--device", "cpu", "--priors-from", source])
+    assert torch.load(run_dir / "prior_pose.pt", weights_only=False)["step"] == 20
+    calls.clear()
+    monkeypatch.setattr(train_module, "update", lambda *args: calls.append(1) or real_update(*args))
+    resumed, _ = run(tmp_path, config, "resumed", "--priors-from", source, "--resume")
+    assert len(calls) == 2 * 20, "the resumed stage did not continue from step 20"
+    a, b = load_file(straight / WEIGHTS), load_file(resumed / WEIGHTS)
+    assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("pose_gen.")), \
+        "the resumed prior stage differs from a straight one"
+
+
+def test_training_ends_with_the_prior_stage_when_it_has_steps(tiny_data, tmp_path):
+    config = prior_config(tmp_path, tiny_data, "joint.toml", pose_prior_steps=10)
+    bundle = load_bundle(run(tmp_path, config, "joint")[0])
+    assert bundle.model.pose_gen.net[0].out_features == 24
+    assert bundle.manifest["training"]["priors"]["pose"]["steps"] == 10
+    assert bundle.manifest["training"]["steps"] == 20
+
+
+def test_a_prior_stage_with_no_steps_is_a_clear_error(trained, tiny_data, tmp_path, capsys):
+    config = prior_config(tmp_path, tiny_data, "none.toml")
+    assert train_cli(["--config", str(config), "--out", str(tmp_path / "none"),
+                      "--priors-from", str(trained[2])]) == 2
+    assert "no domain has prior steps" in capsys.readouterr().err
