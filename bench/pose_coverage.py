@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/pose_coverage.py [--bundle checkpoints/default] [--poses data/poses]
         [--scales 0.85,1,1.2,1.4] [--bandwidths 0.1,0.2,0.3] [--refit 256x64,512x256]
+        [--everyday]
 
 Coverage and recall (k = 5, joint positions on the mean body, as `python -m model.evaluate
 --pose-categories` scores them) of 8,000 held-out poses, by 10,000 poses of each row: as many
@@ -9,7 +10,8 @@ training poses (the ceiling, measured in the same run), the same training poses 
 auto-encoder (what the latent space keeps of them), the generator's first draws at several
 noise scales (categories drawn in proportion to the training frames, as the evaluation does),
 and the served draws (plausibility-checked, noise scale 1). Needs the pose data set
-(`python -m model.data poses`).
+(`python -m model.data poses`). `--everyday`: only the pose set's everyday categories (held-out
+poses, training poses and draws), as issue 24's target reads.
 
 Two kinds of rows say what a better prior in the same latent space could reach:
 - `--bandwidths`: the training poses' codes, each moved by Gaussian noise of h times the codes'
@@ -55,16 +57,26 @@ def main() -> int:
     parser.add_argument("--refit", default="", help="pose GANs to train on the frozen codes, "
                                                      "WIDTHxBATCH, comma-separated")
     parser.add_argument("--refit-steps", type=int, default=16_000)
+    parser.add_argument("--everyday", action="store_true",
+                        help="only the pose set's everyday categories: held out, training "
+                             "poses and draws")
     args = parser.parse_args()
     bundle, poses = load_bundle(args.bundle), PoseData(args.poses)
     space = PoseSpace(bundle)
     net, names = space.humans.net, space.humans.categories.names
     rng = np.random.default_rng(0)
     train, test = poses.split("train"), poses.split("test")
+    if args.everyday:
+        everyday = np.isin(poses.category, [poses.category_names.index(name)
+                                            for name in poses.everyday])
+        train, test = train[everyday[train]], test[everyday[test]]
     rotations = quat_to_matrix(torch.from_numpy(poses.quats))
-    # a bundle's categories that the pose set lacks (an older bundle's) are not drawn
+    # a bundle's categories that the pose set lacks (an older bundle's) are not drawn, nor, with
+    # --everyday, the others
+    drawn = [name for name in names if name in poses.category_names
+             and (not args.everyday or name in poses.everyday)]
     frames = np.array([(poses.category[train] == poses.category_names.index(name)).sum()
-                       if name in poses.category_names else 0 for name in names], dtype=float)
+                       if name in drawn else 0 for name in names], dtype=float)
     labels = torch.from_numpy(rng.choice(len(names), SAMPLES, p=frames / frames.sum()))
     held = np.sort(rng.choice(test, min(len(test), HELD_OUT_CAP * 4), replace=False))
     held_features = space.features(space.posed_heads(rotations[held]))
@@ -75,8 +87,9 @@ def main() -> int:
                                            space.features(space.posed_heads(drawn)), 5)
         print(f"| {name} | {coverage:.3f} | {recall:.3f} |", flush=True)
 
-    print(f"bundle {bundle.bundle_id}; {len(held):,} held-out poses of {args.poses}; "
-          f"{SAMPLES:,} poses a row")
+    print(f"bundle {bundle.bundle_id}; {len(held):,} held-out poses of {args.poses}"
+          f"{' (everyday: ' + ', '.join(poses.everyday) + ')' if args.everyday else ''}; "
+          f"{SAMPLES:,} poses a row; drawn: {', '.join(drawn)}")
     print("| poses | coverage | recall |\n| --- | ---: | ---: |")
     with torch.no_grad():
         scored("training poses (ceiling)", ceiling)

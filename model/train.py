@@ -500,11 +500,10 @@ def fit_prior(reals: RealCodes, model_config: ModelConfig, config: TrainConfig, 
               state_path: Path | None = None) -> tuple[Generator, Discriminator, float]:
     """A fresh generator and discriminator of `model_config`'s width for `domain`, trained on
     the fixed codes `reals` with the GAN half of the training cycle (its learning rates, R1,
-    moving average); returns the averaged generator. A conditioned shape GAN also takes
-    training's measured-condition loss, through the `frozen` network's decoder (about 70 ms a
-    step). Returns the sampling generator (the averaged one), the discriminator and the
-    seconds trained. With `state_path`, the stage saves there every `save_every` steps and
-    continues from what it finds there."""
+    moving average). A conditioned shape GAN also takes training's measured-condition loss,
+    through the `frozen` network's decoder (about 70 ms a step). Returns the sampling generator
+    (the averaged one), the discriminator and the seconds trained. With `state_path`, the stage
+    saves there every `save_every` steps and continues from what it finds there."""
     torch.manual_seed(config.seed)
     model = DSPP(model_config)
     gen, disc = (model.shape_gen, model.shape_disc) if domain == "shape" else (
