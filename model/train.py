@@ -91,7 +91,7 @@ class TrainConfig:
     # never shapes the codes, so it may train after them, and longer: the pose prior's held-out
     # coverage grows with steps and width where the joint cycle's steps are spent on the
     # auto-encoders (docs/evaluation.md, "Poses by category").
-    shape_prior_steps: int = 16000
+    shape_prior_steps: int = 32000
     pose_prior_steps: int = 64000
     save_every: int = 2000
     log_every: int = 50
