@@ -489,6 +489,22 @@ def shape_codes(net: DSPP, data: TrainingData, split: str) -> RealCodes:
     return RealCodes(codes, conditions=net.standardise_conditions(table))
 
 
+@torch.no_grad()
+def training_codes(net: DSPP, data: TrainingData, domain: str) -> RealCodes:
+    """The training split's codes for the prior stage, from what `data` already holds: the
+    bodies' coefficients (not projected again) and conditions, the poses' categories and
+    weights."""
+    if domain == "pose":
+        codes = torch.cat([net.pose_ae.encode(part) for part in data.pose_rotations.split(8192)])
+        if not net.config.pose_categories:
+            return RealCodes(codes)
+        return RealCodes(codes, labels=data.pose_labels, weights=data.pose_weights)
+    codes = net.shape_ae.encoder(data.shape_coeffs)
+    if not net.config.shape_conditions:
+        return RealCodes(codes)
+    return RealCodes(codes, conditions=net.standardise_conditions(data.condition_table))
+
+
 def domain_codes(net: DSPP, data: TrainingData, split: str, domain: str) -> RealCodes:
     if domain == "pose":
         return pose_codes(net, data.poses, split, data.pose_balance)
@@ -584,7 +600,7 @@ def fit_priors(model: DSPP, data: TrainingData, config: TrainConfig, run_dir: Pa
         if not steps:
             continue
         model.cpu().eval()
-        gen, disc, seconds = fit_prior(domain_codes(model, data, "train", domain),
+        gen, disc, seconds = fit_prior(training_codes(model, data, domain),
                                        stage_config or model.config, config, domain, steps,
                                        frozen=model, data=data,
                                        state_path=run_dir / f"prior_{domain}.pt")
